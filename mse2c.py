@@ -1,0 +1,992 @@
+"""mse2c: multi-step Embed to Control (ms-E2C) in plain NumPy.
+
+A reference implementation of A. Tytarenko, *Multi-step prediction in linearized latent
+state spaces for representation learning* (ms-E2C), a K-step generalisation of Embed to
+Control (E2C). Every layer has a hand-written forward and backward pass; there is no
+autodiff. Read it top to bottom with the paper open:
+
+    1. Config                      the model's options, all in one dataclass
+    2. Primitives                  linear, ReLU, 2-D convolution, 2-D transposed convolution
+    3. Losses                      Bernoulli NLL, Gaussian KLs, Gershgorin stability
+    4. The model                   parameters, networks, the K-step rollout, loss_and_grads
+    5. Gradient check              centred differences in float64
+    6. Command line                `python mse2c.py bench`
+
+What this file leaves out: BatchNorm (the public PyTorch code has it; plain ReLU MLPs train
+without it and keep every gradient easy to check), GPU support, and any automatic
+differentiation. The Planar benchmark lives in `planar.py`.
+
+Symbols, used in every shape comment:
+
+    N  batch size                 K  prediction horizon (K = 1 is E2C)
+    D  pixels per image (x_dim)   Z  latent size (z_dim)       U  action size (u_dim)
+    M  images in one network call (N * (K + 1) for the encoder)
+    C  channels, H x W  a feature map, k  kernel size
+
+The equations the backward passes undo, numbered as in the tutorial notebook:
+
+    (1)  z_t = mu + exp(logvar / 2) * eps                      reparameterisation
+    (2)  mu^j = A mu^{j-1} + B a_{t+j-1} + o,    mu^0 = mu      mean rollout
+    (3)  Sigma^j = A Sigma^{j-1} A^T + Sigma_W,  Sigma^0 = diag(exp(logvar))
+    (4)  z^_{t+j} = A z^_{t+j-1} + B a_{t+j-1} + o + sigma_w w_j,  z^_t = z_t
+    (5)  -log Bernoulli(s | sigmoid(l)) = softplus(l) - s l
+    (6)  KL(N(m1, diag v1) || N(m0, diag v0))
+             = 1/2 sum_i [v1_i / v0_i + (m1_i - m0_i)^2 / v0_i - 1 + log v0_i - log v1_i]
+    (7)  KL(N(m1, S1) || N(m0, diag v0))
+             = 1/2 [tr(V0^-1 S1) + (m1 - m0)^T V0^-1 (m1 - m0) - Z + log det V0 - log det S1]
+    (8)  Gersh(X) = sum_i max(0, X_ii + sum_{j != i} |X_ij| + eps)
+
+`A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K.
+Given `A, B, o`, the sample (4) has exactly the law N(mu^j, Sigma^j) of (2) and (3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+
+# =============================================================================
+# 1. Config
+# =============================================================================
+
+TRANSITIONS = ("locally_linear", "global", "nonlinear")
+A_FORMS = ("full", "rank1")
+ENCODERS = ("mlp", "conv")
+DECODERS = ("mlp", "deconv")
+STABILITIES = ("gershgorin", "discrete", "none")
+DTYPES = ("float32", "float64")
+LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+
+# Every convolution here halves (or, transposed, doubles) the side: kernel 4, stride 2,
+# padding 1, as in DCGAN-style decoders.
+CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything that defines a model. Hyper-parameters are Python floats on purpose:
+    NumPy 2 keeps `float32_array * python_float` in float32."""
+
+    K: int = 5                              # prediction horizon; K = 1 recovers E2C
+    transition: str = "locally_linear"      # "locally_linear" (E2C), "global", "nonlinear"
+    A_form: str = "full"                    # locally_linear only: "full" Z x Z, or "rank1" I + v r^T
+    encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
+    decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
+    stability: str = "gershgorin"           # "gershgorin" (paper), "discrete" (spectral radius), "none"
+    z_dim: int = 2                          # Z
+    u_dim: int = 2                          # U
+    x_dim: int = 1600                       # D; conv/deconv need a square image, D = side^2
+    encoder_hidden: tuple = (150, 150, 150)
+    decoder_hidden: tuple = (200, 200)      # mlp decoder only
+    transition_hidden: tuple = (100, 100)   # trunk of locally_linear, body of nonlinear
+    conv_channels: tuple = (16, 32, 32)     # conv encoder: channels after each stride-2 conv
+    deconv_channels: tuple = (32, 16, 8)    # deconv decoder: the first map's channels, then
+                                            # each transposed conv's input; the last outputs 1
+    sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
+    lambda_consistency: float = 0.25        # lambda_1
+    lambda_stability: float = 1.0           # lambda_2
+    gersh_eps: float = 1e-3                 # the margin eps of (8)
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS),
+                              ("encoder", ENCODERS), ("decoder", DECODERS),
+                              ("stability", STABILITIES), ("dtype", DTYPES)):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
+        for name in ("K", "z_dim", "u_dim", "x_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
+                     "conv_channels", "deconv_channels"):
+            value = tuple(getattr(self, name))
+            if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
+                raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
+            object.__setattr__(self, name, value)
+        for name in ("sigma_w", "gersh_eps"):
+            value = getattr(self, name)
+            if not (isinstance(value, float) and math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name}: expected a positive finite Python float, got {value!r}")
+        for name in ("lambda_consistency", "lambda_stability"):
+            value = getattr(self, name)
+            if not (isinstance(value, float) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name}: expected a non-negative finite Python float, "
+                                 f"got {value!r}")
+        if self.A_form != "full" and self.transition != "locally_linear":
+            raise ValueError(f"A_form: {self.A_form!r} applies to transition='locally_linear' "
+                             f"only, got transition={self.transition!r}")
+        if self.encoder == "conv":
+            _map_side(self.x_dim, len(self.conv_channels), "encoder='conv'")
+        if self.decoder == "deconv":
+            if len(self.deconv_channels) < 1:
+                raise ValueError("deconv_channels: expected at least one channel count, got ()")
+            _map_side(self.x_dim, len(self.deconv_channels), "decoder='deconv'")
+
+
+def _map_side(x_dim, n_halvings, who):
+    """Side of the smallest feature map after `n_halvings` stride-2 layers."""
+    side = math.isqrt(x_dim)
+    if side * side != x_dim or side % (2 ** n_halvings) != 0:
+        raise ValueError(f"x_dim: {who} needs a square image whose side is divisible by "
+                         f"2^{n_halvings}, got x_dim={x_dim}")
+    return side // 2 ** n_halvings
+
+
+# =============================================================================
+# 2. Primitives: forward(...) -> (out, cache), backward(dout, cache) -> grads
+# =============================================================================
+
+def linear_forward(x, W, b):
+    """y = x W + b.  x (M, I), W (I, O), b (O,) -> y (M, O)."""
+    y = x @ W
+    y += b                     # in place: y can be the step's largest array
+    return y, (x, W)
+
+
+def linear_backward(dy, cache, need_dx=True):
+    """dy (M, O) -> dx (M, I) or None, dW (I, O), db (O,).
+
+    `need_dx=False` skips the input gradient where the input is data (the first layer
+    of the encoder): it would be the largest matrix product of the step."""
+    x, W = cache
+    dx = dy @ W.T if need_dx else None          # undoes x W
+    return dx, x.T @ dy, dy.sum(axis=0)
+
+
+def relu_forward(x):
+    """y = max(x, 0), any shape."""
+    return np.maximum(x, 0), x > 0
+
+
+def relu_backward(dy, cache):
+    """The subgradient at 0 is 0."""
+    return dy * cache
+
+
+# The convolutions work channel-major inside, on (C, M, H, W): then every im2col column
+# block is a contiguous (M, H_out, W_out) slab and each layer is one matrix product.
+
+def _im2col(x, k, stride, H_out, W_out):
+    """Every k x k window at the given stride, copied out of x through sliding_window_view.
+    x (C, M, H, W) -> cols (C, k, k, M, H_out, W_out)."""
+    windows = sliding_window_view(x, (k, k), axis=(2, 3))[:, :, ::stride, ::stride]
+    return np.ascontiguousarray(windows[:, :, :H_out, :W_out].transpose(0, 4, 5, 1, 2, 3))
+
+
+def _col2im(cols, stride, H, W):
+    """The adjoint of `_im2col`: add every window back where it came from.
+    cols (C, k, k, M, h, w) -> (C, M, H, W); one strided slice-add per kernel offset."""
+    C, k, _, M, h, w = cols.shape
+    out = np.zeros((C, M, H, W), dtype=cols.dtype)
+    for i in range(k):
+        for j in range(k):
+            out[:, :, i:i + stride * (h - 1) + 1:stride, j:j + stride * (w - 1) + 1:stride] \
+                += cols[:, i, j]
+    return out
+
+
+def _channel_major(x):
+    """(M, C, H, W) -> (C, M, H, W), contiguous."""
+    return np.ascontiguousarray(x.transpose(1, 0, 2, 3))
+
+
+def conv2d_forward(x, W, b, stride=1, padding=0):
+    """Cross-correlation, as deep-learning libraries define convolution.
+
+    x (M, C_in, H, W), W (C_out, C_in, k, k), b (C_out,)
+    -> y (M, C_out, (H + 2p - k) // s + 1, (W + 2p - k) // s + 1)."""
+    M, C_in, H, Wd = x.shape
+    C_out, _, k, _ = W.shape
+    H_out, W_out = (H + 2 * padding - k) // stride + 1, (Wd + 2 * padding - k) // stride + 1
+    xp = np.pad(_channel_major(x), ((0, 0), (0, 0), (padding, padding), (padding, padding)))
+    cols = _im2col(xp, k, stride, H_out, W_out).reshape(C_in * k * k, -1)
+    y = (W.reshape(C_out, -1) @ cols).reshape(C_out, M, H_out, W_out)
+    return y.transpose(1, 0, 2, 3) + b[:, None, None], (cols, W, xp.shape, stride, padding)
+
+
+def conv2d_backward(dy, cache):
+    """dy (M, C_out, H_out, W_out) -> dx (M, C_in, H, W), dW, db."""
+    cols, W, padded_shape, stride, padding = cache
+    C_out, C_in, k, _ = W.shape
+    M, _, H_out, W_out = dy.shape
+    dy_cm = _channel_major(dy).reshape(C_out, -1)
+    dW = (dy_cm @ cols.T).reshape(W.shape)                       # undoes W @ cols
+    dcols = (W.reshape(C_out, -1).T @ dy_cm).reshape(C_in, k, k, M, H_out, W_out)
+    dxp = _col2im(dcols, stride, padded_shape[2], padded_shape[3])   # undoes _im2col
+    dx = dxp[:, :, padding:padded_shape[2] - padding, padding:padded_shape[3] - padding]
+    return dx.transpose(1, 0, 2, 3), dW, dy.sum(axis=(0, 2, 3))
+
+
+def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
+    """The adjoint of conv2d in x: every input pixel paints a k x k patch, scaled by W.
+
+    x (M, C_in, H, W), W (C_in, C_out, k, k), b (C_out,)
+    -> y (M, C_out, (H - 1) s + k - 2p, (W - 1) s + k - 2p)."""
+    M, C_in, H, Wd = x.shape
+    _, C_out, k, _ = W.shape
+    x_cm = _channel_major(x).reshape(C_in, -1)
+    cols = (W.reshape(C_in, -1).T @ x_cm).reshape(C_out, k, k, M, H, Wd)
+    full = _col2im(cols, stride, (H - 1) * stride + k, (Wd - 1) * stride + k)
+    y = full[:, :, padding:full.shape[2] - padding, padding:full.shape[3] - padding]
+    return y.transpose(1, 0, 2, 3) + b[:, None, None], (x_cm, W, full.shape, stride, padding)
+
+
+def conv_transpose2d_backward(dy, cache):
+    """dy (M, C_out, H_out, W_out) -> dx (M, C_in, H, W), dW, db."""
+    x_cm, W, full_shape, stride, padding = cache
+    C_in, C_out, k, _ = W.shape
+    M, _, H_out, W_out = dy.shape
+    H, Wd = (full_shape[2] - k) // stride + 1, (full_shape[3] - k) // stride + 1
+    dfull = np.zeros(full_shape, dtype=dy.dtype)                 # undoes the crop
+    dfull[:, :, padding:padding + H_out, padding:padding + W_out] = dy.transpose(1, 0, 2, 3)
+    dcols = _im2col(dfull, k, stride, H, Wd).reshape(C_out * k * k, -1)   # undoes _col2im
+    dx = (W.reshape(C_in, -1) @ dcols).reshape(C_in, M, H, Wd)   # undoes W^T @ x
+    dW = (x_cm @ dcols.T).reshape(W.shape)
+    return dx.transpose(1, 0, 2, 3), dW, dy.sum(axis=(0, 2, 3))
+
+
+# =============================================================================
+# 3. Losses: each returns its per-sample value and its gradients together
+# =============================================================================
+
+def bernoulli_nll(logits, x):
+    """(5) summed over the last axis, from logits, finite for any finite logit.
+
+    softplus(l) = max(l, 0) + log1p(exp(-|l|)) never overflows, and sigmoid(l) through
+    tanh never divides by zero. The temporaries are updated in place: this runs on every
+    pixel of every frame and is the largest elementwise cost of a step.
+    logits, x (..., D) -> nll (...), dlogits (..., D)."""
+    softplus = np.abs(logits)
+    np.negative(softplus, out=softplus)
+    np.exp(softplus, out=softplus)
+    np.log1p(softplus, out=softplus)
+    softplus += np.maximum(logits, 0)
+    nll = np.sum(softplus, axis=-1) - np.einsum("...d,...d->...", x, logits)
+    dlogits = np.multiply(logits, 0.5)                  # sigmoid(l) - x, eq. (5)'s gradient
+    np.tanh(dlogits, out=dlogits)
+    dlogits *= 0.5
+    dlogits += 0.5
+    dlogits -= x
+    return nll, dlogits
+
+
+def kl_gaussian_diag(m1, logvar1, m0, logvar0):
+    """(6) KL(N(m1, diag exp(logvar1)) || N(m0, diag exp(logvar0))), per sample.
+
+    All inputs (N, Z) -> kl (N,), and the gradients (dm1, dlogvar1, dm0, dlogvar0).
+    With m0 = logvar0 = 0 it is the prior term KL(Q_phi || N(0, I))."""
+    ratio = np.exp(logvar1 - logvar0)                 # v1 / v0
+    diff = m1 - m0
+    scaled = diff * np.exp(-logvar0)                  # (m1 - m0) / v0
+    kl = 0.5 * np.sum(ratio + diff * scaled - 1.0 + logvar0 - logvar1, axis=-1)
+    dlogvar1 = 0.5 * (ratio - 1.0)
+    dlogvar0 = 0.5 * (1.0 - ratio - diff * scaled)
+    return kl, (scaled, dlogvar1, -scaled, dlogvar0)
+
+
+def kl_gaussian_full_diag(m1, S1, m0, logvar0):
+    """(7) KL(N(m1, S1) || N(m0, diag exp(logvar0))), per sample: the consistency KL.
+
+    m1 (N, Z), S1 (N, Z, Z) symmetric positive definite, m0 and logvar0 (N, Z)
+    -> kl (N,), and the gradients (dm1 (N, Z), dS1 (N, Z, Z), dm0, dlogvar0).
+    log det S1 comes from a Cholesky factor; the diagonal target needs no inverse."""
+    Z = m1.shape[-1]
+    L = np.linalg.cholesky(S1)                                   # S1 = L L^T
+    logdet1 = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    inv_var0 = np.exp(-logvar0)
+    diff = m1 - m0
+    S1_diag = np.diagonal(S1, axis1=-2, axis2=-1)
+    kl = 0.5 * (np.sum(S1_diag * inv_var0 + diff * diff * inv_var0 + logvar0, axis=-1)
+                - Z - logdet1)
+    # d log det S1 / dS1 = S1^{-1} = L^{-T} L^{-1}; solve L X = I rather than invert S1.
+    eye = np.broadcast_to(np.eye(Z, dtype=S1.dtype), S1.shape)
+    L_inv = np.linalg.solve(L, eye)
+    S1_inv = np.swapaxes(L_inv, -1, -2) @ L_inv
+    dS1 = 0.5 * (inv_var0[..., None] * eye - S1_inv)
+    dm1 = diff * inv_var0
+    dlogvar0 = 0.5 * (1.0 - (S1_diag + diff * diff) * inv_var0)
+    return kl, (dm1, dS1, -dm1, dlogvar0)
+
+
+def stability_loss(X, kind, eps):
+    """(8) and its discrete-time twin, per sample, with their subgradients.
+
+    kind "gershgorin": sum_i max(0, X_ii + sum_{j!=i} |X_ij| + eps). Zero means every
+        Gershgorin disc, and so every eigenvalue, lies in Re < 0 (continuous-time stable).
+    kind "discrete":   sum_i max(0, |X_ii| + sum_{j!=i} |X_ij| - 1 + eps). Zero means
+        every disc lies inside the unit circle: spectral radius < 1.
+    X (N, n, n) -> loss (N,), dX (N, n, n). Ties (a row exactly at 0, an entry exactly
+    0) get subgradient 0."""
+    if kind not in ("gershgorin", "discrete"):
+        raise ValueError(f"kind: expected 'gershgorin' or 'discrete', got {kind!r}")
+    if not (isinstance(eps, float) and eps > 0.0):
+        raise ValueError(f"eps: expected a positive Python float, got {eps!r}")
+    n = X.shape[-1]
+    diag = np.diagonal(X, axis1=-2, axis2=-1)
+    off_diag = np.sum(np.abs(X) * (1 - np.eye(n, dtype=X.dtype)), axis=-1)  # sum_{j!=i} |X_ij|
+    if kind == "gershgorin":
+        rows = diag + off_diag + eps
+    else:
+        rows = np.abs(diag) + off_diag - 1.0 + eps
+    active = rows > 0                                             # (N, n)
+    loss = np.sum(np.where(active, rows, 0), axis=-1)
+    dX = np.sign(X) * active[..., :, None]
+    if kind == "gershgorin":                                      # d X_ii / d X_ii = 1, not sign
+        dX[..., np.arange(n), np.arange(n)] = active
+    return loss, dX
+
+
+# =============================================================================
+# 4. The model
+# =============================================================================
+#
+# Parameters live in one flat dict, name -> array. A network is a prefix: "enc", "dec",
+# "trans". Dense layer i of a network is "<net>.<i>.W" (I, O) and "<net>.<i>.b" (O,);
+# conv layer i is "<net>.conv<i>.W" and ".b"; the transition heads are "trans.A", "trans.B",
+# "trans.o" (or "trans.v", "trans.r" for A = I + v r^T), each with ".W" and ".b"; the
+# global transition's free matrices are plain "trans.A" (Z, Z), "trans.B" (Z, U), "trans.o" (Z,).
+
+def _dense_sizes(cfg):
+    """Layer widths of every dense stack, input first."""
+    Z, U, D = cfg.z_dim, cfg.u_dim, cfg.x_dim
+    enc_in = D
+    if cfg.encoder == "conv":
+        enc_in = cfg.conv_channels[-1] * _map_side(D, len(cfg.conv_channels), "") ** 2
+    sizes = {"enc": (enc_in,) + cfg.encoder_hidden + (2 * Z,)}
+    if cfg.decoder == "mlp":
+        sizes["dec"] = (Z,) + cfg.decoder_hidden + (D,)
+    else:
+        side = _map_side(D, len(cfg.deconv_channels), "")
+        sizes["dec"] = (Z, cfg.deconv_channels[0] * side * side)
+    if cfg.transition == "locally_linear":
+        sizes["trans"] = (Z,) + cfg.transition_hidden
+    elif cfg.transition == "nonlinear":
+        sizes["trans"] = (Z + U,) + cfg.transition_hidden + (Z,)
+    return sizes
+
+
+def param_shapes(cfg):
+    """name -> (shape, init std) for every parameter of the model `cfg` describes."""
+    Z, U = cfg.z_dim, cfg.u_dim
+    specs = {}
+    for net, sizes in _dense_sizes(cfg).items():
+        n_layers = len(sizes) - 1
+        for i in range(n_layers):
+            # He init before a ReLU, 1/sqrt(fan_in) for a network's output layer.
+            relu_after = i < n_layers - 1 or net == "trans" and cfg.transition == "locally_linear" \
+                or net == "dec" and cfg.decoder == "deconv"
+            gain = 2.0 if relu_after else 1.0
+            specs[f"{net}.{i}.W"] = ((sizes[i], sizes[i + 1]), math.sqrt(gain / sizes[i]))
+            specs[f"{net}.{i}.b"] = ((sizes[i + 1],), 0.0)
+    k = CONV_KERNEL
+    if cfg.encoder == "conv":
+        channels = (1,) + cfg.conv_channels
+        for i in range(len(cfg.conv_channels)):
+            specs[f"enc.conv{i}.W"] = ((channels[i + 1], channels[i], k, k),
+                                       math.sqrt(2.0 / (channels[i] * k * k)))
+            specs[f"enc.conv{i}.b"] = ((channels[i + 1],), 0.0)
+    if cfg.decoder == "deconv":
+        channels = cfg.deconv_channels + (1,)
+        n = len(cfg.deconv_channels)
+        for i in range(n):
+            # A stride-2 transposed conv feeds each output pixel from C_in k^2 / 4 inputs.
+            fan_in = channels[i] * k * k / CONV_STRIDE ** 2
+            gain = 2.0 if i < n - 1 else 1.0
+            specs[f"dec.deconv{i}.W"] = ((channels[i], channels[i + 1], k, k),
+                                         math.sqrt(gain / fan_in))
+            specs[f"dec.deconv{i}.b"] = ((channels[i + 1],), 0.0)
+    if cfg.transition == "locally_linear":
+        # Small heads: A, B, o start near 0 (A near I for the rank-one form).
+        H = cfg.transition_hidden[-1]
+        head_std = 0.1 / math.sqrt(H)
+        heads = {"B": Z * U, "o": Z}
+        heads.update({"A": Z * Z} if cfg.A_form == "full" else {"v": Z, "r": Z})
+        for head, width in heads.items():
+            specs[f"trans.{head}.W"] = ((H, width), head_std)
+            specs[f"trans.{head}.b"] = ((width,), 0.0)
+    elif cfg.transition == "global":
+        specs["trans.A"] = ((Z, Z), 0.1)
+        specs["trans.B"] = ((Z, U), 0.1)
+        specs["trans.o"] = ((Z,), 0.0)
+    return specs
+
+
+def init_params(cfg, rng):
+    """Draw a fresh parameter dict (name -> array of cfg.dtype) from `rng`, a
+    numpy.random.Generator. Weights are Gaussian (He before ReLUs), biases zero."""
+    _check_rng(rng)
+    return {name: (rng.standard_normal(shape) * std).astype(cfg.dtype)
+            for name, (shape, std) in param_shapes(cfg).items()}
+
+
+def sample_noise(cfg, n, rng):
+    """The standard-normal draws of one step, kept so a gradient check can hold them fixed.
+    eps (n, Z) reparameterises z_t (1); w (n, K, Z) drives the sampled rollout (4)."""
+    _check_rng(rng)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n: expected a positive int, got {n!r}")
+    return {"eps": rng.standard_normal((n, cfg.z_dim)).astype(cfg.dtype),
+            "w": rng.standard_normal((n, cfg.K, cfg.z_dim)).astype(cfg.dtype)}
+
+
+# --- networks -----------------------------------------------------------------
+
+def mlp_forward(params, net, h, n_layers, relu_last=False):
+    """Dense layers "<net>.0" .. "<net>.<n_layers-1>" with ReLUs between them.
+    h (M, I) -> (M, O)."""
+    caches = []
+    for i in range(n_layers):
+        h, linear = linear_forward(h, params[f"{net}.{i}.W"], params[f"{net}.{i}.b"])
+        relu = None
+        if i < n_layers - 1 or relu_last:
+            h, relu = relu_forward(h)
+        caches.append((linear, relu))
+    return h, caches
+
+
+def mlp_backward(dh, caches, net, grads, need_dx=True):
+    """Writes "<net>.<i>.W/b" into grads; returns dh at the input (None if not needed)."""
+    for i in reversed(range(len(caches))):
+        linear, relu = caches[i]
+        if relu is not None:
+            dh = relu_backward(dh, relu)
+        dh, grads[f"{net}.{i}.W"], grads[f"{net}.{i}.b"] = linear_backward(
+            dh, linear, need_dx=need_dx or i > 0)
+    return dh
+
+
+def encoder_forward(params, cfg, x):
+    """Q_phi: x (M, D) -> mu (M, Z), logvar (M, Z)."""
+    M, Z = x.shape[0], cfg.z_dim
+    h, conv_caches = x, []
+    if cfg.encoder == "conv":
+        side = math.isqrt(cfg.x_dim)
+        h = x.reshape(M, 1, side, side)
+        for i in range(len(cfg.conv_channels)):
+            h, conv = conv2d_forward(h, params[f"enc.conv{i}.W"], params[f"enc.conv{i}.b"],
+                                     CONV_STRIDE, CONV_PADDING)
+            h, relu = relu_forward(h)
+            conv_caches.append((conv, relu))
+        conv_shape = h.shape
+        h = h.reshape(M, -1)
+    out, mlp_caches = mlp_forward(params, "enc", h, len(cfg.encoder_hidden) + 1)
+    cache = (mlp_caches, conv_caches, conv_shape if conv_caches else None)
+    return out[:, :Z], out[:, Z:], cache
+
+
+def encoder_backward(dmu, dlogvar, cache, cfg, grads):
+    """Writes the encoder's gradients into grads. x is data: no gradient for it."""
+    mlp_caches, conv_caches, conv_shape = cache
+    dout = np.concatenate([dmu, dlogvar], axis=1)                 # undoes the split
+    dh = mlp_backward(dout, mlp_caches, "enc", grads, need_dx=bool(conv_caches))
+    if conv_caches:
+        dh = dh.reshape(conv_shape)
+        for i in reversed(range(len(conv_caches))):
+            conv, relu = conv_caches[i]
+            dh, grads[f"enc.conv{i}.W"], grads[f"enc.conv{i}.b"] = conv2d_backward(
+                relu_backward(dh, relu), conv)
+
+
+def decoder_forward(params, cfg, z):
+    """P_theta: z (M, Z) -> Bernoulli logits (M, D)."""
+    if cfg.decoder == "mlp":
+        logits, caches = mlp_forward(params, "dec", z, len(cfg.decoder_hidden) + 1)
+        return logits, (caches, [])
+    M, n = z.shape[0], len(cfg.deconv_channels)
+    side = _map_side(cfg.x_dim, n, "")
+    h, caches = mlp_forward(params, "dec", z, 1, relu_last=True)
+    h = h.reshape(M, cfg.deconv_channels[0], side, side)
+    deconv_caches = []
+    for i in range(n):
+        h, deconv = conv_transpose2d_forward(h, params[f"dec.deconv{i}.W"],
+                                             params[f"dec.deconv{i}.b"], CONV_STRIDE, CONV_PADDING)
+        relu = None
+        if i < n - 1:
+            h, relu = relu_forward(h)
+        deconv_caches.append((deconv, relu))
+    return h.reshape(M, cfg.x_dim), (caches, deconv_caches)
+
+
+def decoder_backward(dlogits, cache, cfg, grads):
+    """dlogits (M, D) -> dz (M, Z); writes the decoder's gradients into grads."""
+    caches, deconv_caches = cache
+    dh = dlogits
+    if deconv_caches:
+        side = math.isqrt(cfg.x_dim)
+        dh = dh.reshape(dlogits.shape[0], 1, side, side)
+        for i in reversed(range(len(deconv_caches))):
+            deconv, relu = deconv_caches[i]
+            if relu is not None:
+                dh = relu_backward(dh, relu)
+            dh, grads[f"dec.deconv{i}.W"], grads[f"dec.deconv{i}.b"] = \
+                conv_transpose2d_backward(dh, deconv)
+        dh = dh.reshape(dlogits.shape[0], -1)                      # undoes the reshape to a map
+    return mlp_backward(dh, caches, "dec", grads)
+
+
+def transition_forward(params, cfg, z):
+    """Q_psi's matrices at z_t: z (N, Z) -> A (N, Z, Z), B (N, Z, U), o (N, Z).
+
+    locally_linear: an MLP trunk on z_t and linear heads (the E2C transition);
+    global: the free parameters, the same for every sample (Global E2C).
+    The nonlinear transition has no A, B, o: see `nonlinear_rollout_forward`."""
+    N, Z, U = z.shape[0], cfg.z_dim, cfg.u_dim
+    if cfg.transition == "global":
+        A = np.broadcast_to(params["trans.A"], (N, Z, Z))
+        B = np.broadcast_to(params["trans.B"], (N, Z, U))
+        o = np.broadcast_to(params["trans.o"], (N, Z))
+        return A, B, o, None
+    h, trunk = mlp_forward(params, "trans", z, len(cfg.transition_hidden), relu_last=True)
+    heads = {}
+    for head in (("A",) if cfg.A_form == "full" else ("v", "r")) + ("B", "o"):
+        heads[head] = linear_forward(h, params[f"trans.{head}.W"], params[f"trans.{head}.b"])
+    B = heads["B"][0].reshape(N, Z, U)
+    o = heads["o"][0]
+    if cfg.A_form == "full":
+        A = heads["A"][0].reshape(N, Z, Z)
+    else:
+        v, r = heads["v"][0], heads["r"][0]
+        A = np.eye(Z, dtype=z.dtype) + v[:, :, None] * r[:, None, :]  # A = I + v r^T
+    return A, B, o, (trunk, heads)
+
+
+def transition_backward(dA, dB, do, cache, cfg, grads):
+    """dA (N, Z, Z), dB (N, Z, U), do (N, Z) -> dz (N, Z), or None for global."""
+    if cfg.transition == "global":
+        grads["trans.A"], grads["trans.B"], grads["trans.o"] = \
+            dA.sum(axis=0), dB.sum(axis=0), do.sum(axis=0)          # undoes the broadcast
+        return None
+    trunk, heads = cache
+    N = do.shape[0]
+    dheads = {"B": dB.reshape(N, -1), "o": do}
+    if cfg.A_form == "full":
+        dheads["A"] = dA.reshape(N, -1)
+    else:
+        v, r = heads["v"][0], heads["r"][0]
+        dheads["v"] = np.einsum("nij,nj->ni", dA, r)                # undoes v r^T
+        dheads["r"] = np.einsum("nij,ni->nj", dA, v)
+    dh = 0
+    for head, dout in dheads.items():
+        dh_head, grads[f"trans.{head}.W"], grads[f"trans.{head}.b"] = \
+            linear_backward(dout, heads[head][1])
+        dh = dh + dh_head                                           # h feeds every head
+    return mlp_backward(dh, trunk, "trans", grads)
+
+
+# --- the K-step rollout -------------------------------------------------------
+
+def _matvec(A, x):
+    """Batched A x: A (N, P, Q), x (N, Q) -> (N, P)."""
+    return np.einsum("npq,nq->np", A, x)
+
+
+def _outer(x, y):
+    """Batched x y^T: (N, P), (N, Q) -> (N, P, Q)."""
+    return x[:, :, None] * y[:, None, :]
+
+
+def linear_rollout_forward(A, B, o, mu, var, z, u, w, sigma_w):
+    """The paper's K-step mean (2), covariance (3) and sampled (4) rollout.
+
+    A (N, Z, Z), B (N, Z, U), o (N, Z): the transition at z_t, reused for every step;
+    mu, var (N, Z): Q_phi(s_t)'s mean and diagonal variance; z (N, Z): the sample z_t;
+    u (N, K, U) actions; w (N, K, Z) standard-normal noise; sigma_w a float.
+    -> mu_hat (N, K, Z), Sigma_hat (N, K, Z, Z), z_hat (N, K, Z), cache."""
+    K = u.shape[1]
+    Sigma_W = sigma_w ** 2 * np.eye(A.shape[-1], dtype=A.dtype)
+    means, Sigmas, samples = [mu], [var[:, :, None] * np.eye(A.shape[-1], dtype=A.dtype)], [z]
+    At = np.swapaxes(A, 1, 2)
+    for j in range(K):
+        drive = _matvec(B, u[:, j]) + o                             # B a_{t+j-1} + o
+        means.append(_matvec(A, means[-1]) + drive)                 # (2)
+        Sigmas.append(A @ Sigmas[-1] @ At + Sigma_W)                # (3)
+        samples.append(_matvec(A, samples[-1]) + drive + sigma_w * w[:, j])  # (4)
+    out = (np.stack(means[1:], axis=1), np.stack(Sigmas[1:], axis=1),
+           np.stack(samples[1:], axis=1))
+    return out + ((A, u, means, Sigmas, samples),)
+
+
+def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
+    """Reverse of (2)-(4), step K first.
+    -> dA, dB, do, dmu (N, Z), dvar (N, Z), dz (N, Z)."""
+    A, u, means, Sigmas, samples = cache
+    At = np.swapaxes(A, 1, 2)
+    dA, dB, do = np.zeros_like(A), np.zeros(A.shape[:2] + u.shape[2:], A.dtype), 0
+    dmean, dSigma, dsample = 0, 0, 0
+    for j in reversed(range(u.shape[1])):
+        dmean = dmean + dmu_hat[:, j]                # mu^{j+1} feeds the loss and mu^{j+2}
+        dSigma = dSigma + dSigma_hat[:, j]
+        dsample = dsample + dz_hat[:, j]
+        ddrive = dmean + dsample                     # (2) and (4) share B a + o
+        dB = dB + _outer(ddrive, u[:, j])
+        do = do + ddrive
+        dA = dA + _outer(dmean, means[j]) + _outer(dsample, samples[j]) \
+            + (dSigma + np.swapaxes(dSigma, 1, 2)) @ A @ Sigmas[j]   # (3): A S A^T
+        dmean = _matvec(At, dmean)
+        dsample = _matvec(At, dsample)
+        dSigma = At @ dSigma @ A
+    dvar = np.diagonal(dSigma, axis1=1, axis2=2)     # undoes Sigma^0 = diag(var)
+    return dA, dB, do, dmean, dvar, dsample
+
+
+def nonlinear_rollout_forward(params, cfg, z, u, w):
+    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j with an MLP f.
+
+    Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W): the exact law of each sample given the
+    one before it. Shapes as in `linear_rollout_forward`."""
+    N, K, Z = u.shape[0], u.shape[1], cfg.z_dim
+    n_layers = len(cfg.transition_hidden) + 1
+    Sigma = np.broadcast_to(cfg.sigma_w ** 2 * np.eye(Z, dtype=z.dtype), (N, K, Z, Z))
+    means, samples, caches = [], [z], []
+    for j in range(K):
+        mean, cache = mlp_forward(params, "trans", np.concatenate([samples[-1], u[:, j]], 1),
+                                  n_layers)
+        means.append(mean)
+        samples.append(mean + cfg.sigma_w * w[:, j])
+        caches.append(cache)
+    return np.stack(means, axis=1), Sigma, np.stack(samples[1:], axis=1), caches
+
+
+def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
+    """Reverse of `nonlinear_rollout_forward`; f's gradients are summed over the K steps.
+    -> dz (N, Z), the gradient at z_t."""
+    Z = cfg.z_dim
+    total, dsample = {}, dz_hat[:, -1] * 0
+    for j in reversed(range(len(caches))):
+        dsample = dsample + dz_hat[:, j]
+        step = {}
+        dinput = mlp_backward(dmu_hat[:, j] + dsample, caches[j], "trans", step)
+        for name, g in step.items():
+            total[name] = total[name] + g if name in total else g
+        dsample = dinput[:, :Z]                       # undoes the concatenation [z, a]
+    grads.update(total)
+    return dsample
+
+
+# --- forward and loss ---------------------------------------------------------
+
+def _forward(params, cfg, x, u, noise):
+    """The whole model, keeping what backward needs. Inputs are already checked."""
+    N, K, Z, D = x.shape[0], cfg.K, cfg.z_dim, cfg.x_dim
+    mu, logvar, enc_cache = encoder_forward(params, cfg, x.reshape(N * (K + 1), D))
+    mu, logvar = mu.reshape(N, K + 1, Z), logvar.reshape(N, K + 1, Z)
+    std = np.exp(0.5 * logvar[:, 0])
+    z = mu[:, 0] + std * noise["eps"]                                        # (1)
+    if cfg.transition == "nonlinear":
+        A = B = o = trans_cache = None
+        mu_hat, Sigma_hat, z_hat, roll_cache = nonlinear_rollout_forward(
+            params, cfg, z, u, noise["w"])
+    else:
+        A, B, o, trans_cache = transition_forward(params, cfg, z)
+        mu_hat, Sigma_hat, z_hat, roll_cache = linear_rollout_forward(
+            A, B, o, mu[:, 0], std * std, z, u, noise["w"], cfg.sigma_w)
+    z_all = np.concatenate([z[:, None], z_hat], axis=1)                     # (N, K+1, Z)
+    logits, dec_cache = decoder_forward(params, cfg, z_all.reshape(N * (K + 1), Z))
+    out = {"mu": mu, "logvar": logvar, "z": z, "A": A, "B": B, "o": o,
+           "mu_hat": mu_hat, "Sigma_hat": Sigma_hat, "z_hat": z_hat,
+           "logits": logits.reshape(N, K + 1, D)}
+    return out, (enc_cache, trans_cache, roll_cache, dec_cache, std)
+
+
+def forward(params, cfg, x, u, noise):
+    """Run the model and return its rollout.
+
+    x (N, K+1, D) images in [0, 1]; u (N, K, U) actions; noise from `sample_noise`.
+    -> dict: "mu", "logvar" (N, K+1, Z) the encoder on every frame; "z" (N, Z) the sample
+    z_t; "A" (N, Z, Z), "B" (N, Z, U), "o" (N, Z) the transition at z_t (None for
+    nonlinear); "mu_hat" (N, K, Z) and "Sigma_hat" (N, K, Z, Z) the laws Q^j of (2), (3);
+    "z_hat" (N, K, Z) the samples (4); "logits" (N, K+1, D) the decoder at z_t, z^_{t+1..t+K}."""
+    x, u, noise = _check_inputs(params, cfg, x, u, noise)
+    return _forward(params, cfg, x, u, noise)[0]
+
+
+def default_weights(cfg):
+    """The weight of each loss term in the total: 1 for the bound's terms, lambda_1, lambda_2."""
+    return {"reconstruction": 1.0, "prediction": 1.0, "kl_prior": 1.0,
+            "consistency": cfg.lambda_consistency, "stability": cfg.lambda_stability}
+
+
+def _stability_matrices(cfg):
+    """The matrices L_stability covers: A_t, and B_t when it is square (U = Z)."""
+    if cfg.stability == "none" or cfg.transition == "nonlinear":
+        return ()
+    return ("A", "B") if cfg.u_dim == cfg.z_dim else ("A",)
+
+
+def _weights(cfg, weights):
+    """default_weights(cfg) with the caller's overrides."""
+    w = default_weights(cfg)
+    if weights is not None:
+        unknown = set(weights) - set(LOSS_TERMS)
+        if unknown:
+            raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
+        w.update({k: float(v) for k, v in weights.items()})
+    return w
+
+
+def _loss_terms(cfg, out, x, w):
+    """Every term per sample, each with the gradient of its per-sample value, and the
+    batch means as Python floats."""
+    mu, logvar = out["mu"], out["logvar"]
+    bce, dlogits = bernoulli_nll(out["logits"], x)                    # (N, K+1)
+    kl_prior, dkl_prior = kl_gaussian_diag(
+        mu[:, 0], logvar[:, 0], np.zeros_like(mu[:, 0]), np.zeros_like(logvar[:, 0]))
+    kl_cons, dkl_cons = kl_gaussian_full_diag(
+        out["mu_hat"], out["Sigma_hat"], mu[:, 1:], logvar[:, 1:])   # (N, K)
+    stab, dstab = np.zeros(x.shape[0], dtype=x.dtype), {}
+    for name in _stability_matrices(cfg):
+        loss_X, dstab[name] = stability_loss(out[name], cfg.stability, cfg.gersh_eps)
+        stab = stab + loss_X
+    per_sample = {"reconstruction": bce[:, 0], "prediction": bce[:, 1:].sum(axis=1),
+                  "kl_prior": kl_prior, "consistency": kl_cons.sum(axis=1), "stability": stab}
+    terms = {name: float(np.mean(v)) for name, v in per_sample.items()}
+    terms["upper"] = terms["reconstruction"] + terms["prediction"] + terms["kl_prior"]
+    terms["total"] = sum(w[name] * terms[name] for name in LOSS_TERMS)
+    return terms, (dlogits, dkl_prior, dkl_cons, dstab)
+
+
+def loss(params, cfg, x, u, noise, weights=None):
+    """The loss alone, no backward pass: -> (total, terms), as in `loss_and_grads`."""
+    x, u, noise = _check_inputs(params, cfg, x, u, noise)
+    w = _weights(cfg, weights)
+    terms, _ = _loss_terms(cfg, _forward(params, cfg, x, u, noise)[0], x, w)
+    return terms["total"], terms
+
+
+def loss_and_grads(params, cfg, x, u, noise, weights=None):
+    """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and
+    its gradient for every parameter.
+
+    params from `init_params`; x (N, K+1, D) images in [0, 1]; u (N, K, U) actions;
+    noise from `sample_noise` (held fixed, so the loss is a deterministic function).
+    weights: optional overrides of `default_weights(cfg)`, e.g. {"prediction": 0.0}; the
+    tests use them to check each term alone.
+
+    L_upper = BCE(s_t | z_t) + sum_j BCE(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I));
+    L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})), gradients into both sides;
+    L_stability = Gersh(A_t) + Gersh(B_t) ("discrete": the spectral-radius form); it covers
+    A_t alone when B_t is not square, and is zero for the nonlinear transition.
+
+    -> loss (float), grads (dict with params' keys and shapes), terms (dict of floats:
+    "reconstruction", "prediction", "kl_prior", "upper", "consistency", "stability",
+    "total"; unweighted term values, "total" the weighted sum)."""
+    x, u, noise = _check_inputs(params, cfg, x, u, noise)
+    w = _weights(cfg, weights)
+    out, (enc_cache, trans_cache, roll_cache, dec_cache, std) = _forward(params, cfg, x, u, noise)
+    terms, (dlogits, dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, x, w)
+    dmu0_prior, dlogvar0_prior, _, _ = dkl_prior
+    dmu_hat, dSigma_hat, dmu_next, dlogvar_next = dkl_cons
+    N, K, Z = x.shape[0], cfg.K, cfg.z_dim
+    mu, logvar = out["mu"], out["logvar"]
+
+    # --- backward: the batch mean and the weights enter here, once ------------------
+    c = {name: w[name] / N for name in LOSS_TERMS}
+    grads = {}
+    dlogits[:, 0] *= c["reconstruction"]
+    dlogits[:, 1:] *= c["prediction"]
+    dz_all = decoder_backward(dlogits.reshape(N * (K + 1), -1), dec_cache, cfg, grads)
+    dz_all = dz_all.reshape(N, K + 1, Z)
+
+    dmu = np.zeros_like(mu)
+    dlogvar = np.zeros_like(logvar)
+    dmu[:, 0] = c["kl_prior"] * dmu0_prior
+    dlogvar[:, 0] = c["kl_prior"] * dlogvar0_prior
+    dmu[:, 1:] = c["consistency"] * dmu_next                          # the target Q_phi(s_{t+j})
+    dlogvar[:, 1:] = c["consistency"] * dlogvar_next
+    dmu_hat = c["consistency"] * dmu_hat
+    dz_hat = dz_all[:, 1:]
+
+    if cfg.transition == "nonlinear":
+        dz_rollout = nonlinear_rollout_backward(dmu_hat, dz_hat, roll_cache, cfg, grads)
+        dz_transition = 0
+    else:
+        dA, dB, do, dmu0_roll, dvar0, dz_rollout = linear_rollout_backward(
+            dmu_hat, c["consistency"] * dSigma_hat, dz_hat, roll_cache)
+        for name in dstab:
+            g = c["stability"] * dstab[name]
+            dA, dB = (dA + g, dB) if name == "A" else (dA, dB + g)
+        dz_transition = transition_backward(dA, dB, do, trans_cache, cfg, grads)
+        dz_transition = 0 if dz_transition is None else dz_transition
+        dmu[:, 0] += dmu0_roll                                        # mu^0 = mu
+        dlogvar[:, 0] += dvar0 * std * std                            # var = exp(logvar)
+
+    # z_t feeds the decoder, the rollout (4) and the transition network: sum them here.
+    dz = dz_all[:, 0] + dz_rollout + dz_transition
+    dmu[:, 0] += dz                                                   # (1)
+    dlogvar[:, 0] += dz * noise["eps"] * std * 0.5                    # (1)
+    encoder_backward(dmu.reshape(N * (K + 1), Z), dlogvar.reshape(N * (K + 1), Z),
+                     enc_cache, cfg, grads)
+    grads = {name: np.asarray(grads[name], dtype=params[name].dtype).reshape(params[name].shape)
+             for name in params}
+    return terms["total"], grads, terms
+
+
+# --- input checks ---------------------------------------------------------------
+
+def _check_rng(rng):
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+
+
+def _as_finite(name, value, shape, dtype, what="values", bounds=None):
+    """`value` as a finite array of `dtype` (within `bounds`, if given), or a ValueError
+    naming the argument."""
+    arr = np.asarray(value)
+    expected = "(" + ", ".join(str(s) for s in shape) + ")"
+    if arr.ndim != len(shape) or any(not isinstance(s, str) and s != a
+                                     for s, a in zip(shape, arr.shape)):
+        raise ValueError(f"{name}: expected shape {expected}, got {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    if arr.size == 0:
+        raise ValueError(f"{name}: expected a non-empty array of shape {expected}, got {arr.shape}")
+    # Finite before the cast, and after it: a float64 value can overflow float32.
+    cast = arr.astype(dtype, copy=False)
+    for candidate, where in ((arr, ""), (cast, f" as {dtype}")):
+        if not np.all(np.isfinite(candidate)):
+            raise ValueError(f"{name}: expected finite values, got "
+                             f"{np.sum(~np.isfinite(candidate))} non-finite entries{where}")
+        if cast is arr:
+            break
+    if bounds is not None and not (bounds[0] <= arr.min() and arr.max() <= bounds[1]):
+        raise ValueError(f"{name}: expected {what} in [{bounds[0]}, {bounds[1]}], got range "
+                         f"[{arr.min()}, {arr.max()}]")
+    return cast
+
+
+def _check_inputs(params, cfg, x, u, noise):
+    """Validate everything a forward pass takes; returns x, u, noise cast to cfg.dtype."""
+    if not isinstance(cfg, Config):
+        raise ValueError(f"cfg: expected a mse2c.Config, got {type(cfg).__name__}")
+    dtype = np.dtype(cfg.dtype)
+    specs = param_shapes(cfg)
+    if not isinstance(params, dict) or set(params) != set(specs):
+        got = sorted(params) if isinstance(params, dict) else type(params).__name__
+        raise ValueError(f"params: expected the keys of init_params(cfg), {sorted(specs)}, "
+                         f"got {got}")
+    for name, (shape, _) in specs.items():
+        p = params[name]
+        if not isinstance(p, np.ndarray) or p.shape != shape or p.dtype != dtype:
+            got = (p.shape, p.dtype) if isinstance(p, np.ndarray) else type(p).__name__
+            raise ValueError(f"params[{name!r}]: expected an array of shape {shape} and dtype "
+                             f"{dtype}, got {got}")
+    K = cfg.K
+    x = _as_finite("x", x, ("N", K + 1, cfg.x_dim), dtype, "pixel values", bounds=(0, 1))
+    N = x.shape[0]
+    u = _as_finite("u", u, (N, K, cfg.u_dim), dtype)
+    if not isinstance(noise, dict) or set(noise) != {"eps", "w"}:
+        got = sorted(noise) if isinstance(noise, dict) else type(noise).__name__
+        raise ValueError(f"noise: expected a dict with keys ['eps', 'w'] (sample_noise), got {got}")
+    noise = {"eps": _as_finite("noise['eps']", noise["eps"], (N, cfg.z_dim), dtype),
+             "w": _as_finite("noise['w']", noise["w"], (N, K, cfg.z_dim), dtype)}
+    return x, u, noise
+
+
+# =============================================================================
+# 5. Gradient check
+# =============================================================================
+
+def check_gradients(f, params, grads, h=1e-5, keys=None):
+    """Compare analytic gradients with centred differences, entry by entry, in float64.
+
+    f: params -> float, the loss; params: dict of float64 arrays (perturbed in place and
+    restored); grads: the analytic gradients, same keys and shapes; h: the step.
+    -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
+
+    The error of each entry is measured against the largest gradient of its tensor, not
+    against the entry itself: an entry near zero has a relative error of order
+    round-off / h whatever the code, so entrywise ratios would test the arithmetic."""
+    errors = {}
+    for key in (params if keys is None else keys):
+        p = params[key]
+        if p.dtype != np.float64:
+            raise ValueError(f"params[{key!r}]: expected float64 for a gradient check, "
+                             f"got {p.dtype}")
+        flat = p.reshape(-1)
+        numeric = np.empty(flat.size)
+        for i in range(flat.size):
+            old = flat[i]
+            flat[i] = old + h
+            up = f(params)
+            flat[i] = old - h
+            down = f(params)
+            flat[i] = old
+            numeric[i] = (up - down) / (2 * h)
+        analytic = np.asarray(grads[key], dtype=np.float64).reshape(-1)
+        scale = max(np.max(np.abs(analytic)), np.max(np.abs(numeric)))
+        errors[key] = 0.0 if scale == 0 else float(np.max(np.abs(analytic - numeric)) / scale)
+    return errors
+
+
+# =============================================================================
+# 6. Command line
+# =============================================================================
+
+def _matmul_flops(cfg, N):
+    """Multiply-adds x 2 of one loss_and_grads call, counting the dense and conv layers
+    (forward once, backward twice: dx and dW), the dominant cost."""
+    K, M = cfg.K, N * (cfg.K + 1)
+    flops = 0
+    for name, (shape, _) in param_shapes(cfg).items():
+        if not name.endswith(".W"):
+            continue
+        rows = M if name.startswith(("enc", "dec")) else N * (K if cfg.transition == "nonlinear" else 1)
+        if len(shape) == 2:
+            flops += 3 * 2 * rows * shape[0] * shape[1]
+        else:   # a conv: weights times output (or, transposed, input) positions
+            side = math.isqrt(cfg.x_dim)
+            i = int(name.split("conv")[-1].split(".")[0])
+            n = len(cfg.conv_channels) if name.startswith("enc") else len(cfg.deconv_channels)
+            positions = (side // 2 ** (i + 1)) ** 2 if name.startswith("enc") \
+                else (side // 2 ** (n - i)) ** 2
+            flops += 3 * 2 * rows * positions * int(np.prod(shape))
+    return flops
+
+
+def bench(N=128, K=5, repeats=10, seed=0):
+    """Milliseconds per loss_and_grads call, float32, for both decoders; prints a table."""
+    rng = np.random.default_rng(seed)
+    print(f"loss_and_grads, N={N}, K={K}, float32, best of {repeats} calls")
+    print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9}")
+    for decoder in DECODERS:
+        cfg = Config(K=K, decoder=decoder)
+        params = init_params(cfg, rng)
+        x = (rng.random((N, K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
+        u = rng.uniform(-1, 1, (N, K, cfg.u_dim)).astype(np.float32)
+        noise = sample_noise(cfg, N, rng)
+        loss_and_grads(params, cfg, x, u, noise)                    # warm-up
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            loss_and_grads(params, cfg, x, u, noise)
+            times.append(time.perf_counter() - start)
+        best = min(times)
+        print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="mse2c", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command")
+    b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
+    b.add_argument("--N", type=int, default=128)
+    b.add_argument("--K", type=int, default=5)
+    b.add_argument("--repeats", type=int, default=10)
+    args = parser.parse_args(argv)
+    if args.command == "bench":
+        bench(args.N, args.K, args.repeats)
+    else:
+        parser.print_help()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,213 @@
+"""Tests of mse2c's input checks: bad input raises a ValueError that names the argument,
+and float32 in gives float32 out.
+
+Every case starts from one valid call on a small model and breaks exactly one thing, so
+the error can only come from that thing.
+"""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import mse2c  # noqa: E402
+
+SMALL = dict(K=2, x_dim=16, encoder_hidden=(5,), decoder_hidden=(5,), transition_hidden=(4,))
+N = 3
+
+
+def small_config(**overrides):
+    return mse2c.Config(**{**SMALL, "dtype": "float64", **overrides})
+
+
+def valid_call(cfg, seed=0):
+    """params, x (N, K+1, D) in [0, 1], u (N, K, U), noise: a call that must succeed."""
+    rng = np.random.default_rng(seed)
+    params = mse2c.init_params(cfg, rng)
+    noise = mse2c.sample_noise(cfg, N, rng)
+    x = rng.uniform(size=(N, cfg.K + 1, cfg.x_dim)).astype(cfg.dtype)
+    u = rng.standard_normal((N, cfg.K, cfg.u_dim)).astype(cfg.dtype)
+    return {"params": params, "x": x, "u": u, "noise": noise}
+
+
+def set_entry(array, index, value):
+    array = array.copy()
+    array[index] = value
+    return array
+
+
+def replace(d, key, value):
+    return {**d, key: value}
+
+
+def without(d, key):
+    return {k: v for k, v in d.items() if k != key}
+
+
+# Each case: (id, how to break the valid call, the message it must raise). The small
+# config has N = 3, K + 1 = 3, D = 16, U = 2, Z = 2; "enc.0.W" is (16, 5).
+BAD_CALLS = [
+    ("x_wrong_ndim", lambda a: replace(a, "x", a["x"][0]),
+     r"^x: expected shape \(N, 3, 16\), got \(3, 16\)$"),
+    ("x_wrong_horizon", lambda a: replace(a, "x", a["x"][:, :2]),
+     r"^x: expected shape \(N, 3, 16\), got \(3, 2, 16\)$"),
+    ("x_wrong_pixels", lambda a: replace(a, "x", a["x"][..., :15]),
+     r"^x: expected shape \(N, 3, 16\), got \(3, 3, 15\)$"),
+    ("x_nan", lambda a: replace(a, "x", set_entry(a["x"], (1, 2, 3), np.nan)),
+     r"^x: expected finite values"),
+    ("x_below_0", lambda a: replace(a, "x", set_entry(a["x"], (0, 1, 2), -0.01)),
+     r"^x: expected pixel values in \[0, 1\]"),
+    ("x_above_1", lambda a: replace(a, "x", set_entry(a["x"], (2, 0, 5), 1.01)),
+     r"^x: expected pixel values in \[0, 1\]"),
+    ("u_batch_mismatch", lambda a: replace(a, "u", a["u"][:2]),
+     r"^u: expected shape \(3, 2, 2\), got \(2, 2, 2\)$"),
+    ("u_horizon_mismatch", lambda a: replace(a, "u", a["u"][:, :1]),
+     r"^u: expected shape \(3, 2, 2\), got \(3, 1, 2\)$"),
+    ("u_action_size_mismatch", lambda a: replace(a, "u", a["u"][..., :1]),
+     r"^u: expected shape \(3, 2, 2\), got \(3, 2, 1\)$"),
+    ("u_nan", lambda a: replace(a, "u", set_entry(a["u"], (0, 0, 0), np.nan)),
+     r"^u: expected finite values"),
+    ("u_inf", lambda a: replace(a, "u", set_entry(a["u"], (2, 1, 1), -np.inf)),
+     r"^u: expected finite values"),
+    ("noise_missing_w", lambda a: replace(a, "noise", without(a["noise"], "w")),
+     r"^noise: expected a dict with keys \['eps', 'w'\]"),
+    ("noise_not_a_dict", lambda a: replace(a, "noise", a["noise"]["eps"]),
+     r"^noise: expected a dict"),
+    ("noise_eps_wrong_shape", lambda a: replace(a, "noise", replace(a["noise"], "eps",
+                                                                    a["noise"]["eps"][:2])),
+     r"^noise\['eps'\]: expected shape \(3, 2\), got \(2, 2\)$"),
+    ("noise_w_wrong_shape", lambda a: replace(a, "noise", replace(a["noise"], "w",
+                                                                  a["noise"]["w"][:, :1])),
+     r"^noise\['w'\]: expected shape \(3, 2, 2\), got \(3, 1, 2\)$"),
+    ("noise_w_nan", lambda a: replace(a, "noise", replace(
+        a["noise"], "w", set_entry(a["noise"]["w"], (0, 0, 0), np.nan))),
+     r"^noise\['w'\]: expected finite values"),
+    ("params_missing_key", lambda a: replace(a, "params", without(a["params"], "enc.0.W")),
+     r"^params: expected the keys of init_params\(cfg\)"),
+    ("params_extra_key", lambda a: replace(a, "params", replace(a["params"], "enc.9.W",
+                                                                np.zeros((1, 1)))),
+     r"^params: expected the keys of init_params\(cfg\)"),
+    ("params_wrong_shape", lambda a: replace(a, "params", replace(
+        a["params"], "enc.0.W", a["params"]["enc.0.W"][:, :4])),
+     r"^params\['enc\.0\.W'\]: expected an array of shape \(16, 5\) and dtype float64, "
+     r"got \(\(16, 4\), dtype\('float64'\)\)$"),
+    ("params_wrong_dtype", lambda a: replace(a, "params", replace(
+        a["params"], "enc.0.W", a["params"]["enc.0.W"].astype(np.float32))),
+     r"^params\['enc\.0\.W'\]: expected .* dtype float64, got \(\(16, 5\), "
+     r"dtype\('float32'\)\)$"),
+    ("params_not_an_array", lambda a: replace(a, "params", replace(
+        a["params"], "dec.0.b", a["params"]["dec.0.b"].tolist())),
+     r"^params\['dec\.0\.b'\]: expected an array"),
+]
+
+
+@pytest.mark.parametrize("entry", ["forward", "loss_and_grads"])
+@pytest.mark.parametrize("name, breaks, message", BAD_CALLS, ids=[c[0] for c in BAD_CALLS])
+def test_bad_model_input_raises_value_error_naming_it(entry, name, breaks, message):
+    cfg = small_config()
+    args = valid_call(cfg)
+    getattr(mse2c, entry)(cfg=cfg, **args)                  # the unbroken call succeeds
+    with pytest.raises(ValueError, match=message):
+        getattr(mse2c, entry)(cfg=cfg, **breaks(args))
+
+
+def test_unknown_loss_weight_raises_value_error_naming_weights():
+    cfg = small_config()
+    args = valid_call(cfg)
+    mse2c.loss_and_grads(cfg=cfg, weights={"prediction": 0.0}, **args)
+    with pytest.raises(ValueError, match=r"^weights: expected keys among .*'smoothness'"):
+        mse2c.loss_and_grads(cfg=cfg, weights={"prediction": 0.0, "smoothness": 1.0}, **args)
+
+
+@pytest.mark.parametrize("entry", ["forward", "loss_and_grads"])
+def test_empty_batch_raises_value_error_naming_x(entry):
+    cfg = small_config()
+    args = valid_call(cfg)
+    empty = {"params": args["params"], "x": args["x"][:0], "u": args["u"][:0],
+             "noise": {k: v[:0] for k, v in args["noise"].items()}}
+    with pytest.raises(ValueError, match=r"^x:"):
+        getattr(mse2c, entry)(cfg=cfg, **empty)
+
+
+BAD_CONFIGS = [
+    ("unknown_transition", dict(transition="linear"), r"^transition: expected one of"),
+    ("unknown_decoder", dict(decoder="conv"), r"^decoder: expected one of"),
+    ("unknown_encoder", dict(encoder="deconv"), r"^encoder: expected one of"),
+    ("unknown_stability", dict(stability="lyapunov"), r"^stability: expected one of"),
+    ("unknown_A_form", dict(A_form="diagonal"), r"^A_form: expected one of"),
+    ("unknown_dtype", dict(dtype="float16"), r"^dtype: expected one of"),
+    ("K_zero", dict(K=0), r"^K: expected a positive int, got 0$"),
+    ("K_float", dict(K=2.0), r"^K: expected a positive int, got 2\.0$"),
+    ("K_bool", dict(K=True), r"^K: expected a positive int"),
+    ("sigma_w_negative", dict(sigma_w=-0.1), r"^sigma_w: expected a positive finite"),
+    ("sigma_w_int", dict(sigma_w=1), r"^sigma_w: expected a positive finite Python float, "
+                                     r"got 1$"),
+    ("sigma_w_nan", dict(sigma_w=math.nan), r"^sigma_w:"),
+    ("lambda_consistency_negative", dict(lambda_consistency=-0.25), r"^lambda_consistency:"),
+    ("lambda_stability_negative", dict(lambda_stability=-1.0), r"^lambda_stability:"),
+    ("rank1_with_global", dict(A_form="rank1", transition="global"), r"^A_form: 'rank1'"),
+    ("deconv_not_square", dict(decoder="deconv", x_dim=15), r"^x_dim: decoder='deconv'"),
+    ("deconv_side_not_divisible", dict(decoder="deconv", x_dim=36, deconv_channels=(8, 4)),
+     r"^x_dim: decoder='deconv' needs a square image whose side is divisible by 2\^2, "
+     r"got x_dim=36$"),
+    ("deconv_side_not_divisible_default_channels", dict(decoder="deconv", x_dim=144),
+     r"^x_dim: .*2\^3, got x_dim=144$"),
+]
+
+
+@pytest.mark.parametrize("overrides, message", [c[1:] for c in BAD_CONFIGS],
+                         ids=[c[0] for c in BAD_CONFIGS])
+def test_bad_config_raises_value_error_naming_the_field(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        small_config(**overrides)
+
+
+@pytest.mark.parametrize("overrides", [dict(A_form="rank1"),
+                                       dict(decoder="deconv", x_dim=64, deconv_channels=(8, 4)),
+                                       dict(decoder="deconv", x_dim=36, deconv_channels=(4,))])
+def test_near_miss_configs_are_accepted(overrides):
+    cfg = small_config(**overrides)
+    assert all(getattr(cfg, k) == v for k, v in overrides.items())
+
+
+@pytest.mark.parametrize("rng", [np.random.RandomState(0), 0, None],
+                         ids=["RandomState", "int", "None"])
+@pytest.mark.parametrize("call", ["init_params", "sample_noise"])
+def test_non_generator_rng_raises_value_error_naming_rng(call, rng):
+    cfg = small_config()
+    args = (cfg, rng) if call == "init_params" else (cfg, N, rng)
+    with pytest.raises(ValueError, match=r"^rng: expected a numpy\.random\.Generator"):
+        getattr(mse2c, call)(*args)
+
+
+@pytest.mark.parametrize("n", [0, -1, 2.0, True], ids=["zero", "negative", "float", "bool"])
+def test_sample_noise_rejects_a_non_positive_int_count(n):
+    with pytest.raises(ValueError, match=r"^n: expected a positive int"):
+        mse2c.sample_noise(small_config(), n, np.random.default_rng(0))
+
+
+def test_float32_config_gives_float32_grads_and_python_float_loss_and_terms():
+    cfg = small_config(dtype="float32")
+    args = valid_call(cfg)
+    loss, grads, terms = mse2c.loss_and_grads(cfg=cfg, **args)
+    assert type(loss) is float and math.isfinite(loss)
+    assert set(grads) == set(args["params"])
+    for name, g in grads.items():
+        assert g.dtype == np.float32 and g.shape == args["params"][name].shape, name
+    assert set(terms) == {"reconstruction", "prediction", "kl_prior", "upper",
+                          "consistency", "stability", "total"}
+    assert all(type(v) is float for v in terms.values())
+    assert loss == terms["total"]
+
+
+@pytest.mark.parametrize("transition", ["locally_linear", "global", "nonlinear"])
+def test_float32_config_gives_float32_forward_outputs(transition):
+    cfg = small_config(dtype="float32", transition=transition)
+    out = mse2c.forward(cfg=cfg, **valid_call(cfg))
+    arrays = {k: v for k, v in out.items() if v is not None}
+    assert {"mu", "logvar", "z", "mu_hat", "Sigma_hat", "z_hat", "logits"} <= set(arrays)
+    for name, value in arrays.items():
+        assert value.dtype == np.float32, name

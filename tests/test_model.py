@@ -1,0 +1,203 @@
+"""The rollout and the loss assembled as the paper writes them."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mse2c
+from helpers import generic_problem, small_config
+
+
+def test_forward_exposes_the_rollout_with_documented_shapes():
+    cfg = small_config(K=3, u_dim=1)
+    params, x, u, noise = generic_problem(cfg, N=4)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    N, K, Z, U, D = 4, 3, cfg.z_dim, cfg.u_dim, cfg.x_dim
+    expected = {"mu": (N, K + 1, Z), "logvar": (N, K + 1, Z), "z": (N, Z), "A": (N, Z, Z),
+                "B": (N, Z, U), "o": (N, Z), "mu_hat": (N, K, Z), "Sigma_hat": (N, K, Z, Z),
+                "z_hat": (N, K, Z), "logits": (N, K + 1, D)}
+    assert {k: out[k].shape for k in expected} == expected
+
+
+def test_sample_is_the_reparameterised_encoder_mean():
+    cfg = small_config(K=2)
+    params, x, u, noise = generic_problem(cfg)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    z = out["mu"][:, 0] + np.exp(0.5 * out["logvar"][:, 0]) * noise["eps"]
+    np.testing.assert_allclose(out["z"], z, rtol=1e-14)
+
+
+def test_rollout_recurrences_hold_step_by_step():
+    """(2)-(4) rebuilt with explicit per-sample matrix products."""
+    cfg = small_config(K=4)
+    params, x, u, noise = generic_problem(cfg, N=2)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    for n in range(2):
+        A, B, o = out["A"][n], out["B"][n], out["o"][n]
+        mean, Sigma, sample = out["mu"][n, 0], np.diag(np.exp(out["logvar"][n, 0])), out["z"][n]
+        for j in range(cfg.K):
+            mean = A @ mean + B @ u[n, j] + o
+            Sigma = A @ Sigma @ A.T + cfg.sigma_w ** 2 * np.eye(cfg.z_dim)
+            sample = A @ sample + B @ u[n, j] + o + cfg.sigma_w * noise["w"][n, j]
+            np.testing.assert_allclose(out["mu_hat"][n, j], mean, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(out["Sigma_hat"][n, j], Sigma, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(out["z_hat"][n, j], sample, rtol=1e-12, atol=1e-14)
+
+
+def test_sampled_rollout_has_the_law_of_the_mean_and_covariance_rollout():
+    """Monte Carlo over eps and w with A, B, o held fixed: the samples (4) have mean (2)
+    and covariance (3), within 6 standard errors."""
+    rng = np.random.default_rng(0)
+    n, K, Z, U = 200_000, 3, 2, 2
+    A = np.array([[0.9, -0.4], [0.3, 0.7]])
+    B = np.array([[1.0, 0.2], [-0.5, 0.8]])
+    o = np.array([0.1, -0.2])
+    mu, var = np.array([0.5, -1.0]), np.array([0.3, 0.05])
+    u = np.broadcast_to(rng.uniform(-1, 1, (1, K, U)), (n, K, U))
+    eps, w = rng.standard_normal((n, Z)), rng.standard_normal((n, K, Z))
+    rep = lambda a: np.broadcast_to(a, (n,) + a.shape)  # noqa: E731
+    mu_hat, Sigma_hat, z_hat, _ = mse2c.linear_rollout_forward(
+        rep(A), rep(B), rep(o), rep(mu), rep(var), mu + np.sqrt(var) * eps, u, w, 0.2)
+    for j in range(K):
+        m, S = mu_hat[0, j], Sigma_hat[0, j]
+        samples = z_hat[:, j]
+        assert np.all(np.abs(samples.mean(0) - m) <= 6 * np.sqrt(np.diag(S) / n))
+        centred = samples - m
+        cov = centred.T @ centred / n
+        se = np.sqrt((np.outer(np.diag(S), np.diag(S)) + S ** 2) / n)
+        assert np.all(np.abs(cov - S) <= 6 * se), (cov, S)
+
+
+def test_first_step_of_a_long_horizon_equals_the_one_step_model():
+    """Nothing depends on K but how far the rollout goes: parameter shapes agree, and the
+    first step of K = 4 equals K = 1 (E2C) on the same first transition."""
+    cfg4, cfg1 = small_config(K=4), small_config(K=1)
+    params, x, u, noise = generic_problem(cfg4)
+    assert {k: v.shape for k, v in mse2c.init_params(cfg1, np.random.default_rng(0)).items()} \
+        == {k: v.shape for k, v in params.items()}
+    out4 = mse2c.forward(params, cfg4, x, u, noise)
+    out1 = mse2c.forward(params, cfg1, x[:, :2], u[:, :1],
+                         {"eps": noise["eps"], "w": noise["w"][:, :1]})
+    for key in ("mu_hat", "Sigma_hat", "z_hat"):
+        np.testing.assert_allclose(out4[key][:, 0], out1[key][:, 0], rtol=1e-13)
+
+
+def naive_bce(logits, x):
+    p = 1 / (1 + np.exp(-logits))
+    return -np.sum(x * np.log(p) + (1 - x) * np.log(1 - p), axis=-1)
+
+
+def full_kl(m1, S1, m0, S0):
+    """KL between full-covariance Gaussians by inverse and slogdet: another route to (7)."""
+    S0_inv = np.linalg.inv(S0)
+    d = m0 - m1
+    return 0.5 * (np.trace(S0_inv @ S1) + d @ S0_inv @ d - len(m1)
+                  + np.linalg.slogdet(S0)[1] - np.linalg.slogdet(S1)[1])
+
+
+def gersh_loop(X, eps):
+    return sum(max(0.0, X[i, i] + sum(abs(X[i, j]) for j in range(len(X)) if j != i) + eps)
+               for i in range(len(X)))
+
+
+def test_K1_loss_is_the_E2C_loss():
+    """E2C (Watter et al. 2015) written out for one transition, sample by sample."""
+    cfg = small_config(K=1, lambda_consistency=0.7, lambda_stability=0.3, gersh_eps=0.2)
+    params, x, u, noise = generic_problem(cfg, N=4)
+    total, terms = mse2c.loss(params, cfg, x, u, noise)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    rec, pred, kl, cons, stab = [], [], [], [], []
+    for n in range(4):
+        mu0, var0 = out["mu"][n, 0], np.exp(out["logvar"][n, 0])
+        mu1, var1 = out["mu"][n, 1], np.exp(out["logvar"][n, 1])
+        A, B, o = out["A"][n], out["B"][n], out["o"][n]
+        z = mu0 + np.sqrt(var0) * noise["eps"][n]
+        z1 = A @ z + B @ u[n, 0] + o + cfg.sigma_w * noise["w"][n, 0]
+        logits = mse2c.decoder_forward(params, cfg, np.stack([z, z1]))[0]
+        rec.append(naive_bce(logits[0], x[n, 0]))
+        pred.append(naive_bce(logits[1], x[n, 1]))
+        kl.append(full_kl(mu0, np.diag(var0), np.zeros(2), np.eye(2)))
+        cons.append(full_kl(A @ mu0 + B @ u[n, 0] + o,
+                            A @ np.diag(var0) @ A.T + cfg.sigma_w ** 2 * np.eye(2),
+                            mu1, np.diag(var1)))
+        stab.append(gersh_loop(A, 0.2) + gersh_loop(B, 0.2))
+    expected = {"reconstruction": np.mean(rec), "prediction": np.mean(pred),
+                "kl_prior": np.mean(kl), "consistency": np.mean(cons), "stability": np.mean(stab)}
+    for name, value in expected.items():
+        assert terms[name] == pytest.approx(value, rel=1e-10), name
+    assert total == pytest.approx(expected["reconstruction"] + expected["prediction"]
+                                  + expected["kl_prior"] + 0.7 * expected["consistency"]
+                                  + 0.3 * expected["stability"], rel=1e-10)
+
+
+def test_global_transition_is_one_free_A_B_o_for_every_sample():
+    cfg = small_config(K=3, transition="global")
+    params, x, u, noise = generic_problem(cfg)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    for name in ("A", "B", "o"):
+        for n in range(x.shape[0]):
+            np.testing.assert_array_equal(out[name][n], params[f"trans.{name}"])
+    assert not any(k.startswith("trans.0") for k in params)
+
+
+def test_rank_one_A_is_identity_plus_rank_one():
+    cfg = small_config(K=2, A_form="rank1")
+    params, x, u, noise = generic_problem(cfg)
+    A = mse2c.forward(params, cfg, x, u, noise)["A"]
+    # Z = 2: rank one means det(A - I) = 0, measured against the entries' scale.
+    D = A - np.eye(cfg.z_dim)
+    assert np.all(np.abs(np.linalg.det(D)) <= 1e-10 * np.sum(D * D, axis=(1, 2)))
+    assert np.all(np.sum(D * D, axis=(1, 2)) > 0)
+
+
+def test_nonlinear_transition_steps_an_mlp_with_covariance_sigma_w():
+    cfg = small_config(K=3, transition="nonlinear")
+    params, x, u, noise = generic_problem(cfg)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    assert out["A"] is None and out["B"] is None and out["o"] is None
+    previous = out["z"]
+    for j in range(cfg.K):
+        f, _ = mse2c.mlp_forward(params, "trans", np.concatenate([previous, u[:, j]], 1),
+                                 len(cfg.transition_hidden) + 1)
+        np.testing.assert_allclose(out["mu_hat"][:, j], f, rtol=1e-13)
+        np.testing.assert_allclose(out["z_hat"][:, j], f + cfg.sigma_w * noise["w"][:, j],
+                                   rtol=1e-13)
+        np.testing.assert_array_equal(out["Sigma_hat"][:, j],
+                                      np.broadcast_to(cfg.sigma_w ** 2 * np.eye(2), (3, 2, 2)))
+        previous = out["z_hat"][:, j]
+    assert mse2c.loss(params, cfg, x, u, noise)[1]["stability"] == 0.0
+
+
+@pytest.mark.parametrize("u_dim, covers_B", [(2, True), (1, False)])
+def test_stability_covers_B_only_when_it_is_square(u_dim, covers_B):
+    cfg = small_config(K=2, u_dim=u_dim, gersh_eps=0.5)
+    params, x, u, noise = generic_problem(cfg)
+    out = mse2c.forward(params, cfg, x, u, noise)
+    expected = mse2c.stability_loss(out["A"], "gershgorin", 0.5)[0]
+    if covers_B:
+        expected = expected + mse2c.stability_loss(out["B"], "gershgorin", 0.5)[0]
+    assert mse2c.loss(params, cfg, x, u, noise)[1]["stability"] == pytest.approx(
+        float(np.mean(expected)), rel=1e-12)
+
+
+def test_stability_none_contributes_nothing():
+    cfg = small_config(K=2, stability="none")
+    params, x, u, noise = generic_problem(cfg)
+    assert mse2c.loss(params, cfg, x, u, noise)[1]["stability"] == 0.0
+
+
+def test_same_seed_same_numbers_and_seeds_differ():
+    cfg = small_config(K=2)
+    first = generic_problem(cfg, seed=3)
+    again = generic_problem(cfg, seed=3)
+    other = generic_problem(cfg, seed=4)
+    terms = [mse2c.loss(*[p[0], cfg, p[1], p[2], p[3]])[1]["total"] for p in (first, again, other)]
+    assert terms[0] == terms[1] != terms[2]
+
+
+def test_import_has_no_side_effects():
+    result = subprocess.run([sys.executable, "-c", "import mse2c"], capture_output=True,
+                            text=True, check=True)
+    assert result.stdout == "" and result.stderr == ""

@@ -21,7 +21,7 @@ Symbols, used in every shape comment:
     N  batch size                 K  prediction horizon (K = 1 is E2C)
     D  pixels per image (x_dim)   Z  latent size (z_dim)       U  action size (u_dim)
     M  images in one network call (N * (K + 1) for the encoder)
-    C  channels, H x W  a feature map, k  kernel size
+    C  channels, H x W  a feature map, k  kernel size; maps are stored (C, H, W, M)
 
 The equations the backward passes undo, numbered as in the tutorial notebook:
 
@@ -173,86 +173,86 @@ def relu_backward(dy, cache):
     return dy * cache
 
 
-# The convolutions work channel-major inside, on (C, M, H, W): then every im2col column
-# block is a contiguous (M, H_out, W_out) slab and each layer is one matrix product.
+# Feature maps are stored batch last, (C, H, W, M), as cuda-convnet did. A convolution
+# is then one matrix product over im2col columns, and every strided slice that im2col
+# and its adjoint move is a run of M contiguous numbers: with the batch first, NumPy
+# would crawl along rows of H_out numbers, one call overhead each.
 
 def _im2col(x, k, stride, H_out, W_out):
     """Every k x k window at the given stride, copied out of x through sliding_window_view.
-    x (C, M, H, W) -> cols (C, k, k, M, H_out, W_out)."""
-    windows = sliding_window_view(x, (k, k), axis=(2, 3))[:, :, ::stride, ::stride]
-    return np.ascontiguousarray(windows[:, :, :H_out, :W_out].transpose(0, 4, 5, 1, 2, 3))
+    x (C, H, W, M) -> cols (C, k, k, H_out, W_out, M)."""
+    windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::stride, ::stride]
+    return np.ascontiguousarray(windows[:, :H_out, :W_out].transpose(0, 4, 5, 1, 2, 3))
 
 
 def _col2im(cols, stride, H, W):
     """The adjoint of `_im2col`: add every window back where it came from.
-    cols (C, k, k, M, h, w) -> (C, M, H, W); one strided slice-add per kernel offset."""
-    C, k, _, M, h, w = cols.shape
-    out = np.zeros((C, M, H, W), dtype=cols.dtype)
+    cols (C, k, k, h, w, M) -> (C, H, W, M); one strided slice-add per kernel offset."""
+    C, k, _, h, w, M = cols.shape
+    out = np.zeros((C, H, W, M), dtype=cols.dtype)
     for i in range(k):
         for j in range(k):
-            out[:, :, i:i + stride * (h - 1) + 1:stride, j:j + stride * (w - 1) + 1:stride] \
+            out[:, i:i + stride * (h - 1) + 1:stride, j:j + stride * (w - 1) + 1:stride] \
                 += cols[:, i, j]
     return out
-
-
-def _channel_major(x):
-    """(M, C, H, W) -> (C, M, H, W), contiguous."""
-    return np.ascontiguousarray(x.transpose(1, 0, 2, 3))
 
 
 def conv2d_forward(x, W, b, stride=1, padding=0):
     """Cross-correlation, as deep-learning libraries define convolution.
 
-    x (M, C_in, H, W), W (C_out, C_in, k, k), b (C_out,)
-    -> y (M, C_out, (H + 2p - k) // s + 1, (W + 2p - k) // s + 1)."""
-    M, C_in, H, Wd = x.shape
+    x (C_in, H, W, M), W (C_out, C_in, k, k), b (C_out,)
+    -> y (C_out, (H + 2p - k) // s + 1, (W + 2p - k) // s + 1, M)."""
+    C_in, H, Wd, M = x.shape
     C_out, _, k, _ = W.shape
     H_out, W_out = (H + 2 * padding - k) // stride + 1, (Wd + 2 * padding - k) // stride + 1
-    xp = np.pad(_channel_major(x), ((0, 0), (0, 0), (padding, padding), (padding, padding)))
+    xp = np.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
     cols = _im2col(xp, k, stride, H_out, W_out).reshape(C_in * k * k, -1)
-    y = (W.reshape(C_out, -1) @ cols).reshape(C_out, M, H_out, W_out)
-    return y.transpose(1, 0, 2, 3) + b[:, None, None], (cols, W, xp.shape, stride, padding)
+    y = (W.reshape(C_out, -1) @ cols).reshape(C_out, H_out, W_out, M)
+    y += b[:, None, None, None]
+    return y, (cols, W, xp.shape, stride, padding)
 
 
-def conv2d_backward(dy, cache):
-    """dy (M, C_out, H_out, W_out) -> dx (M, C_in, H, W), dW, db."""
+def conv2d_backward(dy, cache, need_dx=True):
+    """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M) or None, dW, db."""
     cols, W, padded_shape, stride, padding = cache
     C_out, C_in, k, _ = W.shape
-    M, _, H_out, W_out = dy.shape
-    dy_cm = _channel_major(dy).reshape(C_out, -1)
-    dW = (dy_cm @ cols.T).reshape(W.shape)                       # undoes W @ cols
-    dcols = (W.reshape(C_out, -1).T @ dy_cm).reshape(C_in, k, k, M, H_out, W_out)
-    dxp = _col2im(dcols, stride, padded_shape[2], padded_shape[3])   # undoes _im2col
-    dx = dxp[:, :, padding:padded_shape[2] - padding, padding:padded_shape[3] - padding]
-    return dx.transpose(1, 0, 2, 3), dW, dy.sum(axis=(0, 2, 3))
+    _, H_out, W_out, M = dy.shape
+    dy2 = dy.reshape(C_out, -1)
+    dW = (dy2 @ cols.T).reshape(W.shape)                          # undoes W @ cols
+    dx = None
+    if need_dx:
+        dcols = (W.reshape(C_out, -1).T @ dy2).reshape(C_in, k, k, H_out, W_out, M)
+        dxp = _col2im(dcols, stride, padded_shape[1], padded_shape[2])   # undoes _im2col
+        dx = dxp[:, padding:padded_shape[1] - padding, padding:padded_shape[2] - padding]
+    return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
 def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
     """The adjoint of conv2d in x: every input pixel paints a k x k patch, scaled by W.
 
-    x (M, C_in, H, W), W (C_in, C_out, k, k), b (C_out,)
-    -> y (M, C_out, (H - 1) s + k - 2p, (W - 1) s + k - 2p)."""
-    M, C_in, H, Wd = x.shape
+    x (C_in, H, W, M), W (C_in, C_out, k, k), b (C_out,)
+    -> y (C_out, (H - 1) s + k - 2p, (W - 1) s + k - 2p, M)."""
+    C_in, H, Wd, M = x.shape
     _, C_out, k, _ = W.shape
-    x_cm = _channel_major(x).reshape(C_in, -1)
-    cols = (W.reshape(C_in, -1).T @ x_cm).reshape(C_out, k, k, M, H, Wd)
+    x2 = x.reshape(C_in, -1)
+    cols = (W.reshape(C_in, -1).T @ x2).reshape(C_out, k, k, H, Wd, M)
     full = _col2im(cols, stride, (H - 1) * stride + k, (Wd - 1) * stride + k)
-    y = full[:, :, padding:full.shape[2] - padding, padding:full.shape[3] - padding]
-    return y.transpose(1, 0, 2, 3) + b[:, None, None], (x_cm, W, full.shape, stride, padding)
+    y = full[:, padding:full.shape[1] - padding, padding:full.shape[2] - padding]
+    return y + b[:, None, None, None], (x2, W, full.shape, stride, padding)
 
 
 def conv_transpose2d_backward(dy, cache):
-    """dy (M, C_out, H_out, W_out) -> dx (M, C_in, H, W), dW, db."""
-    x_cm, W, full_shape, stride, padding = cache
+    """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M), dW, db."""
+    x2, W, full_shape, stride, padding = cache
     C_in, C_out, k, _ = W.shape
-    M, _, H_out, W_out = dy.shape
-    H, Wd = (full_shape[2] - k) // stride + 1, (full_shape[3] - k) // stride + 1
+    _, H_out, W_out, M = dy.shape
+    H, Wd = (full_shape[1] - k) // stride + 1, (full_shape[2] - k) // stride + 1
     dfull = np.zeros(full_shape, dtype=dy.dtype)                 # undoes the crop
-    dfull[:, :, padding:padding + H_out, padding:padding + W_out] = dy.transpose(1, 0, 2, 3)
+    dfull[:, padding:padding + H_out, padding:padding + W_out] = dy
     dcols = _im2col(dfull, k, stride, H, Wd).reshape(C_out * k * k, -1)   # undoes _col2im
-    dx = (W.reshape(C_in, -1) @ dcols).reshape(C_in, M, H, Wd)   # undoes W^T @ x
-    dW = (x_cm @ dcols.T).reshape(W.shape)
-    return dx.transpose(1, 0, 2, 3), dW, dy.sum(axis=(0, 2, 3))
+    dx = (W.reshape(C_in, -1) @ dcols).reshape(C_in, H, Wd, M)   # undoes W^T @ x
+    dW = (x2 @ dcols.T).reshape(W.shape)
+    return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
 # =============================================================================
@@ -471,30 +471,28 @@ def encoder_forward(params, cfg, x):
     h, conv_caches = x, []
     if cfg.encoder == "conv":
         side = math.isqrt(cfg.x_dim)
-        h = x.reshape(M, 1, side, side)
+        h = x.T.reshape(1, side, side, M)                             # batch last
         for i in range(len(cfg.conv_channels)):
             h, conv = conv2d_forward(h, params[f"enc.conv{i}.W"], params[f"enc.conv{i}.b"],
                                      CONV_STRIDE, CONV_PADDING)
             h, relu = relu_forward(h)
             conv_caches.append((conv, relu))
-        conv_shape = h.shape
-        h = h.reshape(M, -1)
+        h = h.reshape(-1, M).T                                        # (M, C H W)
     out, mlp_caches = mlp_forward(params, "enc", h, len(cfg.encoder_hidden) + 1)
-    cache = (mlp_caches, conv_caches, conv_shape if conv_caches else None)
-    return out[:, :Z], out[:, Z:], cache
+    return out[:, :Z], out[:, Z:], (mlp_caches, conv_caches)
 
 
 def encoder_backward(dmu, dlogvar, cache, cfg, grads):
     """Writes the encoder's gradients into grads. x is data: no gradient for it."""
-    mlp_caches, conv_caches, conv_shape = cache
+    mlp_caches, conv_caches = cache
     dout = np.concatenate([dmu, dlogvar], axis=1)                 # undoes the split
     dh = mlp_backward(dout, mlp_caches, "enc", grads, need_dx=bool(conv_caches))
     if conv_caches:
-        dh = dh.reshape(conv_shape)
+        dh = dh.T.reshape(conv_caches[-1][1].shape)                # undoes the flattening
         for i in reversed(range(len(conv_caches))):
             conv, relu = conv_caches[i]
             dh, grads[f"enc.conv{i}.W"], grads[f"enc.conv{i}.b"] = conv2d_backward(
-                relu_backward(dh, relu), conv)
+                relu_backward(dh, relu), conv, need_dx=i > 0)
 
 
 def decoder_forward(params, cfg, z):
@@ -505,7 +503,7 @@ def decoder_forward(params, cfg, z):
     M, n = z.shape[0], len(cfg.deconv_channels)
     side = _map_side(cfg.x_dim, n, "")
     h, caches = mlp_forward(params, "dec", z, 1, relu_last=True)
-    h = h.reshape(M, cfg.deconv_channels[0], side, side)
+    h = h.T.reshape(cfg.deconv_channels[0], side, side, M)          # batch last
     deconv_caches = []
     for i in range(n):
         h, deconv = conv_transpose2d_forward(h, params[f"dec.deconv{i}.W"],
@@ -514,7 +512,7 @@ def decoder_forward(params, cfg, z):
         if i < n - 1:
             h, relu = relu_forward(h)
         deconv_caches.append((deconv, relu))
-    return h.reshape(M, cfg.x_dim), (caches, deconv_caches)
+    return np.ascontiguousarray(h.reshape(cfg.x_dim, M).T), (caches, deconv_caches)
 
 
 def decoder_backward(dlogits, cache, cfg, grads):
@@ -522,15 +520,15 @@ def decoder_backward(dlogits, cache, cfg, grads):
     caches, deconv_caches = cache
     dh = dlogits
     if deconv_caches:
-        side = math.isqrt(cfg.x_dim)
-        dh = dh.reshape(dlogits.shape[0], 1, side, side)
+        M, side = dlogits.shape[0], math.isqrt(cfg.x_dim)
+        dh = np.ascontiguousarray(dlogits.T).reshape(1, side, side, M)
         for i in reversed(range(len(deconv_caches))):
             deconv, relu = deconv_caches[i]
             if relu is not None:
                 dh = relu_backward(dh, relu)
             dh, grads[f"dec.deconv{i}.W"], grads[f"dec.deconv{i}.b"] = \
                 conv_transpose2d_backward(dh, deconv)
-        dh = dh.reshape(dlogits.shape[0], -1)                      # undoes the reshape to a map
+        dh = dh.reshape(-1, M).T                                    # undoes the reshape to a map
     return mlp_backward(dh, caches, "dec", grads)
 
 
@@ -933,23 +931,21 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
 # =============================================================================
 
 def _matmul_flops(cfg, N):
-    """Multiply-adds x 2 of one loss_and_grads call, counting the dense and conv layers
-    (forward once, backward twice: dx and dW), the dominant cost."""
-    K, M = cfg.K, N * (cfg.K + 1)
+    """2 x the multiply-adds of the dense and conv layers in one loss_and_grads call, the
+    dominant cost: each weight is used once forward and twice backward (dx and dW)."""
+    M, side = N * (cfg.K + 1), math.isqrt(cfg.x_dim)
+    transition_rows = N * (cfg.K if cfg.transition == "nonlinear" else 1)
     flops = 0
     for name, (shape, _) in param_shapes(cfg).items():
         if not name.endswith(".W"):
             continue
-        rows = M if name.startswith(("enc", "dec")) else N * (K if cfg.transition == "nonlinear" else 1)
-        if len(shape) == 2:
-            flops += 3 * 2 * rows * shape[0] * shape[1]
-        else:   # a conv: weights times output (or, transposed, input) positions
-            side = math.isqrt(cfg.x_dim)
-            i = int(name.split("conv")[-1].split(".")[0])
-            n = len(cfg.conv_channels) if name.startswith("enc") else len(cfg.deconv_channels)
-            positions = (side // 2 ** (i + 1)) ** 2 if name.startswith("enc") \
-                else (side // 2 ** (n - i)) ** 2
-            flops += 3 * 2 * rows * positions * int(np.prod(shape))
+        uses = transition_rows if name.startswith("trans") else M
+        if name.startswith("enc.conv"):       # every output pixel of conv i
+            uses *= (side // 2 ** (int(name[8:].split(".")[0]) + 1)) ** 2
+        elif name.startswith("dec.deconv"):   # every input pixel of transposed conv i
+            n = len(cfg.deconv_channels)
+            uses *= (side // 2 ** (n - int(name[10:].split(".")[0]))) ** 2
+        flops += 3 * 2 * uses * math.prod(shape)
     return flops
 
 

@@ -63,7 +63,7 @@ CONV_CASES = [  # (C_in, C_out, H, W, k, stride, padding)
 @pytest.mark.parametrize("C_in, C_out, H, W, k, stride, padding", CONV_CASES)
 def test_conv2d_gradients_match_differences(C_in, C_out, H, W, k, stride, padding):
     rng = np.random.default_rng(3)
-    inputs = {"x": rng.standard_normal((2, C_in, H, W)),
+    inputs = {"x": rng.standard_normal((C_in, H, W, 2)),
               "W": rng.standard_normal((C_out, C_in, k, k)), "b": rng.standard_normal(C_out)}
     errors = check_primitive(
         lambda x, W, b: mse2c.conv2d_forward(x, W, b, stride, padding),
@@ -74,7 +74,7 @@ def test_conv2d_gradients_match_differences(C_in, C_out, H, W, k, stride, paddin
 @pytest.mark.parametrize("C_in, C_out, H, W, k, stride, padding", CONV_CASES)
 def test_conv_transpose2d_gradients_match_differences(C_in, C_out, H, W, k, stride, padding):
     rng = np.random.default_rng(4)
-    inputs = {"x": rng.standard_normal((2, C_in, H, W)),
+    inputs = {"x": rng.standard_normal((C_in, H, W, 2)),
               "W": rng.standard_normal((C_in, C_out, k, k)), "b": rng.standard_normal(C_out)}
     errors = check_primitive(
         lambda x, W, b: mse2c.conv_transpose2d_forward(x, W, b, stride, padding),
@@ -83,7 +83,7 @@ def test_conv_transpose2d_gradients_match_differences(C_in, C_out, H, W, k, stri
 
 
 def naive_conv2d(x, W, b, stride, padding):
-    """The definition, one output entry at a time."""
+    """The definition, one output entry at a time, on batch-first images (M, C, H, W)."""
     M, C_in, H, Wd = x.shape
     C_out, _, k, _ = W.shape
     xp = np.pad(x, ((0, 0), (0, 0), (padding, padding), (padding, padding)))
@@ -100,9 +100,10 @@ def test_conv2d_equals_the_loop_definition(C_in, C_out, H, W, k, stride, padding
     rng = np.random.default_rng(5)
     x = rng.standard_normal((2, C_in, H, W))
     Wt, b = rng.standard_normal((C_out, C_in, k, k)), rng.standard_normal(C_out)
-    y, _ = mse2c.conv2d_forward(x, Wt, b, stride, padding)
-    np.testing.assert_allclose(y, naive_conv2d(x, Wt, b, stride, padding), rtol=1e-12,
-                               atol=1e-12)
+    # mse2c stores maps batch last: (C, H, W, M).
+    y, _ = mse2c.conv2d_forward(x.transpose(1, 2, 3, 0), Wt, b, stride, padding)
+    np.testing.assert_allclose(y.transpose(3, 0, 1, 2), naive_conv2d(x, Wt, b, stride, padding),
+                               rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("C_in, C_out, H, W, k, stride, padding",
@@ -112,7 +113,7 @@ def test_conv_transpose2d_is_the_adjoint_of_conv2d(C_in, C_out, H, W, k, stride,
     """<conv(x), y> = <x, conv_transpose(y)> with the same kernel and no bias: the
     transposed convolution rebuilt from its definition as an adjoint."""
     rng = np.random.default_rng(6)
-    x = rng.standard_normal((2, C_in, H, W))
+    x = rng.standard_normal((C_in, H, W, 2))
     kernel = rng.standard_normal((C_out, C_in, k, k))
     y, _ = mse2c.conv2d_forward(x, kernel, np.zeros(C_out), stride, padding)
     probe = rng.standard_normal(y.shape)
@@ -205,3 +206,15 @@ def test_decoder_gets_only_the_bound_gradient():
     dec = [k for k in grads if k.startswith("dec")]
     assert dec and all(np.all(grads[k] == 0) for k in dec)
     assert any(np.any(grads[k] != 0) for k in grads if k.startswith("trans"))
+
+
+def test_conv2d_backward_can_skip_the_input_gradient():
+    rng = np.random.default_rng(7)
+    x, W = rng.standard_normal((2, 6, 6, 3)), rng.standard_normal((4, 2, 4, 4))
+    dy = rng.standard_normal((4, 3, 3, 3))
+    _, cache = mse2c.conv2d_forward(x, W, np.zeros(4), 2, 1)
+    dx, dW, db = mse2c.conv2d_backward(dy, cache, need_dx=False)
+    full = mse2c.conv2d_backward(dy, cache)
+    assert dx is None and full[0].shape == x.shape
+    np.testing.assert_array_equal(dW, full[1])
+    np.testing.assert_array_equal(db, full[2])

@@ -37,13 +37,14 @@ The equations the backward passes undo, numbered as in the tutorial notebook:
     (8)  Gersh(X) = sum_i max(0, X_ii + sum_{j != i} |X_ij| + eps)
 
 `A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K.
-Given `A, B, o`, the sample (4) has exactly the law N(mu^j, Sigma^j) of (2) and (3).
+(2) and (3) propagate the encoder's Gaussian through that linear map; were `A, B, o`
+constants (the global transition), the sample (4) would have exactly the law
+N(mu^j, Sigma^j). With K = 1 and stability="none" the loss is E2C's, exactly.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -74,7 +75,7 @@ class Config:
     """Everything that defines a model. Hyper-parameters are Python floats on purpose:
     NumPy 2 keeps `float32_array * python_float` in float32."""
 
-    K: int = 5                              # prediction horizon; K = 1 recovers E2C
+    K: int = 5                              # prediction horizon; K = 1 (no stability) is E2C
     transition: str = "locally_linear"      # "locally_linear" (E2C), "global", "nonlinear"
     A_form: str = "full"                    # locally_linear only: "full" Z x Z, or "rank1" I + v r^T
     encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
@@ -109,31 +110,38 @@ class Config:
             object.__setattr__(self, name, int(value))
         for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
                      "conv_channels", "deconv_channels"):
-            value = tuple(getattr(self, name))
-            if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
+            value = getattr(self, name)
+            if not (isinstance(value, (tuple, list)) and all(
+                    isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
+                    for v in value)):
                 raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
-            object.__setattr__(self, name, value)
-        for name in ("sigma_w", "gersh_eps"):
+            object.__setattr__(self, name, tuple(int(v) for v in value))
+        for name, low in (("sigma_w", "positive"), ("gersh_eps", "positive"),
+                          ("lambda_consistency", "non-negative"),
+                          ("lambda_stability", "non-negative")):
             value = getattr(self, name)
-            if not (isinstance(value, float) and math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name}: expected a positive finite Python float, got {value!r}")
-        for name in ("lambda_consistency", "lambda_stability"):
-            value = getattr(self, name)
-            if not (isinstance(value, float) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name}: expected a non-negative finite Python float, "
-                                 f"got {value!r}")
+            if not (isinstance(value, (float, np.floating)) and math.isfinite(value)
+                    and (value > 0.0 if low == "positive" else value >= 0.0)):
+                raise ValueError(f"{name}: expected a {low} finite float, got {value!r}")
+            # A NumPy float64 scalar would promote float32 arrays; a Python float does not.
+            object.__setattr__(self, name, float(value))
+        for name, needed in (("transition_hidden", self.transition != "global"),
+                             ("conv_channels", self.encoder == "conv"),
+                             ("deconv_channels", self.decoder == "deconv")):
+            if needed and not getattr(self, name):
+                raise ValueError(f"{name}: expected at least one width for "
+                                 f"transition={self.transition!r}, encoder={self.encoder!r}, "
+                                 f"decoder={self.decoder!r}, got ()")
         if self.A_form != "full" and self.transition != "locally_linear":
             raise ValueError(f"A_form: {self.A_form!r} applies to transition='locally_linear' "
                              f"only, got transition={self.transition!r}")
         if self.encoder == "conv":
             _map_side(self.x_dim, len(self.conv_channels), "encoder='conv'")
         if self.decoder == "deconv":
-            if len(self.deconv_channels) < 1:
-                raise ValueError("deconv_channels: expected at least one channel count, got ()")
             _map_side(self.x_dim, len(self.deconv_channels), "decoder='deconv'")
 
 
-def _map_side(x_dim, n_halvings, who):
+def _map_side(x_dim, n_halvings, who="the model"):
     """Side of the smallest feature map after `n_halvings` stride-2 layers."""
     side = math.isqrt(x_dim)
     if side * side != x_dim or side % (2 ** n_halvings) != 0:
@@ -159,8 +167,9 @@ def linear_backward(dy, cache, need_dx=True):
     `need_dx=False` skips the input gradient where the input is data (the first layer
     of the encoder): it would be the largest matrix product of the step."""
     x, W = cache
-    dx = dy @ W.T if need_dx else None          # undoes x W
-    return dx, x.T @ dy, dy.sum(axis=0)
+    dx = dy @ W.T if need_dx else None          # undoes x W, in x
+    dW = x.T @ dy                               # undoes x W, in W
+    return dx, dW, dy.sum(axis=0)               # undoes + b, broadcast over M
 
 
 def relu_forward(x):
@@ -169,7 +178,7 @@ def relu_forward(x):
 
 
 def relu_backward(dy, cache):
-    """The subgradient at 0 is 0."""
+    """dy, the mask x > 0 (any shape) -> dx; the subgradient at 0 is 0."""
     return dy * cache
 
 
@@ -213,15 +222,16 @@ def conv2d_forward(x, W, b, stride=1, padding=0):
 
 
 def conv2d_backward(dy, cache, need_dx=True):
-    """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M) or None, dW, db."""
+    """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M) or None, dW (C_out, C_in, k, k),
+    db (C_out,)."""
     cols, W, padded_shape, stride, padding = cache
     C_out, C_in, k, _ = W.shape
     _, H_out, W_out, M = dy.shape
-    dy2 = dy.reshape(C_out, -1)
-    dW = (dy2 @ cols.T).reshape(W.shape)                          # undoes W @ cols
+    dy_flat = dy.reshape(C_out, -1)
+    dW = (dy_flat @ cols.T).reshape(W.shape)                          # undoes W @ cols
     dx = None
     if need_dx:
-        dcols = (W.reshape(C_out, -1).T @ dy2).reshape(C_in, k, k, H_out, W_out, M)
+        dcols = (W.reshape(C_out, -1).T @ dy_flat).reshape(C_in, k, k, H_out, W_out, M)
         dxp = _col2im(dcols, stride, padded_shape[1], padded_shape[2])   # undoes _im2col
         dx = dxp[:, padding:padded_shape[1] - padding, padding:padded_shape[2] - padding]
     return dx, dW, dy.sum(axis=(1, 2, 3))
@@ -234,16 +244,16 @@ def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
     -> y (C_out, (H - 1) s + k - 2p, (W - 1) s + k - 2p, M)."""
     C_in, H, Wd, M = x.shape
     _, C_out, k, _ = W.shape
-    x2 = x.reshape(C_in, -1)
-    cols = (W.reshape(C_in, -1).T @ x2).reshape(C_out, k, k, H, Wd, M)
+    x_flat = x.reshape(C_in, -1)
+    cols = (W.reshape(C_in, -1).T @ x_flat).reshape(C_out, k, k, H, Wd, M)
     full = _col2im(cols, stride, (H - 1) * stride + k, (Wd - 1) * stride + k)
     y = full[:, padding:full.shape[1] - padding, padding:full.shape[2] - padding]
-    return y + b[:, None, None, None], (x2, W, full.shape, stride, padding)
+    return y + b[:, None, None, None], (x_flat, W, full.shape, stride, padding)
 
 
 def conv_transpose2d_backward(dy, cache):
-    """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M), dW, db."""
-    x2, W, full_shape, stride, padding = cache
+    """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M), dW (C_in, C_out, k, k), db (C_out,)."""
+    x_flat, W, full_shape, stride, padding = cache
     C_in, C_out, k, _ = W.shape
     _, H_out, W_out, M = dy.shape
     H, Wd = (full_shape[1] - k) // stride + 1, (full_shape[2] - k) // stride + 1
@@ -251,7 +261,7 @@ def conv_transpose2d_backward(dy, cache):
     dfull[:, padding:padding + H_out, padding:padding + W_out] = dy
     dcols = _im2col(dfull, k, stride, H, Wd).reshape(C_out * k * k, -1)   # undoes _col2im
     dx = (W.reshape(C_in, -1) @ dcols).reshape(C_in, H, Wd, M)   # undoes W^T @ x
-    dW = (x2 @ dcols.T).reshape(W.shape)
+    dW = (x_flat @ dcols.T).reshape(W.shape)                    # undoes W^T @ x, in W
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
@@ -289,9 +299,9 @@ def kl_gaussian_diag(m1, logvar1, m0, logvar0):
     diff = m1 - m0
     scaled = diff * np.exp(-logvar0)                  # (m1 - m0) / v0
     kl = 0.5 * np.sum(ratio + diff * scaled - 1.0 + logvar0 - logvar1, axis=-1)
-    dlogvar1 = 0.5 * (ratio - 1.0)
-    dlogvar0 = 0.5 * (1.0 - ratio - diff * scaled)
-    return kl, (scaled, dlogvar1, -scaled, dlogvar0)
+    dlogvar1 = 0.5 * (ratio - 1.0)                    # d/dlogvar1 of v1/v0 - log v1
+    dlogvar0 = 0.5 * (1.0 - ratio - diff * scaled)    # d/dlogvar0 of the 1/v0 terms + log v0
+    return kl, (scaled, dlogvar1, -scaled, dlogvar0)  # d/dm of (m1 - m0)^2 / v0
 
 
 def kl_gaussian_full_diag(m1, S1, m0, logvar0):
@@ -312,9 +322,9 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
     eye = np.broadcast_to(np.eye(Z, dtype=S1.dtype), S1.shape)
     L_inv = np.linalg.solve(L, eye)
     S1_inv = np.swapaxes(L_inv, -1, -2) @ L_inv
-    dS1 = 0.5 * (inv_var0[..., None] * eye - S1_inv)
-    dm1 = diff * inv_var0
-    dlogvar0 = 0.5 * (1.0 - (S1_diag + diff * diff) * inv_var0)
+    dS1 = 0.5 * (inv_var0[..., None] * eye - S1_inv)            # tr(V0^-1 S1) - log det S1
+    dm1 = diff * inv_var0                                        # the Mahalanobis term
+    dlogvar0 = 0.5 * (1.0 - (S1_diag + diff * diff) * inv_var0)  # the V0^-1 terms + log det V0
     return kl, (dm1, dS1, -dm1, dlogvar0)
 
 
@@ -329,8 +339,9 @@ def stability_loss(X, kind, eps):
     0) get subgradient 0."""
     if kind not in ("gershgorin", "discrete"):
         raise ValueError(f"kind: expected 'gershgorin' or 'discrete', got {kind!r}")
-    if not (isinstance(eps, float) and eps > 0.0):
-        raise ValueError(f"eps: expected a positive Python float, got {eps!r}")
+    if not (isinstance(eps, (float, np.floating)) and eps > 0.0):
+        raise ValueError(f"eps: expected a positive float, got {eps!r}")
+    eps = float(eps)                      # a NumPy float64 would promote a float32 X
     n = X.shape[-1]
     diag = np.diagonal(X, axis1=-2, axis2=-1)
     off_diag = np.sum(np.abs(X) * (1 - np.eye(n, dtype=X.dtype)), axis=-1)  # sum_{j!=i} |X_ij|
@@ -340,7 +351,7 @@ def stability_loss(X, kind, eps):
         rows = np.abs(diag) + off_diag - 1.0 + eps
     active = rows > 0                                             # (N, n)
     loss = np.sum(np.where(active, rows, 0), axis=-1)
-    dX = np.sign(X) * active[..., :, None]
+    dX = np.sign(X) * active[..., :, None]                        # d|X_ij| = sign, active rows
     if kind == "gershgorin":                                      # d X_ii / d X_ii = 1, not sign
         dX[..., np.arange(n), np.arange(n)] = active
     return loss, dX
@@ -361,12 +372,12 @@ def _dense_sizes(cfg):
     Z, U, D = cfg.z_dim, cfg.u_dim, cfg.x_dim
     enc_in = D
     if cfg.encoder == "conv":
-        enc_in = cfg.conv_channels[-1] * _map_side(D, len(cfg.conv_channels), "") ** 2
+        enc_in = cfg.conv_channels[-1] * _map_side(D, len(cfg.conv_channels)) ** 2
     sizes = {"enc": (enc_in,) + cfg.encoder_hidden + (2 * Z,)}
     if cfg.decoder == "mlp":
         sizes["dec"] = (Z,) + cfg.decoder_hidden + (D,)
     else:
-        side = _map_side(D, len(cfg.deconv_channels), "")
+        side = _map_side(D, len(cfg.deconv_channels))
         sizes["dec"] = (Z, cfg.deconv_channels[0] * side * side)
     if cfg.transition == "locally_linear":
         sizes["trans"] = (Z,) + cfg.transition_hidden
@@ -375,7 +386,7 @@ def _dense_sizes(cfg):
     return sizes
 
 
-def param_shapes(cfg):
+def param_specs(cfg):
     """name -> (shape, init std) for every parameter of the model `cfg` describes."""
     Z, U = cfg.z_dim, cfg.u_dim
     specs = {}
@@ -383,8 +394,8 @@ def param_shapes(cfg):
         n_layers = len(sizes) - 1
         for i in range(n_layers):
             # He init before a ReLU, 1/sqrt(fan_in) for a network's output layer.
-            relu_after = i < n_layers - 1 or net == "trans" and cfg.transition == "locally_linear" \
-                or net == "dec" and cfg.decoder == "deconv"
+            relu_after = (i < n_layers - 1 or (net == "trans" and cfg.transition == "locally_linear")
+                          or (net == "dec" and cfg.decoder == "deconv"))
             gain = 2.0 if relu_after else 1.0
             specs[f"{net}.{i}.W"] = ((sizes[i], sizes[i + 1]), math.sqrt(gain / sizes[i]))
             specs[f"{net}.{i}.b"] = ((sizes[i + 1],), 0.0)
@@ -407,13 +418,13 @@ def param_shapes(cfg):
             specs[f"dec.deconv{i}.b"] = ((channels[i + 1],), 0.0)
     if cfg.transition == "locally_linear":
         # Small heads: A, B, o start near 0 (A near I for the rank-one form).
-        H = cfg.transition_hidden[-1]
-        head_std = 0.1 / math.sqrt(H)
+        width = cfg.transition_hidden[-1]
+        head_std = 0.1 / math.sqrt(width)
         heads = {"B": Z * U, "o": Z}
         heads.update({"A": Z * Z} if cfg.A_form == "full" else {"v": Z, "r": Z})
-        for head, width in heads.items():
-            specs[f"trans.{head}.W"] = ((H, width), head_std)
-            specs[f"trans.{head}.b"] = ((width,), 0.0)
+        for head, size in heads.items():
+            specs[f"trans.{head}.W"] = ((width, size), head_std)
+            specs[f"trans.{head}.b"] = ((size,), 0.0)
     elif cfg.transition == "global":
         specs["trans.A"] = ((Z, Z), 0.1)
         specs["trans.B"] = ((Z, U), 0.1)
@@ -424,14 +435,16 @@ def param_shapes(cfg):
 def init_params(cfg, rng):
     """Draw a fresh parameter dict (name -> array of cfg.dtype) from `rng`, a
     numpy.random.Generator. Weights are Gaussian (He before ReLUs), biases zero."""
+    _check_config(cfg)
     _check_rng(rng)
     return {name: (rng.standard_normal(shape) * std).astype(cfg.dtype)
-            for name, (shape, std) in param_shapes(cfg).items()}
+            for name, (shape, std) in param_specs(cfg).items()}
 
 
 def sample_noise(cfg, n, rng):
     """The standard-normal draws of one step, kept so a gradient check can hold them fixed.
     eps (n, Z) reparameterises z_t (1); w (n, K, Z) drives the sampled rollout (4)."""
+    _check_config(cfg)
     _check_rng(rng)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: expected a positive int, got {n!r}")
@@ -455,11 +468,12 @@ def mlp_forward(params, net, h, n_layers, relu_last=False):
 
 
 def mlp_backward(dh, caches, net, grads, need_dx=True):
-    """Writes "<net>.<i>.W/b" into grads; returns dh at the input (None if not needed)."""
+    """dh (M, O) -> dh (M, I) at the input, None if not needed; writes "<net>.<i>.W/b"
+    into grads."""
     for i in reversed(range(len(caches))):
         linear, relu = caches[i]
         if relu is not None:
-            dh = relu_backward(dh, relu)
+            dh = relu_backward(dh, relu)                             # undoes the ReLU
         dh, grads[f"{net}.{i}.W"], grads[f"{net}.{i}.b"] = linear_backward(
             dh, linear, need_dx=need_dx or i > 0)
     return dh
@@ -483,7 +497,8 @@ def encoder_forward(params, cfg, x):
 
 
 def encoder_backward(dmu, dlogvar, cache, cfg, grads):
-    """Writes the encoder's gradients into grads. x is data: no gradient for it."""
+    """dmu, dlogvar (M, Z) -> None; writes the encoder's gradients into grads. x is data:
+    no gradient for it."""
     mlp_caches, conv_caches = cache
     dout = np.concatenate([dmu, dlogvar], axis=1)                 # undoes the split
     dh = mlp_backward(dout, mlp_caches, "enc", grads, need_dx=bool(conv_caches))
@@ -501,7 +516,7 @@ def decoder_forward(params, cfg, z):
         logits, caches = mlp_forward(params, "dec", z, len(cfg.decoder_hidden) + 1)
         return logits, (caches, [])
     M, n = z.shape[0], len(cfg.deconv_channels)
-    side = _map_side(cfg.x_dim, n, "")
+    side = _map_side(cfg.x_dim, n)
     h, caches = mlp_forward(params, "dec", z, 1, relu_last=True)
     h = h.T.reshape(cfg.deconv_channels[0], side, side, M)          # batch last
     deconv_caches = []
@@ -540,9 +555,8 @@ def transition_forward(params, cfg, z):
     The nonlinear transition has no A, B, o: see `nonlinear_rollout_forward`."""
     N, Z, U = z.shape[0], cfg.z_dim, cfg.u_dim
     if cfg.transition == "global":
-        A = np.broadcast_to(params["trans.A"], (N, Z, Z))
-        B = np.broadcast_to(params["trans.B"], (N, Z, U))
-        o = np.broadcast_to(params["trans.o"], (N, Z))
+        # Copies, not views: an optimiser updating params in place must not change them.
+        A, B, o = (np.repeat(params[f"trans.{name}"][None], N, axis=0) for name in "ABo")
         return A, B, o, None
     h, trunk = mlp_forward(params, "trans", z, len(cfg.transition_hidden), relu_last=True)
     heads = {}
@@ -615,8 +629,9 @@ def linear_rollout_forward(A, B, o, mu, var, z, u, w, sigma_w):
 
 
 def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
-    """Reverse of (2)-(4), step K first.
-    -> dA, dB, do, dmu (N, Z), dvar (N, Z), dz (N, Z)."""
+    """Reverse of (2)-(4), step K first. dmu_hat (N, K, Z), dSigma_hat (N, K, Z, Z),
+    dz_hat (N, K, Z) -> dA (N, Z, Z), dB (N, Z, U), do (N, Z), and the gradients at the
+    start: dmu (N, Z), dvar (N, Z), dz (N, Z)."""
     A, u, means, Sigmas, samples = cache
     At = np.swapaxes(A, 1, 2)
     dA, dB, do = np.zeros_like(A), np.zeros(A.shape[:2] + u.shape[2:], A.dtype), 0
@@ -628,11 +643,12 @@ def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
         ddrive = dmean + dsample                     # (2) and (4) share B a + o
         dB = dB + _outer(ddrive, u[:, j])
         do = do + ddrive
-        dA = dA + _outer(dmean, means[j]) + _outer(dsample, samples[j]) \
-            + (dSigma + np.swapaxes(dSigma, 1, 2)) @ A @ Sigmas[j]   # (3): A S A^T
-        dmean = _matvec(At, dmean)
-        dsample = _matvec(At, dsample)
-        dSigma = At @ dSigma @ A
+        dA = (dA + _outer(dmean, means[j])                          # (2)
+              + _outer(dsample, samples[j])                         # (4)
+              + (dSigma + np.swapaxes(dSigma, 1, 2)) @ A @ Sigmas[j])  # (3): A S A^T
+        dmean = _matvec(At, dmean)                   # (2): A mu^{j-1}
+        dsample = _matvec(At, dsample)               # (4): A z^_{t+j-1}
+        dSigma = At @ dSigma @ A                     # (3): A Sigma^{j-1} A^T
     dvar = np.diagonal(dSigma, axis1=1, axis2=2)     # undoes Sigma^0 = diag(var)
     return dA, dB, do, dmean, dvar, dsample
 
@@ -659,10 +675,11 @@ def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
     """Reverse of `nonlinear_rollout_forward`; f's gradients are summed over the K steps.
     -> dz (N, Z), the gradient at z_t."""
     Z = cfg.z_dim
-    total, dsample = {}, dz_hat[:, -1] * 0
+    total, dsample = {}, np.zeros_like(dz_hat[:, -1])
     for j in reversed(range(len(caches))):
         dsample = dsample + dz_hat[:, j]
         step = {}
+        # z^_{t+j} = f(...) + sigma_w w_j: its gradient flows into the mean f(...) too.
         dinput = mlp_backward(dmu_hat[:, j] + dsample, caches[j], "trans", step)
         for name, g in step.items():
             total[name] = total[name] + g if name in total else g
@@ -722,17 +739,25 @@ def _stability_matrices(cfg):
 
 
 def _weights(cfg, weights):
-    """default_weights(cfg) with the caller's overrides."""
-    w = default_weights(cfg)
-    if weights is not None:
-        unknown = set(weights) - set(LOSS_TERMS)
-        if unknown:
-            raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
-        w.update({k: float(v) for k, v in weights.items()})
-    return w
+    """default_weights(cfg) with the caller's overrides, as Python floats."""
+    weight = default_weights(cfg)
+    if weights is None:
+        return weight
+    if not isinstance(weights, dict):
+        raise ValueError(f"weights: expected a dict of term -> float, got {type(weights).__name__}")
+    unknown = set(weights) - set(LOSS_TERMS)
+    if unknown:
+        raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
+    for name, value in weights.items():
+        if not (isinstance(value, (int, float, np.integer, np.floating))
+                and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"weights[{name!r}]: expected a non-negative finite float, "
+                             f"got {value!r}")
+        weight[name] = float(value)
+    return weight
 
 
-def _loss_terms(cfg, out, x, w):
+def _loss_terms(cfg, out, x, weight):
     """Every term per sample, each with the gradient of its per-sample value, and the
     batch means as Python floats."""
     mu, logvar = out["mu"], out["logvar"]
@@ -749,15 +774,15 @@ def _loss_terms(cfg, out, x, w):
                   "kl_prior": kl_prior, "consistency": kl_cons.sum(axis=1), "stability": stab}
     terms = {name: float(np.mean(v)) for name, v in per_sample.items()}
     terms["upper"] = terms["reconstruction"] + terms["prediction"] + terms["kl_prior"]
-    terms["total"] = sum(w[name] * terms[name] for name in LOSS_TERMS)
+    terms["total"] = sum(weight[name] * terms[name] for name in LOSS_TERMS)
     return terms, (dlogits, dkl_prior, dkl_cons, dstab)
 
 
 def loss(params, cfg, x, u, noise, weights=None):
-    """The loss alone, no backward pass: -> (total, terms), as in `loss_and_grads`."""
+    """The loss alone, without the backward pass through the networks:
+    -> (total, terms), as in `loss_and_grads`."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    w = _weights(cfg, weights)
-    terms, _ = _loss_terms(cfg, _forward(params, cfg, x, u, noise)[0], x, w)
+    terms, _ = _loss_terms(cfg, _forward(params, cfg, x, u, noise)[0], x, _weights(cfg, weights))
     return terms["total"], terms
 
 
@@ -779,57 +804,50 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
     "reconstruction", "prediction", "kl_prior", "upper", "consistency", "stability",
     "total"; unweighted term values, "total" the weighted sum)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    w = _weights(cfg, weights)
+    weight = _weights(cfg, weights)
     out, (enc_cache, trans_cache, roll_cache, dec_cache, std) = _forward(params, cfg, x, u, noise)
-    terms, (dlogits, dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, x, w)
-    dmu0_prior, dlogvar0_prior, _, _ = dkl_prior
-    dmu_hat, dSigma_hat, dmu_next, dlogvar_next = dkl_cons
+    terms, (dlogits, dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, x, weight)
     N, K, Z = x.shape[0], cfg.K, cfg.z_dim
-    mu, logvar = out["mu"], out["logvar"]
 
     # --- backward: the batch mean and the weights enter here, once ------------------
-    c = {name: w[name] / N for name in LOSS_TERMS}
+    scale = {name: weight[name] / N for name in LOSS_TERMS}
     grads = {}
-    dlogits[:, 0] *= c["reconstruction"]
-    dlogits[:, 1:] *= c["prediction"]
+    dlogits[:, 0] *= scale["reconstruction"]
+    dlogits[:, 1:] *= scale["prediction"]
     dz_all = decoder_backward(dlogits.reshape(N * (K + 1), -1), dec_cache, cfg, grads)
-    dz_all = dz_all.reshape(N, K + 1, Z)
-
-    dmu = np.zeros_like(mu)
-    dlogvar = np.zeros_like(logvar)
-    dmu[:, 0] = c["kl_prior"] * dmu0_prior
-    dlogvar[:, 0] = c["kl_prior"] * dlogvar0_prior
-    dmu[:, 1:] = c["consistency"] * dmu_next                          # the target Q_phi(s_{t+j})
-    dlogvar[:, 1:] = c["consistency"] * dlogvar_next
-    dmu_hat = c["consistency"] * dmu_hat
-    dz_hat = dz_all[:, 1:]
+    dz_all = dz_all.reshape(N, K + 1, Z)                               # z_t, then z^_{t+1..t+K}
+    dmu_prior, dlogvar_prior, _, _ = (scale["kl_prior"] * g for g in dkl_prior)         # (6)
+    dmu_hat, dSigma_hat, dmu_next, dlogvar_next = (scale["consistency"] * g for g in dkl_cons)  # (7)
 
     if cfg.transition == "nonlinear":
-        dz_rollout = nonlinear_rollout_backward(dmu_hat, dz_hat, roll_cache, cfg, grads)
-        dz_transition = 0
+        dz_rollout = nonlinear_rollout_backward(dmu_hat, dz_all[:, 1:], roll_cache, cfg, grads)
+        dz_transition = dmu_rollout = dvar_rollout = 0
     else:
-        dA, dB, do, dmu0_roll, dvar0, dz_rollout = linear_rollout_backward(
-            dmu_hat, c["consistency"] * dSigma_hat, dz_hat, roll_cache)
-        for name in dstab:
-            g = c["stability"] * dstab[name]
-            dA, dB = (dA + g, dB) if name == "A" else (dA, dB + g)
+        dA, dB, do, dmu_rollout, dvar_rollout, dz_rollout = linear_rollout_backward(
+            dmu_hat, dSigma_hat, dz_all[:, 1:], roll_cache)                  # (2)-(4)
+        if "A" in dstab:
+            dA = dA + scale["stability"] * dstab["A"]                         # (8)
+        if "B" in dstab:
+            dB = dB + scale["stability"] * dstab["B"]
         dz_transition = transition_backward(dA, dB, do, trans_cache, cfg, grads)
-        dz_transition = 0 if dz_transition is None else dz_transition
-        dmu[:, 0] += dmu0_roll                                        # mu^0 = mu
-        dlogvar[:, 0] += dvar0 * std * std                            # var = exp(logvar)
 
-    # z_t feeds the decoder, the rollout (4) and the transition network: sum them here.
-    dz = dz_all[:, 0] + dz_rollout + dz_transition
-    dmu[:, 0] += dz                                                   # (1)
-    dlogvar[:, 0] += dz * noise["eps"] * std * 0.5                    # (1)
+    # z_t feeds the decoder, the sampled rollout (4) and the transition network; mu_t and
+    # logvar_t feed z_t (1), the prior KL (6) and the rollout's start (2), (3). Summed here.
+    dz = dz_all[:, 0] + dz_rollout + (0 if dz_transition is None else dz_transition)
+    dmu = np.concatenate([(dz + dmu_prior + dmu_rollout)[:, None], dmu_next], axis=1)
+    dlogvar_t = dlogvar_prior + dz * noise["eps"] * std * 0.5 + dvar_rollout * std * std
+    dlogvar = np.concatenate([dlogvar_t[:, None], dlogvar_next], axis=1)   # (N, K+1, Z)
     encoder_backward(dmu.reshape(N * (K + 1), Z), dlogvar.reshape(N * (K + 1), Z),
                      enc_cache, cfg, grads)
-    grads = {name: np.asarray(grads[name], dtype=params[name].dtype).reshape(params[name].shape)
-             for name in params}
-    return terms["total"], grads, terms
+    return terms["total"], {name: grads[name].reshape(params[name].shape) for name in params}, terms
 
 
 # --- input checks ---------------------------------------------------------------
+
+def _check_config(cfg):
+    if not isinstance(cfg, Config):
+        raise ValueError(f"cfg: expected a mse2c.Config, got {type(cfg).__name__}")
+
 
 def _check_rng(rng):
     if not isinstance(rng, np.random.Generator):
@@ -839,13 +857,17 @@ def _check_rng(rng):
 def _as_finite(name, value, shape, dtype, what="values", bounds=None):
     """`value` as a finite array of `dtype` (within `bounds`, if given), or a ValueError
     naming the argument."""
-    arr = np.asarray(value)
     expected = "(" + ", ".join(str(s) for s in shape) + ")"
+    try:
+        arr = np.asarray(value)
+    except ValueError as error:                  # ragged nested lists
+        raise ValueError(f"{name}: expected an array of shape {expected}, got {error}") from None
     if arr.ndim != len(shape) or any(not isinstance(s, str) and s != a
                                      for s, a in zip(shape, arr.shape)):
         raise ValueError(f"{name}: expected shape {expected}, got {arr.shape}")
-    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
-        raise ValueError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+            or arr.dtype == bool):
+        raise ValueError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
     if arr.size == 0:
         raise ValueError(f"{name}: expected a non-empty array of shape {expected}, got {arr.shape}")
     # Finite before the cast, and after it: a float64 value can overflow float32.
@@ -864,10 +886,9 @@ def _as_finite(name, value, shape, dtype, what="values", bounds=None):
 
 def _check_inputs(params, cfg, x, u, noise):
     """Validate everything a forward pass takes; returns x, u, noise cast to cfg.dtype."""
-    if not isinstance(cfg, Config):
-        raise ValueError(f"cfg: expected a mse2c.Config, got {type(cfg).__name__}")
+    _check_config(cfg)
     dtype = np.dtype(cfg.dtype)
-    specs = param_shapes(cfg)
+    specs = param_specs(cfg)
     if not isinstance(params, dict) or set(params) != set(specs):
         got = sorted(params) if isinstance(params, dict) else type(params).__name__
         raise ValueError(f"params: expected the keys of init_params(cfg), {sorted(specs)}, "
@@ -878,6 +899,9 @@ def _check_inputs(params, cfg, x, u, noise):
             got = (p.shape, p.dtype) if isinstance(p, np.ndarray) else type(p).__name__
             raise ValueError(f"params[{name!r}]: expected an array of shape {shape} and dtype "
                              f"{dtype}, got {got}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"params[{name!r}]: expected finite values, got "
+                             f"{np.sum(~np.isfinite(p))} non-finite entries")
     K = cfg.K
     x = _as_finite("x", x, ("N", K + 1, cfg.x_dim), dtype, "pixel values", bounds=(0, 1))
     N = x.shape[0]
@@ -898,29 +922,35 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     """Compare analytic gradients with centred differences, entry by entry, in float64.
 
     f: params -> float, the loss; params: dict of float64 arrays (perturbed in place and
-    restored); grads: the analytic gradients, same keys and shapes; h: the step.
+    restored); grads: the analytic gradients, same keys and shapes; h > 0: the step;
+    keys: the names to check (default: all).
     -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
 
     The error of each entry is measured against the largest gradient of its tensor, not
     against the entry itself: an entry near zero has a relative error of order
     round-off / h whatever the code, so entrywise ratios would test the arithmetic."""
+    if not (isinstance(h, (float, np.floating)) and h > 0):
+        raise ValueError(f"h: expected a positive float, got {h!r}")
+    keys = list(params) if keys is None else keys
+    if isinstance(keys, str) or not set(keys) <= set(params) & set(grads):
+        raise ValueError(f"keys: expected a list of names present in params and grads, "
+                         f"got {keys!r}")
     errors = {}
-    for key in (params if keys is None else keys):
-        p = params[key]
-        if p.dtype != np.float64:
-            raise ValueError(f"params[{key!r}]: expected float64 for a gradient check, "
-                             f"got {p.dtype}")
-        flat = p.reshape(-1)
-        numeric = np.empty(flat.size)
-        for i in range(flat.size):
-            old = flat[i]
-            flat[i] = old + h
+    for key in keys:
+        p, analytic = params[key], np.asarray(grads[key], dtype=np.float64)
+        if p.dtype != np.float64 or analytic.shape != p.shape:
+            raise ValueError(f"params[{key!r}], grads[{key!r}]: expected float64 parameters "
+                             f"and a gradient of the same shape, got {p.dtype} {p.shape} and "
+                             f"{analytic.shape}")
+        numeric = np.empty(p.shape)
+        for index in np.ndindex(p.shape):
+            old = p[index]
+            p[index] = old + h
             up = f(params)
-            flat[i] = old - h
+            p[index] = old - h
             down = f(params)
-            flat[i] = old
-            numeric[i] = (up - down) / (2 * h)
-        analytic = np.asarray(grads[key], dtype=np.float64).reshape(-1)
+            p[index] = old
+            numeric[index] = (up - down) / (2 * h)
         scale = max(np.max(np.abs(analytic)), np.max(np.abs(numeric)))
         errors[key] = 0.0 if scale == 0 else float(np.max(np.abs(analytic - numeric)) / scale)
     return errors
@@ -936,7 +966,7 @@ def _matmul_flops(cfg, N):
     M, side = N * (cfg.K + 1), math.isqrt(cfg.x_dim)
     transition_rows = N * (cfg.K if cfg.transition == "nonlinear" else 1)
     flops = 0
-    for name, (shape, _) in param_shapes(cfg).items():
+    for name, (shape, _) in param_specs(cfg).items():
         if not name.endswith(".W"):
             continue
         uses = transition_rows if name.startswith("trans") else M
@@ -945,11 +975,13 @@ def _matmul_flops(cfg, N):
         elif name.startswith("dec.deconv"):   # every input pixel of transposed conv i
             n = len(cfg.deconv_channels)
             uses *= (side // 2 ** (n - int(name[10:].split(".")[0]))) ** 2
-        flops += 3 * 2 * uses * math.prod(shape)
+        # The first encoder layer reads data: its backward computes dW only.
+        first = name == ("enc.conv0.W" if cfg.encoder == "conv" else "enc.0.W")
+        flops += (2 if first else 3) * 2 * uses * math.prod(shape)
     return flops
 
 
-def bench(N=128, K=5, repeats=10, seed=0):
+def bench(N=128, K=5, repeats=20, seed=0):
     """Milliseconds per loss_and_grads call, float32, for both decoders; prints a table."""
     rng = np.random.default_rng(seed)
     print(f"loss_and_grads, N={N}, K={K}, float32, best of {repeats} calls")
@@ -976,7 +1008,7 @@ def main(argv=None):
     b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
     b.add_argument("--N", type=int, default=128)
     b.add_argument("--K", type=int, default=5)
-    b.add_argument("--repeats", type=int, default=10)
+    b.add_argument("--repeats", type=int, default=20)
     args = parser.parse_args(argv)
     if args.command == "bench":
         bench(args.N, args.K, args.repeats)

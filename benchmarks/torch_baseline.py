@@ -8,8 +8,9 @@ environment:
 
 It builds the default Config (K = 5, locally-linear transition with a full A, Gershgorin
 stability, float32) for the mlp and deconv decoders from the same parameter dict as
-mse2c, checks that autograd's loss and gradients agree with mse2c.loss_and_grads, then
-prints milliseconds per forward + backward call (and with an Adam step) for N = 128.
+mse2c, prints how far autograd's loss and gradients are from mse2c.loss_and_grads (float32
+round-off is about 1e-6 relative), then milliseconds per forward + backward call, and with
+an Adam step, for N = 128.
 """
 
 import argparse
@@ -91,24 +92,27 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--N", type=int, default=128)
     parser.add_argument("--K", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=20)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     print(f"eager PyTorch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"N={args.N}, K={args.K}, float32, best of {args.repeats} calls")
-    print(f"{'decoder':>8} {'fwd+bwd ms':>11} {'+Adam ms':>9} {'max grad rel. diff vs mse2c':>28}")
+    print(f"{'decoder':>8} {'fwd+bwd ms':>11} {'+Adam ms':>9} {'loss rel. diff':>15} "
+          f"{'max grad rel. diff':>19}   (differences: against mse2c.loss_and_grads)")
     for decoder in mse2c.DECODERS:
         cfg = mse2c.Config(K=args.K, decoder=decoder)
         params = mse2c.init_params(cfg, rng)
         x = (rng.random((args.N, args.K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
         u = rng.uniform(-1, 1, (args.N, args.K, cfg.u_dim)).astype(np.float32)
         noise = mse2c.sample_noise(cfg, args.N, rng)
-        _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
+        loss, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
 
         p = {k: torch.tensor(v, requires_grad=True) for k, v in params.items()}
         tx, tu = torch.tensor(x), torch.tensor(u)
         te, tw = torch.tensor(noise["eps"]), torch.tensor(noise["w"])
-        total_loss(p, cfg, tx, tu, te, tw).backward()
+        torch_loss = total_loss(p, cfg, tx, tu, te, tw)
+        torch_loss.backward()
+        loss_diff = abs(float(torch_loss.detach()) - loss) / abs(loss)
         diff = max(float((p[k].grad - torch.tensor(grads[k])).abs().max()
                          / torch.tensor(grads[k]).abs().max().clamp(min=1e-30)) for k in p)
 
@@ -129,7 +133,7 @@ def main():
                 step(optimiser)
                 times.append(time.perf_counter() - start)
             timings.append(min(times) * 1e3)
-        print(f"{decoder:>8} {timings[0]:11.1f} {timings[1]:9.1f} {diff:28.2e}")
+        print(f"{decoder:>8} {timings[0]:11.1f} {timings[1]:9.1f} {loss_diff:15.2e} {diff:19.2e}")
 
 
 if __name__ == "__main__":

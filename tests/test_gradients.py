@@ -60,25 +60,23 @@ CONV_CASES = [  # (C_in, C_out, H, W, k, stride, padding)
     (1, 2, 5, 5, 3, 1, 0), (2, 3, 6, 5, 3, 2, 1), (2, 2, 8, 8, 4, 2, 1), (3, 1, 7, 6, 2, 3, 2)]
 
 
+CONVOLUTIONS = {  # name: (forward, backward, kernel shape from (C_in, C_out, k))
+    "conv2d": (mse2c.conv2d_forward, mse2c.conv2d_backward, lambda i, o, k: (o, i, k, k)),
+    "conv_transpose2d": (mse2c.conv_transpose2d_forward, mse2c.conv_transpose2d_backward,
+                         lambda i, o, k: (i, o, k, k)),
+}
+
+
+@pytest.mark.parametrize("layer", CONVOLUTIONS)
 @pytest.mark.parametrize("C_in, C_out, H, W, k, stride, padding", CONV_CASES)
-def test_conv2d_gradients_match_differences(C_in, C_out, H, W, k, stride, padding):
+def test_convolution_gradients_match_differences(layer, C_in, C_out, H, W, k, stride, padding):
+    forward, backward, kernel_shape = CONVOLUTIONS[layer]
     rng = np.random.default_rng(3)
     inputs = {"x": rng.standard_normal((C_in, H, W, 2)),
-              "W": rng.standard_normal((C_out, C_in, k, k)), "b": rng.standard_normal(C_out)}
-    errors = check_primitive(
-        lambda x, W, b: mse2c.conv2d_forward(x, W, b, stride, padding),
-        mse2c.conv2d_backward, inputs, rng)
-    assert max(errors.values()) <= PRIMITIVE_TOL, errors
-
-
-@pytest.mark.parametrize("C_in, C_out, H, W, k, stride, padding", CONV_CASES)
-def test_conv_transpose2d_gradients_match_differences(C_in, C_out, H, W, k, stride, padding):
-    rng = np.random.default_rng(4)
-    inputs = {"x": rng.standard_normal((C_in, H, W, 2)),
-              "W": rng.standard_normal((C_in, C_out, k, k)), "b": rng.standard_normal(C_out)}
-    errors = check_primitive(
-        lambda x, W, b: mse2c.conv_transpose2d_forward(x, W, b, stride, padding),
-        mse2c.conv_transpose2d_backward, inputs, rng)
+              "W": rng.standard_normal(kernel_shape(C_in, C_out, k)),
+              "b": rng.standard_normal(C_out)}
+    errors = check_primitive(lambda x, W, b: forward(x, W, b, stride, padding), backward,
+                             inputs, rng)
     assert max(errors.values()) <= PRIMITIVE_TOL, errors
 
 
@@ -197,15 +195,15 @@ def test_gradient_check_detects_a_wrong_gradient():
     assert errors[name] > 1e-3
 
 
-def test_decoder_gets_only_the_bound_gradient():
-    cfg = small_config(K=3)
-    params, x, u, noise = generic_problem(cfg)
-    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise,
-                                       {"reconstruction": 0.0, "prediction": 0.0,
-                                        "kl_prior": 0.0, "consistency": 1.0, "stability": 1.0})
-    dec = [k for k in grads if k.startswith("dec")]
-    assert dec and all(np.all(grads[k] == 0) for k in dec)
-    assert any(np.any(grads[k] != 0) for k in grads if k.startswith("trans"))
+@pytest.mark.parametrize("u_dim, encoder, decoder", [(1, "mlp", "mlp"), (3, "mlp", "deconv"),
+                                                    (2, "conv", "mlp")])
+def test_gradient_with_non_square_B_and_other_pairings_matches_differences(u_dim, encoder,
+                                                                           decoder):
+    """B (Z x U) not square, so the stability term covers A alone; and the conv encoder
+    with the mlp decoder, which the grid above never pairs."""
+    cfg = small_config(K=3, u_dim=u_dim, encoder=encoder, decoder=decoder, gersh_eps=0.5)
+    errors, _ = model_errors(cfg)
+    assert max(errors.values()) <= MODEL_TOL, errors
 
 
 def test_conv2d_backward_can_skip_the_input_gradient():

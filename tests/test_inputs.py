@@ -6,14 +6,11 @@ the error can only come from that thing.
 """
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import mse2c  # noqa: E402
+import mse2c
 
 SMALL = dict(K=2, x_dim=16, encoder_hidden=(5,), decoder_hidden=(5,), transition_hidden=(4,))
 N = 3
@@ -101,6 +98,13 @@ BAD_CALLS = [
     ("params_not_an_array", lambda a: replace(a, "params", replace(
         a["params"], "dec.0.b", a["params"]["dec.0.b"].tolist())),
      r"^params\['dec\.0\.b'\]: expected an array"),
+    ("params_nan", lambda a: replace(a, "params", replace(
+        a["params"], "trans.A.W", set_entry(a["params"]["trans.A.W"], (0, 0), np.nan))),
+     r"^params\['trans\.A\.W'\]: expected finite values, got 1 non-finite entries$"),
+    ("x_complex", lambda a: replace(a, "x", a["x"] + 0j),
+     r"^x: expected a real numeric array, got dtype complex128$"),
+    ("x_ragged", lambda a: replace(a, "x", [a["x"][0].tolist(), a["x"][1, :2].tolist()]),
+     r"^x: expected an array of shape \(N, 3, 16\), got"),
 ]
 
 
@@ -112,6 +116,45 @@ def test_bad_model_input_raises_value_error_naming_it(entry, name, breaks, messa
     getattr(mse2c, entry)(cfg=cfg, **args)                  # the unbroken call succeeds
     with pytest.raises(ValueError, match=message):
         getattr(mse2c, entry)(cfg=cfg, **breaks(args))
+
+
+@pytest.mark.parametrize("weights, message", [
+    ([("prediction", 0.0)], r"^weights: expected a dict of term -> float, got list$"),
+    ({"prediction": "0"}, r"^weights\['prediction'\]: expected a non-negative finite float"),
+    ({"consistency": math.nan}, r"^weights\['consistency'\]: expected a non-negative finite"),
+    ({"stability": -1.0}, r"^weights\['stability'\]: expected a non-negative finite"),
+], ids=["list", "string", "nan", "negative"])
+def test_bad_loss_weight_raises_value_error_naming_it(weights, message):
+    cfg = small_config()
+    with pytest.raises(ValueError, match=message):
+        mse2c.loss_and_grads(cfg=cfg, weights=weights, **valid_call(cfg))
+
+
+@pytest.mark.parametrize("entry", ["init_params", "sample_noise"])
+def test_non_config_raises_value_error_naming_cfg(entry):
+    args = (3,) if entry == "sample_noise" else ()
+    with pytest.raises(ValueError, match=r"^cfg: expected a mse2c.Config, got dict$"):
+        getattr(mse2c, entry)(dict(SMALL), *args, np.random.default_rng(0))
+
+
+def test_gradient_checker_rejects_bad_arguments():
+    params = {"a": np.zeros(3)}
+    f = lambda p: float(np.sum(p["a"] ** 2))  # noqa: E731
+    with pytest.raises(ValueError, match=r"grads\['a'\]: expected float64 .* same shape"):
+        mse2c.check_gradients(f, params, {"a": np.ones(1)})
+    with pytest.raises(ValueError, match=r"^h: expected a positive float, got 0$"):
+        mse2c.check_gradients(f, params, {"a": np.zeros(3)}, h=0)
+    with pytest.raises(ValueError, match=r"^keys: expected a list of names"):
+        mse2c.check_gradients(f, params, {"a": np.zeros(3)}, keys="a")
+
+
+def test_gradient_checker_perturbs_non_contiguous_parameters():
+    base = np.arange(12.0).reshape(3, 4)
+    params = {"a": base[:, ::2]}                       # a strided view of base
+    f = lambda p: float(np.sum(p["a"] ** 3))  # noqa: E731
+    errors = mse2c.check_gradients(f, params, {"a": 3 * params["a"] ** 2})
+    assert errors["a"] < 1e-9
+    np.testing.assert_array_equal(base, np.arange(12.0).reshape(3, 4))   # restored
 
 
 def test_unknown_loss_weight_raises_value_error_naming_weights():
@@ -143,8 +186,12 @@ BAD_CONFIGS = [
     ("K_float", dict(K=2.0), r"^K: expected a positive int, got 2\.0$"),
     ("K_bool", dict(K=True), r"^K: expected a positive int"),
     ("sigma_w_negative", dict(sigma_w=-0.1), r"^sigma_w: expected a positive finite"),
-    ("sigma_w_int", dict(sigma_w=1), r"^sigma_w: expected a positive finite Python float, "
-                                     r"got 1$"),
+    ("sigma_w_int", dict(sigma_w=1), r"^sigma_w: expected a positive finite float, got 1$"),
+    ("encoder_hidden_int", dict(encoder_hidden=5), r"^encoder_hidden: expected a tuple"),
+    ("transition_hidden_empty", dict(transition_hidden=()),
+     r"^transition_hidden: expected at least one width"),
+    ("conv_channels_empty", dict(encoder="conv", conv_channels=()),
+     r"^conv_channels: expected at least one width"),
     ("sigma_w_nan", dict(sigma_w=math.nan), r"^sigma_w:"),
     ("lambda_consistency_negative", dict(lambda_consistency=-0.25), r"^lambda_consistency:"),
     ("lambda_stability_negative", dict(lambda_stability=-1.0), r"^lambda_stability:"),
@@ -201,6 +248,21 @@ def test_float32_config_gives_float32_grads_and_python_float_loss_and_terms():
                           "consistency", "stability", "total"}
     assert all(type(v) is float for v in terms.values())
     assert loss == terms["total"]
+
+
+def test_numpy_scalar_hyper_parameters_keep_float32():
+    """np.float64 scalars would promote float32 arrays under NumPy 2: Config stores
+    Python floats, and every gradient keeps the parameters' dtype."""
+    cfg = small_config(dtype="float32", sigma_w=np.float64(0.3), gersh_eps=np.float64(0.01),
+                       lambda_consistency=np.float64(0.5), lambda_stability=np.float64(2.0))
+    assert all(type(getattr(cfg, name)) is float
+               for name in ("sigma_w", "gersh_eps", "lambda_consistency", "lambda_stability"))
+    loss, grads, _ = mse2c.loss_and_grads(cfg=cfg, **valid_call(cfg))
+    assert type(loss) is float
+    assert all(g.dtype == np.float32 for g in grads.values())
+    loss_X, dX = mse2c.stability_loss(np.ones((2, 2, 2), np.float32), "discrete",
+                                      np.float64(0.1))
+    assert loss_X.dtype == np.float32 and dX.dtype == np.float32
 
 
 @pytest.mark.parametrize("transition", ["locally_linear", "global", "nonlinear"])

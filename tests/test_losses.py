@@ -8,8 +8,6 @@ built constructively (never filtered), so every drawn example is a valid one.
 """
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,8 +15,7 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import integrate, special, stats
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import mse2c  # noqa: E402
+import mse2c
 
 F64 = np.float64
 KINDS = ("gershgorin", "discrete")
@@ -582,5 +579,5 @@ def test_every_loss_keeps_float32():
 
 @pytest.mark.parametrize("eps", [0.0, -1e-3, 1])
 def test_stability_rejects_a_non_positive_or_non_float_eps(eps):
-    with pytest.raises(ValueError, match=r"^eps: expected a positive Python float"):
+    with pytest.raises(ValueError, match=r"^eps: expected a positive float"):
         mse2c.stability_loss(np.zeros((1, 2, 2)), "gershgorin", eps)

@@ -102,9 +102,12 @@ def gersh_loop(X, eps):
                for i in range(len(X)))
 
 
-def test_K1_loss_is_the_E2C_loss():
-    """E2C (Watter et al. 2015) written out for one transition, sample by sample."""
-    cfg = small_config(K=1, lambda_consistency=0.7, lambda_stability=0.3, gersh_eps=0.2)
+@pytest.mark.parametrize("stability", ["none", "gershgorin"])
+def test_K1_loss_is_the_E2C_loss(stability):
+    """E2C (Watter et al. 2015) written out for one transition, sample by sample: exactly
+    E2C with stability="none", E2C plus the paper's Gershgorin term by default."""
+    cfg = small_config(K=1, stability=stability, lambda_consistency=0.7,
+                       lambda_stability=0.3, gersh_eps=0.2)
     params, x, u, noise = generic_problem(cfg, N=4)
     total, terms = mse2c.loss(params, cfg, x, u, noise)
     out = mse2c.forward(params, cfg, x, u, noise)
@@ -122,14 +125,28 @@ def test_K1_loss_is_the_E2C_loss():
         cons.append(full_kl(A @ mu0 + B @ u[n, 0] + o,
                             A @ np.diag(var0) @ A.T + cfg.sigma_w ** 2 * np.eye(2),
                             mu1, np.diag(var1)))
-        stab.append(gersh_loop(A, 0.2) + gersh_loop(B, 0.2))
+        stab.append(gersh_loop(A, 0.2) + gersh_loop(B, 0.2) if stability != "none" else 0.0)
     expected = {"reconstruction": np.mean(rec), "prediction": np.mean(pred),
                 "kl_prior": np.mean(kl), "consistency": np.mean(cons), "stability": np.mean(stab)}
     for name, value in expected.items():
-        assert terms[name] == pytest.approx(value, rel=1e-10), name
+        assert terms[name] == pytest.approx(value, rel=1e-10, abs=1e-300), name
     assert total == pytest.approx(expected["reconstruction"] + expected["prediction"]
                                   + expected["kl_prior"] + 0.7 * expected["consistency"]
                                   + 0.3 * expected["stability"], rel=1e-10)
+    assert (expected["stability"] > 0) == (stability != "none")
+
+
+def test_decoder_gradient_is_the_bound_gradient_alone():
+    """theta gets only L_upper's gradient: changing lambda_1, lambda_2 leaves it as it is,
+    while the encoder's gradient changes."""
+    cfg = small_config(K=3, gersh_eps=0.5)
+    params, x, u, noise = generic_problem(cfg)
+    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
+    _, other, _ = mse2c.loss_and_grads(params, cfg, x, u, noise,
+                                       {"consistency": 5.0, "stability": 3.0})
+    dec = [k for k in grads if k.startswith("dec")]
+    assert dec and all(np.array_equal(grads[k], other[k]) for k in dec)
+    assert not np.allclose(grads["enc.0.W"], other["enc.0.W"])
 
 
 def test_global_transition_is_one_free_A_B_o_for_every_sample():

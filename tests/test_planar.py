@@ -6,7 +6,6 @@ alone (sets of pixel coordinates and brute-force distances), not from planar's m
 
 import functools
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -20,8 +19,6 @@ import pytest  # noqa: E402
 from hypothesis import given, settings, strategies as st  # noqa: E402
 from scipy import stats  # noqa: E402
 
-# The repository root, so that `pytest` run from any directory imports this planar.py.
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import planar  # noqa: E402
 
 S = 40

@@ -473,6 +473,8 @@ def load_dataset(n, K, seed, cache_dir="data", test_fraction=0.25, dtype=np.floa
     _check_count(K, "K", 0)
     _check_count(seed, "seed", 0)
     dtype = _float_dtype(dtype)
+    if isinstance(test_fraction, bool) or not isinstance(test_fraction, (float, int, np.floating)):
+        raise ValueError(f"test_fraction must be a float in (0, 1); got {test_fraction!r}")
     n_test = round(n * test_fraction) if 0 < test_fraction < 1 else 0
     if not 0 < n_test < n:
         raise ValueError(f"test_fraction must be in (0, 1) and leave both splits non-empty "
@@ -574,7 +576,14 @@ def plot_trajectory(pos, u, x=None, axes=None):
         raise ValueError(f"pos must have shape (K+1, 2); got shape {pos.shape}")
     K = len(pos) - 1
     u = _as_actions(u, (K, 2))
-    images = render(pos) if x is None else np.asarray(x).reshape(K + 1, IMAGE_SIZE, IMAGE_SIZE)
+    if x is None:
+        images = render(pos)
+    else:
+        images = np.asarray(x)
+        if images.shape not in ((K + 1, PIXELS), (K + 1, IMAGE_SIZE, IMAGE_SIZE)):
+            raise ValueError(f"x must have shape ({K + 1}, {PIXELS}) or ({K + 1}, {IMAGE_SIZE}, "
+                             f"{IMAGE_SIZE}) to match pos; got shape {images.shape}")
+        images = images.reshape(K + 1, IMAGE_SIZE, IMAGE_SIZE)
     if axes is None:
         _, axes = plt.subplots(1, K + 1, figsize=(1.6 * (K + 1), 2.0), squeeze=False)
     axes = np.ravel(axes)

@@ -517,7 +517,7 @@ def test_a_cached_dataset_comes_back_in_the_requested_dtype(tmp_path):
     assert_same_dataset(data, again)
 
 
-@pytest.mark.parametrize("test_fraction", [0.0, 1.0, -0.1, 0.001])
+@pytest.mark.parametrize("test_fraction", [0.0, 1.0, -0.1, 0.001, "0.25", True])
 def test_load_dataset_rejects_test_fractions_that_empty_a_split(tmp_path, test_fraction):
     with pytest.raises(ValueError, match="test_fraction"):
         planar.load_dataset(40, 3, 1, cache_dir=tmp_path, test_fraction=test_fraction)
@@ -581,3 +581,5 @@ def test_plot_trajectory_shows_given_images_in_given_axes():
     assert all(np.asarray(ax.images[0].get_array()).max() == 0 for ax in axes[1])
     with pytest.raises(ValueError, match="axes must hold K\\+1 = 3"):
         planar.plot_trajectory(pos[0], u[0], axes=axes[0, :2])
+    with pytest.raises(ValueError, match=r"x must have shape \(3, 1600\) or \(3, 40, 40\)"):
+        planar.plot_trajectory(pos[0], u[0], x=np.zeros((2, S * S)))

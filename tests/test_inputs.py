@@ -5,19 +5,21 @@ Every case starts from one valid call on a small model and breaks exactly one th
 the error can only come from that thing.
 """
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 import mse2c
+from helpers import small_config as helpers_small_config
 
-SMALL = dict(K=2, x_dim=16, encoder_hidden=(5,), decoder_hidden=(5,), transition_hidden=(4,))
 N = 3
 
 
 def small_config(**overrides):
-    return mse2c.Config(**{**SMALL, "dtype": "float64", **overrides})
+    """The shared small model at K = 2: the messages below quote its shapes."""
+    return helpers_small_config(**{"K": 2, **overrides})
 
 
 def valid_call(cfg, seed=0):
@@ -134,7 +136,8 @@ def test_bad_loss_weight_raises_value_error_naming_it(weights, message):
 def test_non_config_raises_value_error_naming_cfg(entry):
     args = (3,) if entry == "sample_noise" else ()
     with pytest.raises(ValueError, match=r"^cfg: expected a mse2c.Config, got dict$"):
-        getattr(mse2c, entry)(dict(SMALL), *args, np.random.default_rng(0))
+        getattr(mse2c, entry)(dataclasses.asdict(small_config()), *args,
+                              np.random.default_rng(0))
 
 
 def test_gradient_checker_rejects_bad_arguments():
@@ -200,7 +203,8 @@ BAD_CONFIGS = [
     ("deconv_side_not_divisible", dict(decoder="deconv", x_dim=36, deconv_channels=(8, 4)),
      r"^x_dim: decoder='deconv' needs a square image whose side is divisible by 2\^2, "
      r"got x_dim=36$"),
-    ("deconv_side_not_divisible_default_channels", dict(decoder="deconv", x_dim=144),
+    ("deconv_side_not_divisible_three_layers",
+     dict(decoder="deconv", x_dim=144, deconv_channels=(8, 4, 2)),
      r"^x_dim: .*2\^3, got x_dim=144$"),
 ]
 

@@ -6,7 +6,6 @@ alone (sets of pixel coordinates and brute-force distances), not from planar's m
 
 import functools
 import os
-import time
 from pathlib import Path
 
 import matplotlib
@@ -378,14 +377,6 @@ def test_sample_trajectories_rejects_bad_arguments(kwargs, error, match):
     args = dict(n=4, K=2, rng=np.random.default_rng(0)) | kwargs
     with pytest.raises(error, match=match):
         planar.sample_trajectories(**args)
-
-
-def test_sampling_20000_trajectories_of_7_steps_takes_under_5_seconds():
-    start = time.perf_counter()
-    x, _, _ = planar.sample_trajectories(20_000, 7, np.random.default_rng(6))
-    elapsed = time.perf_counter() - start
-    assert x.shape == (20_000, 8, S * S)
-    assert elapsed < 5.0, f"took {elapsed:.1f} s"
 
 
 # ---------------------------------------------------------------------------

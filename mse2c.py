@@ -276,12 +276,14 @@ def bernoulli_nll(logits, x):
     tanh never divides by zero. The temporaries are updated in place: this runs on every
     pixel of every frame and is the largest elementwise cost of a step.
     logits, x (..., D) -> nll (...), dlogits (..., D)."""
-    softplus = np.abs(logits)
-    np.negative(softplus, out=softplus)
-    np.exp(softplus, out=softplus)
-    np.log1p(softplus, out=softplus)
-    softplus += np.maximum(logits, 0)
-    nll = np.sum(softplus, axis=-1) - np.einsum("...d,...d->...", x, logits)
+    abs_logits = np.abs(logits)
+    # sum max(l, 0) = (sum l + sum |l|) / 2: no array for max(l, 0).
+    nll = 0.5 * (np.sum(logits, axis=-1) + np.sum(abs_logits, axis=-1)) \
+        - np.einsum("...d,...d->...", x, logits)
+    tail = np.negative(abs_logits, out=abs_logits)
+    np.exp(tail, out=tail)
+    np.log1p(tail, out=tail)                            # log1p(exp(-|l|))
+    nll += np.sum(tail, axis=-1)
     dlogits = np.multiply(logits, 0.5)                  # sigmoid(l) - x, eq. (5)'s gradient
     np.tanh(dlogits, out=dlogits)
     dlogits *= 0.5
@@ -871,16 +873,18 @@ def _as_finite(name, value, shape, dtype, what="values", bounds=None):
     if arr.size == 0:
         raise ValueError(f"{name}: expected a non-empty array of shape {expected}, got {arr.shape}")
     # Finite before the cast, and after it: a float64 value can overflow float32.
+    # min and max are NaN or infinite exactly when some entry is: two passes, not three.
     cast = arr.astype(dtype, copy=False)
     for candidate, where in ((arr, ""), (cast, f" as {dtype}")):
-        if not np.all(np.isfinite(candidate)):
+        low, high = candidate.min(), candidate.max()
+        if not (np.isfinite(low) and np.isfinite(high)):
             raise ValueError(f"{name}: expected finite values, got "
                              f"{np.sum(~np.isfinite(candidate))} non-finite entries{where}")
+        if bounds is not None and not (bounds[0] <= low and high <= bounds[1]):
+            raise ValueError(f"{name}: expected {what} in [{bounds[0]}, {bounds[1]}], got "
+                             f"range [{low}, {high}]")
         if cast is arr:
             break
-    if bounds is not None and not (bounds[0] <= arr.min() and arr.max() <= bounds[1]):
-        raise ValueError(f"{name}: expected {what} in [{bounds[0]}, {bounds[1]}], got range "
-                         f"[{arr.min()}, {arr.max()}]")
     return cast
 
 

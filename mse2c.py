@@ -116,15 +116,9 @@ class Config:
                     for v in value)):
                 raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
             object.__setattr__(self, name, tuple(int(v) for v in value))
-        for name, low in (("sigma_w", "positive"), ("gersh_eps", "positive"),
-                          ("lambda_consistency", "non-negative"),
-                          ("lambda_stability", "non-negative")):
-            value = getattr(self, name)
-            if not (isinstance(value, (float, np.floating)) and math.isfinite(value)
-                    and (value > 0.0 if low == "positive" else value >= 0.0)):
-                raise ValueError(f"{name}: expected a {low} finite float, got {value!r}")
-            # A NumPy float64 scalar would promote float32 arrays; a Python float does not.
-            object.__setattr__(self, name, float(value))
+        for name, zero_ok in (("sigma_w", False), ("gersh_eps", False),
+                              ("lambda_consistency", True), ("lambda_stability", True)):
+            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
         for name, needed in (("transition_hidden", self.transition != "global"),
                              ("conv_channels", self.encoder == "conv"),
                              ("deconv_channels", self.decoder == "deconv")):
@@ -139,6 +133,16 @@ class Config:
             _map_side(self.x_dim, len(self.conv_channels), "encoder='conv'")
         if self.decoder == "deconv":
             _map_side(self.x_dim, len(self.deconv_channels), "decoder='deconv'")
+
+
+def _as_float(name, value, zero_ok=False):
+    """A positive (or, with zero_ok, non-negative) finite float as a Python float: a NumPy
+    float64 scalar would promote float32 arrays, a Python float does not."""
+    if not (isinstance(value, (float, np.floating)) and math.isfinite(value)
+            and (value >= 0.0 if zero_ok else value > 0.0)):
+        raise ValueError(f"{name}: expected a {'non-negative' if zero_ok else 'positive'} "
+                         f"finite float, got {value!r}")
+    return float(value)
 
 
 def _map_side(x_dim, n_halvings, who="the model"):
@@ -341,9 +345,7 @@ def stability_loss(X, kind, eps):
     0) get subgradient 0."""
     if kind not in ("gershgorin", "discrete"):
         raise ValueError(f"kind: expected 'gershgorin' or 'discrete', got {kind!r}")
-    if not (isinstance(eps, (float, np.floating)) and eps > 0.0):
-        raise ValueError(f"eps: expected a positive float, got {eps!r}")
-    eps = float(eps)                      # a NumPy float64 would promote a float32 X
+    eps = _as_float("eps", eps)
     n = X.shape[-1]
     diag = np.diagonal(X, axis1=-2, axis2=-1)
     off_diag = np.sum(np.abs(X) * (1 - np.eye(n, dtype=X.dtype)), axis=-1)  # sum_{j!=i} |X_ij|
@@ -677,16 +679,15 @@ def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
     """Reverse of `nonlinear_rollout_forward`; f's gradients are summed over the K steps.
     -> dz (N, Z), the gradient at z_t."""
     Z = cfg.z_dim
-    total, dsample = {}, np.zeros_like(dz_hat[:, -1])
+    dsample = np.zeros_like(dz_hat[:, -1])
     for j in reversed(range(len(caches))):
         dsample = dsample + dz_hat[:, j]
         step = {}
         # z^_{t+j} = f(...) + sigma_w w_j: its gradient flows into the mean f(...) too.
         dinput = mlp_backward(dmu_hat[:, j] + dsample, caches[j], "trans", step)
-        for name, g in step.items():
-            total[name] = total[name] + g if name in total else g
+        for name, g in step.items():                  # f is shared by the K steps
+            grads[name] = grads[name] + g if name in grads else g
         dsample = dinput[:, :Z]                       # undoes the concatenation [z, a]
-    grads.update(total)
     return dsample
 
 
@@ -818,7 +819,7 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
     dlogits[:, 1:] *= scale["prediction"]
     dz_all = decoder_backward(dlogits.reshape(N * (K + 1), -1), dec_cache, cfg, grads)
     dz_all = dz_all.reshape(N, K + 1, Z)                               # z_t, then z^_{t+1..t+K}
-    dmu_prior, dlogvar_prior, _, _ = (scale["kl_prior"] * g for g in dkl_prior)         # (6)
+    dmu_prior, dlogvar_prior = (scale["kl_prior"] * g for g in dkl_prior[:2])           # (6)
     dmu_hat, dSigma_hat, dmu_next, dlogvar_next = (scale["consistency"] * g for g in dkl_cons)  # (7)
 
     if cfg.transition == "nonlinear":
@@ -933,8 +934,7 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     The error of each entry is measured against the largest gradient of its tensor, not
     against the entry itself: an entry near zero has a relative error of order
     round-off / h whatever the code, so entrywise ratios would test the arithmetic."""
-    if not (isinstance(h, (float, np.floating)) and h > 0):
-        raise ValueError(f"h: expected a positive float, got {h!r}")
+    h = _as_float("h", h)
     keys = list(params) if keys is None else keys
     if isinstance(keys, str) or not set(keys) <= set(params) & set(grads):
         raise ValueError(f"keys: expected a list of names present in params and grads, "

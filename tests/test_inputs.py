@@ -145,7 +145,7 @@ def test_gradient_checker_rejects_bad_arguments():
     f = lambda p: float(np.sum(p["a"] ** 2))  # noqa: E731
     with pytest.raises(ValueError, match=r"grads\['a'\]: expected float64 .* same shape"):
         mse2c.check_gradients(f, params, {"a": np.ones(1)})
-    with pytest.raises(ValueError, match=r"^h: expected a positive float, got 0$"):
+    with pytest.raises(ValueError, match=r"^h: expected a positive finite float, got 0$"):
         mse2c.check_gradients(f, params, {"a": np.zeros(3)}, h=0)
     with pytest.raises(ValueError, match=r"^keys: expected a list of names"):
         mse2c.check_gradients(f, params, {"a": np.zeros(3)}, keys="a")

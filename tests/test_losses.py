@@ -579,5 +579,5 @@ def test_every_loss_keeps_float32():
 
 @pytest.mark.parametrize("eps", [0.0, -1e-3, 1])
 def test_stability_rejects_a_non_positive_or_non_float_eps(eps):
-    with pytest.raises(ValueError, match=r"^eps: expected a positive float"):
+    with pytest.raises(ValueError, match=r"^eps: expected a positive finite float"):
         mse2c.stability_loss(np.zeros((1, 2, 2)), "gershgorin", eps)

@@ -95,6 +95,8 @@ class Config:
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"
+    decode_chunk: int | None = None         # images per decoder pass in the loss, speed only;
+                                            # None: 64 for deconv, all at once for mlp
 
     def __post_init__(self):
         for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS),
@@ -103,10 +105,13 @@ class Config:
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
-        for name in ("K", "z_dim", "u_dim", "x_dim"):
+        for name in ("K", "z_dim", "u_dim", "x_dim", "decode_chunk"):
             value = getattr(self, name)
+            if name == "decode_chunk" and value is None:    # the default: see decoder_nll
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+                none = " or None" if name == "decode_chunk" else ""
+                raise ValueError(f"{name}: expected a positive int{none}, got {value!r}")
             object.__setattr__(self, name, int(value))
         for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
                      "conv_channels", "deconv_channels"):
@@ -191,6 +196,15 @@ def relu_backward(dy, cache):
 # and its adjoint move is a run of M contiguous numbers: with the batch first, NumPy
 # would crawl along rows of H_out numbers, one call overhead each.
 
+def _pad(x, padding):
+    """x (C, H, W, M) with `padding` zeros around each map: -> (C, H + 2p, W + 2p, M).
+    The same as np.pad, without its per-call overhead, which shows at small batches."""
+    C, H, W, M = x.shape
+    xp = np.zeros((C, H + 2 * padding, W + 2 * padding, M), dtype=x.dtype)
+    xp[:, padding:padding + H, padding:padding + W] = x
+    return xp
+
+
 def _im2col(x, k, stride, H_out, W_out):
     """Every k x k window at the given stride, copied out of x through sliding_window_view.
     x (C, H, W, M) -> cols (C, k, k, H_out, W_out, M)."""
@@ -198,15 +212,28 @@ def _im2col(x, k, stride, H_out, W_out):
     return np.ascontiguousarray(windows[:, :H_out, :W_out].transpose(0, 4, 5, 1, 2, 3))
 
 
-def _col2im(cols, stride, H, W):
-    """The adjoint of `_im2col`: add every window back where it came from.
-    cols (C, k, k, h, w, M) -> (C, H, W, M); one strided slice-add per kernel offset."""
-    C, k, _, h, w, M = cols.shape
-    out = np.zeros((C, H, W, M), dtype=cols.dtype)
+def _span(i, stride, padding, n_windows, n):
+    """Window r at kernel offset i covers pixel r * stride + i - padding of a padded map.
+    -> (a slice of windows, the slice of pixels they cover inside 0:n), so that the
+    padding itself is never stored."""
+    r0 = max(0, -((i - padding) // stride))
+    r1 = min(n_windows, (n - 1 - i + padding) // stride + 1)
+    if r1 <= r0:
+        return slice(0, 0), slice(0, 0)
+    y0 = r0 * stride + i - padding
+    return slice(r0, r1), slice(y0, y0 + stride * (r1 - r0 - 1) + 1, stride)
+
+
+def _col2im(cols, stride, padding, out):
+    """The adjoint of `_im2col` of the zero-padded map: add every window back where it
+    came from, dropping what falls on the padding. One strided slice-add per offset.
+    cols (C, k, k, h, w, M), out (C, H, W, M) unpadded, added to in place and returned."""
+    _, k, _, h, w, _ = cols.shape
     for i in range(k):
+        windows_i, rows = _span(i, stride, padding, h, out.shape[1])
         for j in range(k):
-            out[:, i:i + stride * (h - 1) + 1:stride, j:j + stride * (w - 1) + 1:stride] \
-                += cols[:, i, j]
+            windows_j, columns = _span(j, stride, padding, w, out.shape[2])
+            out[:, rows, columns] += cols[:, i, j, windows_i, windows_j]
     return out
 
 
@@ -218,26 +245,26 @@ def conv2d_forward(x, W, b, stride=1, padding=0):
     C_in, H, Wd, M = x.shape
     C_out, _, k, _ = W.shape
     H_out, W_out = (H + 2 * padding - k) // stride + 1, (Wd + 2 * padding - k) // stride + 1
-    xp = np.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    cols = _im2col(xp, k, stride, H_out, W_out).reshape(C_in * k * k, -1)
+    cols = _im2col(_pad(x, padding), k, stride, H_out, W_out).reshape(C_in * k * k, -1)
     y = (W.reshape(C_out, -1) @ cols).reshape(C_out, H_out, W_out, M)
     y += b[:, None, None, None]
-    return y, (cols, W, xp.shape, stride, padding)
+    return y, (cols, W, x.shape, stride, padding)
 
 
 def conv2d_backward(dy, cache, need_dx=True):
     """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M) or None, dW (C_out, C_in, k, k),
     db (C_out,)."""
-    cols, W, padded_shape, stride, padding = cache
+    cols, W, x_shape, stride, padding = cache
     C_out, C_in, k, _ = W.shape
     _, H_out, W_out, M = dy.shape
     dy_flat = dy.reshape(C_out, -1)
-    dW = (dy_flat @ cols.T).reshape(W.shape)                          # undoes W @ cols
+    # (cols dy^T)^T, not dy cols^T: OpenBLAS runs this long, thin product up to 1.5x
+    # faster that way round. The transposed convolution's dW is taken the same way.
+    dW = (cols @ dy_flat.T).T.reshape(W.shape)                       # undoes W @ cols
     dx = None
     if need_dx:
         dcols = (W.reshape(C_out, -1).T @ dy_flat).reshape(C_in, k, k, H_out, W_out, M)
-        dxp = _col2im(dcols, stride, padded_shape[1], padded_shape[2])   # undoes _im2col
-        dx = dxp[:, padding:padded_shape[1] - padding, padding:padded_shape[2] - padding]
+        dx = _col2im(dcols, stride, padding, np.zeros(x_shape, dy.dtype))  # undoes _im2col
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
@@ -250,22 +277,20 @@ def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
     _, C_out, k, _ = W.shape
     x_flat = x.reshape(C_in, -1)
     cols = (W.reshape(C_in, -1).T @ x_flat).reshape(C_out, k, k, H, Wd, M)
-    full = _col2im(cols, stride, (H - 1) * stride + k, (Wd - 1) * stride + k)
-    y = full[:, padding:full.shape[1] - padding, padding:full.shape[2] - padding]
-    return y + b[:, None, None, None], (x_flat, W, full.shape, stride, padding)
+    y = np.empty((C_out, (H - 1) * stride + k - 2 * padding,
+                  (Wd - 1) * stride + k - 2 * padding, M), dtype=x.dtype)
+    y[...] = b[:, None, None, None]                # the patches are painted over the bias
+    return _col2im(cols, stride, padding, y), (x_flat, W, x.shape, stride, padding)
 
 
 def conv_transpose2d_backward(dy, cache):
     """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M), dW (C_in, C_out, k, k), db (C_out,)."""
-    x_flat, W, full_shape, stride, padding = cache
+    x_flat, W, x_shape, stride, padding = cache
     C_in, C_out, k, _ = W.shape
-    _, H_out, W_out, M = dy.shape
-    H, Wd = (full_shape[1] - k) // stride + 1, (full_shape[2] - k) // stride + 1
-    dfull = np.zeros(full_shape, dtype=dy.dtype)                 # undoes the crop
-    dfull[:, padding:padding + H_out, padding:padding + W_out] = dy
-    dcols = _im2col(dfull, k, stride, H, Wd).reshape(C_out * k * k, -1)   # undoes _col2im
-    dx = (W.reshape(C_in, -1) @ dcols).reshape(C_in, H, Wd, M)   # undoes W^T @ x
-    dW = (x_flat @ dcols.T).reshape(W.shape)                    # undoes W^T @ x, in W
+    dcols = _im2col(_pad(dy, padding), k, stride, x_shape[1], x_shape[2])  # undoes _col2im
+    dcols = dcols.reshape(C_out * k * k, -1)
+    dx = (W.reshape(C_in, -1) @ dcols).reshape(x_shape)            # undoes W^T @ x
+    dW = (dcols @ x_flat.T).T.reshape(W.shape)                     # undoes W^T @ x, in W
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
@@ -551,6 +576,37 @@ def decoder_backward(dlogits, cache, cfg, grads):
     return mlp_backward(dh, caches, "dec", grads)
 
 
+def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
+    """The Bernoulli term (5) of every image and, when `grads` is given, its backward pass
+    through the decoder, one chunk of cfg.decode_chunk images at a time.
+
+    A chunk's activations are still in cache when its backward pass runs, and its
+    temporaries are small enough for the allocator to reuse instead of handing them back
+    to the system and faulting them in again. The default chunk is 64 images for the
+    deconv decoder (measured fastest at N = 128, K = 5) and the whole batch for the mlp
+    one, whose matrix products run fastest on all rows at once.
+
+    z (M, Z), x (M, D); dnll (M,): d loss / d (each image's term), the weight over N
+    -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
+    chunk = cfg.decode_chunk
+    if chunk is None:
+        chunk = 64 if cfg.decoder == "deconv" else z.shape[0]
+    nll = np.empty(z.shape[0], dtype=z.dtype)
+    dz = None if grads is None else np.empty_like(z)
+    for start in range(0, z.shape[0], chunk):
+        rows = slice(start, start + chunk)
+        logits, cache = decoder_forward(params, cfg, z[rows])
+        nll[rows], dlogits = bernoulli_nll(logits, x[rows])
+        if grads is None:
+            continue
+        dlogits *= dnll[rows, None]
+        chunk_grads = {}
+        dz[rows] = decoder_backward(dlogits, cache, cfg, chunk_grads)
+        for name, g in chunk_grads.items():                  # summed over the chunks
+            grads[name] = grads[name] + g if name in grads else g
+    return nll, dz
+
+
 def transition_forward(params, cfg, z):
     """Q_psi's matrices at z_t: z (N, Z) -> A (N, Z, Z), B (N, Z, U), o (N, Z).
 
@@ -708,12 +764,15 @@ def _forward(params, cfg, x, u, noise):
         A, B, o, trans_cache = transition_forward(params, cfg, z)
         mu_hat, Sigma_hat, z_hat, roll_cache = linear_rollout_forward(
             A, B, o, mu[:, 0], std * std, z, u, noise["w"], cfg.sigma_w)
-    z_all = np.concatenate([z[:, None], z_hat], axis=1)                     # (N, K+1, Z)
-    logits, dec_cache = decoder_forward(params, cfg, z_all.reshape(N * (K + 1), Z))
     out = {"mu": mu, "logvar": logvar, "z": z, "A": A, "B": B, "o": o,
-           "mu_hat": mu_hat, "Sigma_hat": Sigma_hat, "z_hat": z_hat,
-           "logits": logits.reshape(N, K + 1, D)}
-    return out, (enc_cache, trans_cache, roll_cache, dec_cache, std)
+           "mu_hat": mu_hat, "Sigma_hat": Sigma_hat, "z_hat": z_hat}
+    return out, (enc_cache, trans_cache, roll_cache, std)
+
+
+def _decoded_latents(out):
+    """The latents the decoder scores, z_t then z^_{t+1..t+K}: -> (N (K+1), Z)."""
+    z_all = np.concatenate([out["z"][:, None], out["z_hat"]], axis=1)     # (N, K+1, Z)
+    return z_all.reshape(-1, z_all.shape[2])
 
 
 def forward(params, cfg, x, u, noise):
@@ -725,7 +784,10 @@ def forward(params, cfg, x, u, noise):
     nonlinear); "mu_hat" (N, K, Z) and "Sigma_hat" (N, K, Z, Z) the laws Q^j of (2), (3);
     "z_hat" (N, K, Z) the samples (4); "logits" (N, K+1, D) the decoder at z_t, z^_{t+1..t+K}."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    return _forward(params, cfg, x, u, noise)[0]
+    out = _forward(params, cfg, x, u, noise)[0]
+    logits, _ = decoder_forward(params, cfg, _decoded_latents(out))
+    out["logits"] = logits.reshape(x.shape)
+    return out
 
 
 def default_weights(cfg):
@@ -760,16 +822,16 @@ def _weights(cfg, weights):
     return weight
 
 
-def _loss_terms(cfg, out, x, weight):
-    """Every term per sample, each with the gradient of its per-sample value, and the
-    batch means as Python floats."""
+def _loss_terms(cfg, out, bce, weight):
+    """Every term per sample, with the gradient of each per-sample value but the Bernoulli
+    ones (`decoder_nll` backpropagates those itself), and the batch means as Python floats.
+    bce (N, K+1): the Bernoulli term (5) of s_t, then of s_{t+1..t+K}."""
     mu, logvar = out["mu"], out["logvar"]
-    bce, dlogits = bernoulli_nll(out["logits"], x)                    # (N, K+1)
     kl_prior, dkl_prior = kl_gaussian_diag(
         mu[:, 0], logvar[:, 0], np.zeros_like(mu[:, 0]), np.zeros_like(logvar[:, 0]))
     kl_cons, dkl_cons = kl_gaussian_full_diag(
         out["mu_hat"], out["Sigma_hat"], mu[:, 1:], logvar[:, 1:])   # (N, K)
-    stab, dstab = np.zeros(x.shape[0], dtype=x.dtype), {}
+    stab, dstab = np.zeros(bce.shape[0], dtype=bce.dtype), {}
     for name in _stability_matrices(cfg):
         loss_X, dstab[name] = stability_loss(out[name], cfg.stability, cfg.gersh_eps)
         stab = stab + loss_X
@@ -778,14 +840,16 @@ def _loss_terms(cfg, out, x, weight):
     terms = {name: float(np.mean(v)) for name, v in per_sample.items()}
     terms["upper"] = terms["reconstruction"] + terms["prediction"] + terms["kl_prior"]
     terms["total"] = sum(weight[name] * terms[name] for name in LOSS_TERMS)
-    return terms, (dlogits, dkl_prior, dkl_cons, dstab)
+    return terms, (dkl_prior, dkl_cons, dstab)
 
 
 def loss(params, cfg, x, u, noise, weights=None):
     """The loss alone, without the backward pass through the networks:
     -> (total, terms), as in `loss_and_grads`."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    terms, _ = _loss_terms(cfg, _forward(params, cfg, x, u, noise)[0], x, _weights(cfg, weights))
+    out = _forward(params, cfg, x, u, noise)[0]
+    bce, _ = decoder_nll(params, cfg, _decoded_latents(out), x.reshape(-1, cfg.x_dim))
+    terms, _ = _loss_terms(cfg, out, bce.reshape(x.shape[:2]), _weights(cfg, weights))
     return terms["total"], terms
 
 
@@ -808,16 +872,17 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
     "total"; unweighted term values, "total" the weighted sum)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     weight = _weights(cfg, weights)
-    out, (enc_cache, trans_cache, roll_cache, dec_cache, std) = _forward(params, cfg, x, u, noise)
-    terms, (dlogits, dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, x, weight)
+    out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise)
     N, K, Z = x.shape[0], cfg.K, cfg.z_dim
 
     # --- backward: the batch mean and the weights enter here, once ------------------
     scale = {name: weight[name] / N for name in LOSS_TERMS}
     grads = {}
-    dlogits[:, 0] *= scale["reconstruction"]
-    dlogits[:, 1:] *= scale["prediction"]
-    dz_all = decoder_backward(dlogits.reshape(N * (K + 1), -1), dec_cache, cfg, grads)
+    dbce = np.empty((N, K + 1), dtype=x.dtype)       # d loss / d (each image's term (5))
+    dbce[:, 0], dbce[:, 1:] = scale["reconstruction"], scale["prediction"]
+    bce, dz_all = decoder_nll(params, cfg, _decoded_latents(out), x.reshape(-1, cfg.x_dim),
+                              dbce.ravel(), grads)
+    terms, (dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, bce.reshape(N, K + 1), weight)
     dz_all = dz_all.reshape(N, K + 1, Z)                               # z_t, then z^_{t+1..t+K}
     dmu_prior, dlogvar_prior = (scale["kl_prior"] * g for g in dkl_prior[:2])           # (6)
     dmu_hat, dSigma_hat, dmu_next, dlogvar_next = (scale["consistency"] * g for g in dkl_cons)  # (7)

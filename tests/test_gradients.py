@@ -7,6 +7,8 @@ import itertools
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 import mse2c
 from helpers import generic_problem, small_config
@@ -75,6 +77,26 @@ def test_convolution_gradients_match_differences(layer, C_in, C_out, H, W, k, st
     inputs = {"x": rng.standard_normal((C_in, H, W, 2)),
               "W": rng.standard_normal(kernel_shape(C_in, C_out, k)),
               "b": rng.standard_normal(C_out)}
+    errors = check_primitive(lambda x, W, b: forward(x, W, b, stride, padding), backward,
+                             inputs, rng)
+    assert max(errors.values()) <= PRIMITIVE_TOL, errors
+
+
+@settings(max_examples=60, deadline=None)
+@given(layer=st.sampled_from(sorted(CONVOLUTIONS)), H=st.integers(1, 6), W=st.integers(1, 6),
+       k=st.integers(1, 7), stride=st.integers(1, 3), padding=st.integers(0, 4),
+       seed=st.integers(0, 2 ** 32 - 1))
+def test_convolution_gradients_hold_for_every_small_geometry(layer, H, W, k, stride,
+                                                             padding, seed):
+    """Tiny maps, big padding, strides wider than the kernel: kernel offsets that cover
+    no pixel, or only padding, are where slice arithmetic goes wrong."""
+    forward, backward, kernel_shape = CONVOLUTIONS[layer]
+    out_sides = [(n + 2 * padding - k) // stride + 1 if layer == "conv2d"
+                 else (n - 1) * stride + k - 2 * padding for n in (H, W)]
+    assume(min(out_sides) >= 1)
+    rng = np.random.default_rng(seed)
+    inputs = {"x": rng.standard_normal((2, H, W, 2)),
+              "W": rng.standard_normal(kernel_shape(2, 3, k)), "b": rng.standard_normal(3)}
     errors = check_primitive(lambda x, W, b: forward(x, W, b, stride, padding), backward,
                              inputs, rng)
     assert max(errors.values()) <= PRIMITIVE_TOL, errors

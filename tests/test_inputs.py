@@ -188,6 +188,7 @@ BAD_CONFIGS = [
     ("K_zero", dict(K=0), r"^K: expected a positive int, got 0$"),
     ("K_float", dict(K=2.0), r"^K: expected a positive int, got 2\.0$"),
     ("K_bool", dict(K=True), r"^K: expected a positive int"),
+    ("decode_chunk_zero", dict(decode_chunk=0), r"^decode_chunk: expected a positive int or None, got 0$"),
     ("sigma_w_negative", dict(sigma_w=-0.1), r"^sigma_w: expected a positive finite"),
     ("sigma_w_int", dict(sigma_w=1), r"^sigma_w: expected a positive finite float, got 1$"),
     ("encoder_hidden_int", dict(encoder_hidden=5), r"^encoder_hidden: expected a tuple"),

@@ -136,6 +136,27 @@ def test_K1_loss_is_the_E2C_loss(stability):
     assert (expected["stability"] > 0) == (stability != "none")
 
 
+@pytest.mark.parametrize("decoder", mse2c.DECODERS)
+def test_decoding_in_chunks_changes_no_number(decoder):
+    """decode_chunk is a speed knob: one image per decoder pass, a ragged last chunk
+    and the whole batch at once give the same loss, terms and gradients."""
+    results = []
+    for chunk in (1, 4, 1000):
+        cfg = small_config(K=2, decoder=decoder, decode_chunk=chunk)
+        params, x, u, noise = generic_problem(cfg, N=5)
+        results.append((mse2c.loss_and_grads(params, cfg, x, u, noise),
+                        mse2c.loss(params, cfg, x, u, noise)))
+    (total, grads, terms), (value, value_terms) = results[-1]
+    assert value == pytest.approx(total, rel=1e-13) and value_terms == pytest.approx(terms)
+    for (other_total, other_grads, other_terms), (other_value, _) in results[:-1]:
+        assert other_total == pytest.approx(total, rel=1e-13)
+        assert other_value == pytest.approx(value, rel=1e-13)
+        assert other_terms == pytest.approx(terms, rel=1e-13)
+        for name in grads:
+            np.testing.assert_allclose(other_grads[name], grads[name], rtol=1e-11,
+                                       atol=1e-13, err_msg=name)
+
+
 def test_decoder_gradient_is_the_bound_gradient_alone():
     """theta gets only L_upper's gradient: changing lambda_1, lambda_2 leaves it as it is,
     while the encoder's gradient changes."""

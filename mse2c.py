@@ -105,14 +105,11 @@ class Config:
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
-        for name in ("K", "z_dim", "u_dim", "x_dim", "decode_chunk"):
-            value = getattr(self, name)
-            if name == "decode_chunk" and value is None:    # the default: see decoder_nll
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                none = " or None" if name == "decode_chunk" else ""
-                raise ValueError(f"{name}: expected a positive int{none}, got {value!r}")
-            object.__setattr__(self, name, int(value))
+        for name in ("K", "z_dim", "u_dim", "x_dim"):
+            object.__setattr__(self, name, _as_positive_int(name, getattr(self, name)))
+        if self.decode_chunk is not None:                   # None: see decoder_nll
+            object.__setattr__(self, "decode_chunk",
+                               _as_positive_int("decode_chunk", self.decode_chunk, " or None"))
         for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
                      "conv_channels", "deconv_channels"):
             value = getattr(self, name)
@@ -138,6 +135,13 @@ class Config:
             _map_side(self.x_dim, len(self.conv_channels), "encoder='conv'")
         if self.decoder == "deconv":
             _map_side(self.x_dim, len(self.deconv_channels), "decoder='deconv'")
+
+
+def _as_positive_int(name, value, or_else=""):
+    """value as a Python int >= 1, or a ValueError naming the field."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}: expected a positive int{or_else}, got {value!r}")
+    return int(value)
 
 
 def _as_float(name, value, zero_ok=False):
@@ -213,9 +217,10 @@ def _im2col(x, k, stride, H_out, W_out):
 
 
 def _span(i, stride, padding, n_windows, n):
-    """Window r at kernel offset i covers pixel r * stride + i - padding of a padded map.
-    -> (a slice of windows, the slice of pixels they cover inside 0:n), so that the
-    padding itself is never stored."""
+    """Along one axis, window r's kernel offset i sits on pixel r * stride + i - padding of
+    the unpadded map, whose side is n; there are n_windows windows.
+    -> (the slice of windows whose offset i lands inside 0:n, the slice of pixels they
+    land on), so that the padding itself is never stored."""
     r0 = max(0, -((i - padding) // stride))
     r1 = min(n_windows, (n - 1 - i + padding) // stride + 1)
     if r1 <= r0:
@@ -229,10 +234,10 @@ def _col2im(cols, stride, padding, out):
     came from, dropping what falls on the padding. One strided slice-add per offset.
     cols (C, k, k, h, w, M), out (C, H, W, M) unpadded, added to in place and returned."""
     _, k, _, h, w, _ = cols.shape
+    column_spans = [_span(j, stride, padding, w, out.shape[2]) for j in range(k)]
     for i in range(k):
         windows_i, rows = _span(i, stride, padding, h, out.shape[1])
-        for j in range(k):
-            windows_j, columns = _span(j, stride, padding, w, out.shape[2])
+        for j, (windows_j, columns) in enumerate(column_spans):
             out[:, rows, columns] += cols[:, i, j, windows_i, windows_j]
     return out
 
@@ -264,7 +269,7 @@ def conv2d_backward(dy, cache, need_dx=True):
     dx = None
     if need_dx:
         dcols = (W.reshape(C_out, -1).T @ dy_flat).reshape(C_in, k, k, H_out, W_out, M)
-        dx = _col2im(dcols, stride, padding, np.zeros(x_shape, dy.dtype))  # undoes _im2col
+        dx = _col2im(dcols, stride, padding, np.zeros(x_shape, dy.dtype))  # undoes _im2col, _pad
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
@@ -279,7 +284,7 @@ def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
     cols = (W.reshape(C_in, -1).T @ x_flat).reshape(C_out, k, k, H, Wd, M)
     y = np.empty((C_out, (H - 1) * stride + k - 2 * padding,
                   (Wd - 1) * stride + k - 2 * padding, M), dtype=x.dtype)
-    y[...] = b[:, None, None, None]                # the patches are painted over the bias
+    y[...] = b[:, None, None, None]                # the patches are added onto the bias
     return _col2im(cols, stride, padding, y), (x_flat, W, x.shape, stride, padding)
 
 
@@ -287,8 +292,8 @@ def conv_transpose2d_backward(dy, cache):
     """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M), dW (C_in, C_out, k, k), db (C_out,)."""
     x_flat, W, x_shape, stride, padding = cache
     C_in, C_out, k, _ = W.shape
-    dcols = _im2col(_pad(dy, padding), k, stride, x_shape[1], x_shape[2])  # undoes _col2im
-    dcols = dcols.reshape(C_out * k * k, -1)
+    dcols = _im2col(_pad(dy, padding), k, stride, x_shape[1], x_shape[2])  # undoes _col2im,
+    dcols = dcols.reshape(C_out * k * k, -1)                      # and its dropped padding
     dx = (W.reshape(C_in, -1) @ dcols).reshape(x_shape)            # undoes W^T @ x
     dW = (dcols @ x_flat.T).T.reshape(W.shape)                     # undoes W^T @ x, in W
     return dx, dW, dy.sum(axis=(1, 2, 3))
@@ -586,8 +591,8 @@ def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
     deconv decoder (measured fastest at N = 128, K = 5) and the whole batch for the mlp
     one, whose matrix products run fastest on all rows at once.
 
-    z (M, Z), x (M, D); dnll (M,): d loss / d (each image's term), the weight over N
-    -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
+    z (M, Z), x (M, D); dnll (M,), needed with grads: d loss / d (each image's term), the
+    weight over N -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
     chunk = cfg.decode_chunk
     if chunk is None:
         chunk = 64 if cfg.decoder == "deconv" else z.shape[0]
@@ -603,7 +608,10 @@ def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
         chunk_grads = {}
         dz[rows] = decoder_backward(dlogits, cache, cfg, chunk_grads)
         for name, g in chunk_grads.items():                  # summed over the chunks
-            grads[name] = grads[name] + g if name in grads else g
+            if name in grads:
+                grads[name] += g
+            else:
+                grads[name] = g
     return nll, dz
 
 
@@ -750,7 +758,8 @@ def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
 # --- forward and loss ---------------------------------------------------------
 
 def _forward(params, cfg, x, u, noise):
-    """The whole model, keeping what backward needs. Inputs are already checked."""
+    """Everything but the decoder (see `decoder_nll` and `forward`), keeping what
+    backward needs. Inputs are already checked."""
     N, K, Z, D = x.shape[0], cfg.K, cfg.z_dim, cfg.x_dim
     mu, logvar, enc_cache = encoder_forward(params, cfg, x.reshape(N * (K + 1), D))
     mu, logvar = mu.reshape(N, K + 1, Z), logvar.reshape(N, K + 1, Z)

@@ -82,18 +82,48 @@ def test_convolution_gradients_match_differences(layer, C_in, C_out, H, W, k, st
     assert max(errors.values()) <= PRIMITIVE_TOL, errors
 
 
+def output_sides(layer, H, W, k, stride, padding):
+    if layer == "conv2d":
+        return [(n + 2 * padding - k) // stride + 1 for n in (H, W)]
+    return [(n - 1) * stride + k - 2 * padding for n in (H, W)]
+
+
+SMALL_GEOMETRIES = [g for g in itertools.product(range(1, 7), range(1, 7), range(1, 8),
+                                                  range(1, 4), range(5))]   # H, W, k, s, p
+
+
+@pytest.mark.parametrize("layer", CONVOLUTIONS)
+def test_input_gradient_is_the_adjoint_of_the_forward_pass_on_every_small_geometry(layer):
+    """<forward(x), dy> = <x, backward(dy)[dx]> with no bias, exhaustively over maps of
+    1-6 pixels, kernels 1-7, strides 1-3 and padding 0-4: the slice arithmetic of
+    `_col2im` and of the padded `_im2col` checked without finite differences."""
+    forward, backward, kernel_shape = CONVOLUTIONS[layer]
+    rng = np.random.default_rng(8)
+    checked = 0
+    for H, W, k, stride, padding in SMALL_GEOMETRIES:
+        if min(output_sides(layer, H, W, k, stride, padding)) < 1:
+            continue
+        x = rng.standard_normal((2, H, W, 1))
+        kernel = rng.standard_normal(kernel_shape(2, 2, k))
+        y, cache = forward(x, kernel, np.zeros(2), stride, padding)
+        dy = rng.standard_normal(y.shape)
+        dx = backward(dy, cache)[0]
+        assert np.isclose(np.sum(y * dy), np.sum(x * dx), rtol=1e-12, atol=1e-12), \
+            (H, W, k, stride, padding)
+        checked += 1
+    assert checked > 1000
+
+
 @settings(max_examples=60, deadline=None)
 @given(layer=st.sampled_from(sorted(CONVOLUTIONS)), H=st.integers(1, 6), W=st.integers(1, 6),
        k=st.integers(1, 7), stride=st.integers(1, 3), padding=st.integers(0, 4),
        seed=st.integers(0, 2 ** 32 - 1))
-def test_convolution_gradients_hold_for_every_small_geometry(layer, H, W, k, stride,
-                                                             padding, seed):
+def test_convolution_gradients_hold_for_random_small_geometries(layer, H, W, k, stride,
+                                                                padding, seed):
     """Tiny maps, big padding, strides wider than the kernel: kernel offsets that cover
     no pixel, or only padding, are where slice arithmetic goes wrong."""
     forward, backward, kernel_shape = CONVOLUTIONS[layer]
-    out_sides = [(n + 2 * padding - k) // stride + 1 if layer == "conv2d"
-                 else (n - 1) * stride + k - 2 * padding for n in (H, W)]
-    assume(min(out_sides) >= 1)
+    assume(min(output_sides(layer, H, W, k, stride, padding)) >= 1)
     rng = np.random.default_rng(seed)
     inputs = {"x": rng.standard_normal((2, H, W, 2)),
               "W": rng.standard_normal(kernel_shape(2, 3, k)), "b": rng.standard_normal(3)}

@@ -146,11 +146,11 @@ def test_decoding_in_chunks_changes_no_number(decoder):
         params, x, u, noise = generic_problem(cfg, N=5)
         results.append((mse2c.loss_and_grads(params, cfg, x, u, noise),
                         mse2c.loss(params, cfg, x, u, noise)))
-    (total, grads, terms), (value, value_terms) = results[-1]
-    assert value == pytest.approx(total, rel=1e-13) and value_terms == pytest.approx(terms)
-    for (other_total, other_grads, other_terms), (other_value, _) in results[:-1]:
+    for (total, _, terms), (value, value_terms) in results:     # the same code path
+        assert value == total and value_terms == terms
+    (total, grads, terms), _ = results[-1]
+    for (other_total, other_grads, other_terms), _ in results[:-1]:
         assert other_total == pytest.approx(total, rel=1e-13)
-        assert other_value == pytest.approx(value, rel=1e-13)
         assert other_terms == pytest.approx(terms, rel=1e-13)
         for name in grads:
             np.testing.assert_allclose(other_grads[name], grads[name], rtol=1e-11,

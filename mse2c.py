@@ -196,9 +196,10 @@ def relu_backward(dy, cache):
 
 
 # Feature maps are stored batch last, (C, H, W, M), as cuda-convnet did. A convolution
-# is then one matrix product over im2col columns, and every strided slice that im2col
-# and its adjoint move is a run of M contiguous numbers: with the batch first, NumPy
-# would crawl along rows of H_out numbers, one call overhead each.
+# is then one matrix product over im2col columns, every strided slice that im2col
+# copies is a run of M contiguous numbers, and every add of its adjoint is one
+# contiguous run: with the batch first, NumPy would crawl along rows of H_out numbers,
+# one call overhead each.
 
 def _pad(x, padding):
     """x (C, H, W, M) with `padding` zeros around each map: -> (C, H + 2p, W + 2p, M).
@@ -229,17 +230,48 @@ def _span(i, stride, padding, n_windows, n):
     return slice(r0, r1), slice(y0, y0 + stride * (r1 - r0 - 1) + 1, stride)
 
 
-def _col2im(cols, stride, padding, out):
+def _col2im(cols, stride, padding, H, W, start):
     """The adjoint of `_im2col` of the zero-padded map: add every window back where it
-    came from, dropping what falls on the padding. One strided slice-add per offset.
-    cols (C, k, k, h, w, M), out (C, H, W, M) unpadded, added to in place and returned."""
-    _, k, _, h, w, _ = cols.shape
-    column_spans = [_span(j, stride, padding, w, out.shape[2]) for j in range(k)]
-    for i in range(k):
-        windows_i, rows = _span(i, stride, padding, h, out.shape[1])
+    came from, dropping what falls on the padding. One slice-add per kernel offset.
+
+    cols (k, k, C, h, w, M), offsets first, overwritten; start: what every pixel starts
+    from, a bias (C,) or 0 -> out (C, H, W, M), the unpadded map.
+
+    Offset i puts window r on pixel y = r s + i - p, which is row y // s of phase y mod s
+    of the map: all of an offset's windows land in one phase, shifted by a whole number
+    of windows. So the map is built phase by phase, each phase a (C, h, w, M) block like
+    the windows', where that shift is a shift of the flattened block: every offset is
+    then one add of two contiguous runs. (NumPy buffers an add of many short strided rows,
+    which made the plain strided slice-add several times slower.) The windows that fall
+    on the padding are zeroed first, so they add 0 wherever the shift carries them.
+    One copy at the end interleaves the phases into the map."""
+    k, _, C, h, w, M = cols.shape
+    s = stride
+    row_spans = [_span(i, s, padding, h, H) for i in range(k)]
+    column_spans = [_span(j, s, padding, w, W) for j in range(k)]
+    for i, (windows, _) in enumerate(row_spans):               # on the padding: zeroed
+        cols[i, :, :, :windows.start] = cols[i, :, :, windows.stop:] = 0
+    for j, (windows, _) in enumerate(column_spans):
+        cols[:, j, :, :, :windows.start] = cols[:, j, :, :, windows.stop:] = 0
+    if -(-H // s) > h or -(-W // s) > w:            # a phase is larger than the windows' grid
+        cols = np.pad(cols, ((0, 0),) * 3 + ((0, max(0, -(-H // s) - h)),
+                                              (0, max(0, -(-W // s) - w)), (0, 0)))
+        h, w = cols.shape[3:5]
+    phases = np.empty((s, s, C, h, w, M), dtype=cols.dtype)     # pixel (y, x) is at
+    phases[...] = np.reshape(start, (-1, 1, 1, 1))              # [y % s, x % s, :, y // s, x // s]
+    flat, n = phases.reshape(s, s, -1), C * h * w * M
+    for i, (windows_i, rows) in enumerate(row_spans):
+        row, phase_i = divmod(rows.start, s)                    # where the first window lands
         for j, (windows_j, columns) in enumerate(column_spans):
-            out[:, rows, columns] += cols[:, i, j, windows_i, windows_j]
-    return out
+            column, phase_j = divmod(columns.start, s)
+            shift = ((row - windows_i.start) * w + column - windows_j.start) * M
+            run = cols[i, j].reshape(-1)
+            if shift >= 0:
+                flat[phase_i, phase_j, shift:] += run[:n - shift]
+            else:
+                flat[phase_i, phase_j, :n + shift] += run[-shift:]
+    out = phases.transpose(2, 3, 0, 4, 1, 5).reshape(C, h * s, w * s, M)
+    return np.ascontiguousarray(out[:, :H, :W])
 
 
 def conv2d_forward(x, W, b, stride=1, padding=0):
@@ -268,8 +300,9 @@ def conv2d_backward(dy, cache, need_dx=True):
     dW = (cols @ dy_flat.T).T.reshape(W.shape)                       # undoes W @ cols
     dx = None
     if need_dx:
-        dcols = (W.reshape(C_out, -1).T @ dy_flat).reshape(C_in, k, k, H_out, W_out, M)
-        dx = _col2im(dcols, stride, padding, np.zeros(x_shape, dy.dtype))  # undoes _im2col, _pad
+        dcols = W.transpose(2, 3, 1, 0).reshape(-1, C_out) @ dy_flat   # rows (k, k, C_in)
+        dx = _col2im(dcols.reshape(k, k, C_in, H_out, W_out, M), stride, padding,
+                     x_shape[1], x_shape[2], 0)                  # undoes _im2col and _pad
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
 
@@ -281,11 +314,11 @@ def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
     C_in, H, Wd, M = x.shape
     _, C_out, k, _ = W.shape
     x_flat = x.reshape(C_in, -1)
-    cols = (W.reshape(C_in, -1).T @ x_flat).reshape(C_out, k, k, H, Wd, M)
-    y = np.empty((C_out, (H - 1) * stride + k - 2 * padding,
-                  (Wd - 1) * stride + k - 2 * padding, M), dtype=x.dtype)
-    y[...] = b[:, None, None, None]                # the patches are added onto the bias
-    return _col2im(cols, stride, padding, y), (x_flat, W, x.shape, stride, padding)
+    cols = W.transpose(2, 3, 1, 0).reshape(-1, C_in) @ x_flat        # rows (k, k, C_out)
+    y = _col2im(cols.reshape(k, k, C_out, H, Wd, M), stride, padding,   # the patches,
+                (H - 1) * stride + k - 2 * padding,                     # added onto
+                (Wd - 1) * stride + k - 2 * padding, b)                 # the bias
+    return y, (x_flat, W, x.shape, stride, padding)
 
 
 def conv_transpose2d_backward(dy, cache):

@@ -10,7 +10,8 @@ It builds the default Config (K = 5, locally-linear transition with a full A, Ge
 stability, float32) for the mlp and deconv decoders from the same parameter dict as
 mse2c, prints how far autograd's loss and gradients are from mse2c.loss_and_grads (float32
 round-off is about 1e-6 relative), then milliseconds per forward + backward call, and with
-an Adam step, for N = 128.
+an Adam step, for N = 128. With --products it times the mlp model's largest matrix
+products alone, in NumPy and in PyTorch.
 """
 
 import argparse
@@ -88,12 +89,47 @@ def total_loss(p, cfg, x, u, eps, w):
             + cfg.lambda_stability * stab).mean()
 
 
+def best_ms(f, repeats):
+    f()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - start)
+    return min(times) * 1e3
+
+
+def products(N, K, repeats):
+    """The mlp model's five largest matrix products (encoder input layer, decoder output
+    layer, forward and backward), timed alone in NumPy and in PyTorch."""
+    M, D, E, H = N * (K + 1), 1600, 150, 200
+    rng = np.random.default_rng(0)
+    shapes = {"x W (encoder)": ((M, D), (D, E)), "x^T dy (encoder dW)": ((D, M), (M, E)),
+              "h W (decoder)": ((M, H), (H, D)), "dy W^T (decoder dx)": ((M, D), (D, H)),
+              "h^T dy (decoder dW)": ((H, M), (M, D))}
+    print(f"matrix products, M={M}, float32, best of {repeats} calls")
+    print(f"{'product':>22} {'NumPy ms':>9} {'PyTorch ms':>11}")
+    totals = [0.0, 0.0]
+    for name, (a_shape, b_shape) in shapes.items():
+        a, b = (rng.standard_normal(s).astype(np.float32) for s in (a_shape, b_shape))
+        ta, tb = torch.tensor(a), torch.tensor(b)
+        ms = [best_ms(lambda: a @ b, repeats), best_ms(lambda: ta @ tb, repeats)]
+        totals = [t + m for t, m in zip(totals, ms)]
+        print(f"{name:>22} {ms[0]:9.2f} {ms[1]:11.2f}")
+    print(f"{'total':>22} {totals[0]:9.2f} {totals[1]:11.2f}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--N", type=int, default=128)
     parser.add_argument("--K", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--products", action="store_true",
+                        help="time the mlp model's largest matrix products alone instead")
     args = parser.parse_args()
+    if args.products:
+        products(args.N, args.K, args.repeats)
+        return
     rng = np.random.default_rng(0)
     print(f"eager PyTorch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"N={args.N}, K={args.K}, float32, best of {args.repeats} calls")

@@ -10,7 +10,8 @@ autodiff. Read it top to bottom with the paper open:
     3. Losses                      Bernoulli NLL, Gaussian KLs, Gershgorin stability
     4. The model                   parameters, networks, the K-step rollout, loss_and_grads
     5. Gradient check              centred differences in float64
-    6. Command line                `python mse2c.py bench`
+    6. Optimiser                   Adam
+    7. Command line                `python mse2c.py bench`
 
 What this file leaves out: BatchNorm (the public PyTorch code has it; plain ReLU MLPs train
 without it and keep every gradient easy to check), GPU support, and any automatic
@@ -196,10 +197,10 @@ def relu_backward(dy, cache):
 
 
 # Feature maps are stored batch last, (C, H, W, M), as cuda-convnet did. A convolution
-# is then one matrix product over im2col columns, every strided slice that im2col
-# copies is a run of M contiguous numbers, and every add of its adjoint is one
-# contiguous run: with the batch first, NumPy would crawl along rows of H_out numbers,
-# one call overhead each.
+# is then one matrix product over im2col columns, and every strided slice that im2col
+# copies is a run of M contiguous numbers: with the batch first, NumPy would crawl
+# along rows of H_out numbers, one call overhead each. (Its adjoint, `_col2im`, goes
+# further and adds whole contiguous blocks.)
 
 def _pad(x, padding):
     """x (C, H, W, M) with `padding` zeros around each map: -> (C, H + 2p, W + 2p, M).
@@ -237,40 +238,46 @@ def _col2im(cols, stride, padding, H, W, start):
     cols (k, k, C, h, w, M), offsets first, overwritten; start: what every pixel starts
     from, a bias (C,) or 0 -> out (C, H, W, M), the unpadded map.
 
-    Offset i puts window r on pixel y = r s + i - p, which is row y // s of phase y mod s
-    of the map: all of an offset's windows land in one phase, shifted by a whole number
-    of windows. So the map is built phase by phase, each phase a (C, h, w, M) block like
-    the windows', where that shift is a shift of the flattened block: every offset is
-    then one add of two contiguous runs. (NumPy buffers an add of many short strided rows,
-    which made the plain strided slice-add several times slower.) The windows that fall
-    on the padding are zeroed first, so they add 0 wherever the shift carries them.
-    One copy at the end interleaves the phases into the map."""
+    Offset i puts window r on pixel y = r s + i - p = s (r + di) + phase_i, with
+    (di, phase_i) = divmod(i - p, s): all of an offset's windows land in one phase of the
+    map, shifted by di windows (and by dj along the other axis). So the map is built
+    phase by phase, each phase stored like a block of windows, (C, h, w, M). In that
+    row-major order a shift by di rows and dj columns is a shift by (di w + dj) M numbers,
+    and each offset becomes one add of two contiguous runs: NumPy runs an add of many
+    short strided rows through its ufunc buffers, several times slower. The flat shift
+    wraps across a row or channel edge only for windows that land on the padding, and
+    those are zeroed first; a phase holds its whole share of the map, so every window
+    that lands inside the map stays inside its phase. A copy at the end interleaves the
+    phases (and crops them where they overhang the map)."""
     k, _, C, h, w, M = cols.shape
     s = stride
-    row_spans = [_span(i, s, padding, h, H) for i in range(k)]
-    column_spans = [_span(j, s, padding, w, W) for j in range(k)]
-    for i, (windows, _) in enumerate(row_spans):               # on the padding: zeroed
+    row_windows = [_span(i, s, padding, h, H)[0] for i in range(k)]   # those inside
+    column_windows = [_span(j, s, padding, w, W)[0] for j in range(k)]
+    for i, windows in enumerate(row_windows):                  # the rest: zeroed
         cols[i, :, :, :windows.start] = cols[i, :, :, windows.stop:] = 0
-    for j, (windows, _) in enumerate(column_spans):
+    for j, windows in enumerate(column_windows):
         cols[:, j, :, :, :windows.start] = cols[:, j, :, :, windows.stop:] = 0
-    if -(-H // s) > h or -(-W // s) > w:            # a phase is larger than the windows' grid
-        cols = np.pad(cols, ((0, 0),) * 3 + ((0, max(0, -(-H // s) - h)),
-                                              (0, max(0, -(-W // s) - w)), (0, 0)))
-        h, w = cols.shape[3:5]
-    phases = np.empty((s, s, C, h, w, M), dtype=cols.dtype)     # pixel (y, x) is at
-    phases[...] = np.reshape(start, (-1, 1, 1, 1))              # [y % s, x % s, :, y // s, x // s]
-    flat, n = phases.reshape(s, s, -1), C * h * w * M
-    for i, (windows_i, rows) in enumerate(row_spans):
-        row, phase_i = divmod(rows.start, s)                    # where the first window lands
-        for j, (windows_j, columns) in enumerate(column_spans):
-            column, phase_j = divmod(columns.start, s)
-            shift = ((row - windows_i.start) * w + column - windows_j.start) * M
-            run = cols[i, j].reshape(-1)
+    # A phase holds ceil(H / s) x ceil(W / s) pixels; where there are fewer windows,
+    # zero windows are appended so that a block of windows and a phase have one shape.
+    h_phase, w_phase = max(h, -(-H // s)), max(w, -(-W // s))
+    if (h_phase, w_phase) != (h, w):
+        cols = np.pad(cols, ((0, 0),) * 3 + ((0, h_phase - h), (0, w_phase - w), (0, 0)))
+    # Pixel (y, x) of channel c is phases[y % s, x % s, c, y // s, x // s].
+    phases = np.empty((s, s, C, h_phase, w_phase, M), dtype=cols.dtype)
+    phases[...] = np.reshape(start, (-1, 1, 1, 1))
+    flat, n = phases.reshape(s, s, -1), C * h_phase * w_phase * M
+    for i, rows in enumerate(row_windows):
+        di, phase_i = divmod(i - padding, s)           # window r lands on phase row r + di
+        for j, columns in enumerate(column_windows):
+            if rows.start == rows.stop or columns.start == columns.stop:
+                continue                               # every window is on the padding
+            dj, phase_j = divmod(j - padding, s)
+            shift, run = (di * w_phase + dj) * M, cols[i, j].reshape(-1)
             if shift >= 0:
                 flat[phase_i, phase_j, shift:] += run[:n - shift]
             else:
                 flat[phase_i, phase_j, :n + shift] += run[-shift:]
-    out = phases.transpose(2, 3, 0, 4, 1, 5).reshape(C, h * s, w * s, M)
+    out = phases.transpose(2, 3, 0, 4, 1, 5).reshape(C, h_phase * s, w_phase * s, M)
     return np.ascontiguousarray(out[:, :H, :W])
 
 
@@ -1068,7 +1075,49 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
 
 
 # =============================================================================
-# 6. Command line
+# 6. Optimiser
+# =============================================================================
+
+def adam_init(params):
+    """Adam's state for params: the step count, and first and second moments at zero."""
+    return {"t": 0, "m": {name: np.zeros_like(p) for name, p in params.items()},
+            "v": {name: np.zeros_like(p) for name, p in params.items()}}
+
+
+def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
+    """One step of Adam (Kingma and Ba, 2015, Algorithm 1), in place on params and state:
+
+        m = beta1 m + (1 - beta1) g,    v = beta2 v + (1 - beta2) g^2,
+        p = p - lr m^ / (sqrt(v^) + eps),  m^ = m / (1 - beta1^t),  v^ = v / (1 - beta2^t).
+
+    params, grads: dicts with the same keys and shapes; state from `adam_init(params)`.
+    The hyper-parameters are Python floats, so float32 parameters stay float32."""
+    lr, eps = _as_float("lr", lr), _as_float("eps", eps)
+    beta1 = _as_float("beta1", beta1, zero_ok=True)
+    beta2 = _as_float("beta2", beta2, zero_ok=True)
+    for name, beta in (("beta1", beta1), ("beta2", beta2)):
+        if beta >= 1:
+            raise ValueError(f"{name}: expected a float in [0, 1), got {beta!r}")
+    if set(grads) != set(params):
+        raise ValueError(f"grads: expected the keys of params, {sorted(params)}, "
+                         f"got {sorted(grads)}")
+    state["t"] += 1
+    m_scale, v_scale = 1.0 - beta1 ** state["t"], 1.0 - beta2 ** state["t"]
+    for name, g in grads.items():
+        m, v = state["m"][name], state["v"][name]
+        m *= beta1
+        m += (1.0 - beta1) * g
+        v *= beta2
+        v += (1.0 - beta2) * g * g
+        step = np.sqrt(v / v_scale)
+        step += eps
+        np.divide(m, step, out=step)
+        step *= lr / m_scale
+        params[name] -= step
+
+
+# =============================================================================
+# 7. Command line
 # =============================================================================
 
 def _matmul_flops(cfg, N):
@@ -1092,25 +1141,35 @@ def _matmul_flops(cfg, N):
     return flops
 
 
+def _best_seconds(f, repeats):
+    f()                                                               # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
 def bench(N=128, K=5, repeats=20, seed=0):
-    """Milliseconds per loss_and_grads call, float32, for both decoders; prints a table."""
+    """Milliseconds per loss_and_grads call, and per step with Adam, float32, for both
+    decoders; prints a table."""
     rng = np.random.default_rng(seed)
     print(f"loss_and_grads, N={N}, K={K}, float32, best of {repeats} calls")
-    print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9}")
+    print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
     for decoder in DECODERS:
         cfg = Config(K=K, decoder=decoder)
         params = init_params(cfg, rng)
         x = (rng.random((N, K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
         u = rng.uniform(-1, 1, (N, K, cfg.u_dim)).astype(np.float32)
         noise = sample_noise(cfg, N, rng)
-        loss_and_grads(params, cfg, x, u, noise)                    # warm-up
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            loss_and_grads(params, cfg, x, u, noise)
-            times.append(time.perf_counter() - start)
-        best = min(times)
-        print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f}")
+        best = _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)
+        state = adam_init(params)
+        # a small learning rate keeps the parameters, and so the timing, where they were
+        step = _best_seconds(lambda: adam_step(params, loss_and_grads(
+            params, cfg, x, u, noise)[1], state, lr=1e-6), repeats)
+        print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f} "
+              f"{step * 1e3:9.1f}")
 
 
 def main(argv=None):

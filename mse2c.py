@@ -1151,14 +1151,16 @@ def _best_seconds(f, repeats):
     return min(times)
 
 
-def bench(N=128, K=5, repeats=20, seed=0):
+def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
     """Milliseconds per loss_and_grads call, and per step with Adam, float32, for both
-    decoders; prints a table."""
+    decoders; prints a table. decode_chunk: Config.decode_chunk (None: its default)."""
     rng = np.random.default_rng(seed)
-    print(f"loss_and_grads, N={N}, K={K}, float32, best of {repeats} calls")
+    chunk = "default" if decode_chunk is None else decode_chunk
+    print(f"loss_and_grads, N={N}, K={K}, float32, decode_chunk={chunk}, "
+          f"best of {repeats} calls")
     print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
     for decoder in DECODERS:
-        cfg = Config(K=K, decoder=decoder)
+        cfg = Config(K=K, decoder=decoder, decode_chunk=decode_chunk)
         params = init_params(cfg, rng)
         x = (rng.random((N, K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
         u = rng.uniform(-1, 1, (N, K, cfg.u_dim)).astype(np.float32)
@@ -1179,9 +1181,11 @@ def main(argv=None):
     b.add_argument("--N", type=int, default=128)
     b.add_argument("--K", type=int, default=5)
     b.add_argument("--repeats", type=int, default=20)
+    b.add_argument("--decode-chunk", type=int, default=None,
+                   help="images per decoder pass (default: 64 for deconv, all for mlp)")
     args = parser.parse_args(argv)
     if args.command == "bench":
-        bench(args.N, args.K, args.repeats)
+        bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
     else:
         parser.print_help()
 

@@ -221,14 +221,10 @@ def _im2col(x, k, stride, H_out, W_out):
 def _span(i, stride, padding, n_windows, n):
     """Along one axis, window r's kernel offset i sits on pixel r * stride + i - padding of
     the unpadded map, whose side is n; there are n_windows windows.
-    -> (the slice of windows whose offset i lands inside 0:n, the slice of pixels they
-    land on), so that the padding itself is never stored."""
+    -> the slice of windows whose offset i lands inside 0:n (empty if none does)."""
     r0 = max(0, -((i - padding) // stride))
     r1 = min(n_windows, (n - 1 - i + padding) // stride + 1)
-    if r1 <= r0:
-        return slice(0, 0), slice(0, 0)
-    y0 = r0 * stride + i - padding
-    return slice(r0, r1), slice(y0, y0 + stride * (r1 - r0 - 1) + 1, stride)
+    return slice(r0, r1) if r0 < r1 else slice(0, 0)
 
 
 def _col2im(cols, stride, padding, H, W, start):
@@ -251,8 +247,8 @@ def _col2im(cols, stride, padding, H, W, start):
     phases (and crops them where they overhang the map)."""
     k, _, C, h, w, M = cols.shape
     s = stride
-    row_windows = [_span(i, s, padding, h, H)[0] for i in range(k)]   # those inside
-    column_windows = [_span(j, s, padding, w, W)[0] for j in range(k)]
+    row_windows = [_span(i, s, padding, h, H) for i in range(k)]   # those inside
+    column_windows = [_span(j, s, padding, w, W) for j in range(k)]
     for i, windows in enumerate(row_windows):                  # the rest: zeroed
         cols[i, :, :, :windows.start] = cols[i, :, :, windows.stop:] = 0
     for j, windows in enumerate(column_windows):
@@ -520,8 +516,7 @@ def sample_noise(cfg, n, rng):
     eps (n, Z) reparameterises z_t (1); w (n, K, Z) drives the sampled rollout (4)."""
     _check_config(cfg)
     _check_rng(rng)
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n: expected a positive int, got {n!r}")
+    n = _as_positive_int("n", n)
     return {"eps": rng.standard_normal((n, cfg.z_dim)).astype(cfg.dtype),
             "w": rng.standard_normal((n, cfg.K, cfg.z_dim)).astype(cfg.dtype)}
 
@@ -621,6 +616,16 @@ def decoder_backward(dlogits, cache, cfg, grads):
     return mlp_backward(dh, caches, "dec", grads)
 
 
+def _add_gradients(grads, more):
+    """grads += more, key by key, for a network used several times (over chunks of
+    images, over the K steps); a key seen first is taken as it is."""
+    for name, g in more.items():
+        if name in grads:
+            grads[name] += g
+        else:
+            grads[name] = g
+
+
 def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
     """The Bernoulli term (5) of every image and, when `grads` is given, its backward pass
     through the decoder, one chunk of cfg.decode_chunk images at a time.
@@ -647,11 +652,7 @@ def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
         dlogits *= dnll[rows, None]
         chunk_grads = {}
         dz[rows] = decoder_backward(dlogits, cache, cfg, chunk_grads)
-        for name, g in chunk_grads.items():                  # summed over the chunks
-            if name in grads:
-                grads[name] += g
-            else:
-                grads[name] = g
+        _add_gradients(grads, chunk_grads)                     # summed over the chunks
     return nll, dz
 
 
@@ -789,8 +790,7 @@ def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
         step = {}
         # z^_{t+j} = f(...) + sigma_w w_j: its gradient flows into the mean f(...) too.
         dinput = mlp_backward(dmu_hat[:, j] + dsample, caches[j], "trans", step)
-        for name, g in step.items():                  # f is shared by the K steps
-            grads[name] = grads[name] + g if name in grads else g
+        _add_gradients(grads, step)                   # f is shared by the K steps
         dsample = dinput[:, :Z]                       # undoes the concatenation [z, a]
     return dsample
 

@@ -11,7 +11,10 @@ autodiff. Read it top to bottom with the paper open:
     4. The model                   parameters, networks, the K-step rollout, loss_and_grads
     5. Gradient check              centred differences in float64
     6. Optimiser                   Adam
-    7. Command line                `python mse2c.py bench`
+    7. Training                    the loop, divergence, checkpoints
+    8. Evaluation                  the paper's metrics, j-step losses, the latent map
+    9. Command line                `python mse2c.py` (the main job), train, evaluate,
+                                   table1, bench
 
 What this file leaves out: BatchNorm (the public PyTorch code has it; plain ReLU MLPs train
 without it and keep every gradient easy to check), GPU support, and any automatic
@@ -46,12 +49,23 @@ N(mu^j, Sigma^j). With K = 1 and stability="none" the loss is E2C's, exactly.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
+import os
+import subprocess
+import sys
+import tempfile
 import time
-from dataclasses import dataclass
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+
+import planar
 
 
 # =============================================================================
@@ -64,6 +78,7 @@ ENCODERS = ("mlp", "conv")
 DECODERS = ("mlp", "deconv")
 STABILITIES = ("gershgorin", "discrete", "none")
 DTYPES = ("float32", "float64")
+TRANSITION_INITS = ("identity", "small")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
 
 # Every convolution here halves (or, transposed, doubles) the side: kernel 4, stride 2,
@@ -81,7 +96,8 @@ class Config:
     A_form: str = "full"                    # locally_linear only: "full" Z x Z, or "rank1" I + v r^T
     encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
-    stability: str = "gershgorin"           # "gershgorin" (paper), "discrete" (spectral radius), "none"
+    stability: str = "discrete"             # "discrete" (spectral radius < 1), "gershgorin"
+                                            # (the paper's formula, Re < 0), "none"
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
     x_dim: int = 1600                       # D; conv/deconv need a square image, D = side^2
@@ -91,8 +107,11 @@ class Config:
     conv_channels: tuple = (16, 32, 32)     # conv encoder: channels after each stride-2 conv
     deconv_channels: tuple = (32, 16, 8)    # deconv decoder: the first map's channels, then
                                             # each transposed conv's input; the last outputs 1
+    transition_init: str = "identity"       # "identity": start at z' = z + B_init a; "small":
+                                            # A, B, o near 0 (E2C's heads). See _init_means
+    B_init: float = 0.15                    # latent move per unit action at the start
     sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
-    lambda_consistency: float = 0.25        # lambda_1
+    lambda_consistency: float = 8.0         # lambda_1 (E2C and the public code: 0.25)
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"
@@ -102,7 +121,8 @@ class Config:
     def __post_init__(self):
         for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS),
                               ("encoder", ENCODERS), ("decoder", DECODERS),
-                              ("stability", STABILITIES), ("dtype", DTYPES)):
+                              ("stability", STABILITIES), ("dtype", DTYPES),
+                              ("transition_init", TRANSITION_INITS)):
             value = getattr(self, name)
             if value not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
@@ -119,7 +139,7 @@ class Config:
                     for v in value)):
                 raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
             object.__setattr__(self, name, tuple(int(v) for v in value))
-        for name, zero_ok in (("sigma_w", False), ("gersh_eps", False),
+        for name, zero_ok in (("sigma_w", False), ("gersh_eps", False), ("B_init", True),
                               ("lambda_consistency", True), ("lambda_stability", True)):
             object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
         for name, needed in (("transition_hidden", self.transition != "global"),
@@ -136,6 +156,11 @@ class Config:
             _map_side(self.x_dim, len(self.conv_channels), "encoder='conv'")
         if self.decoder == "deconv":
             _map_side(self.x_dim, len(self.deconv_channels), "decoder='deconv'")
+
+
+class DivergenceError(ArithmeticError):
+    """The model's numbers have left the domain of its maths: a rollout covariance (3)
+    that is no longer positive definite. Training catches it and records a divergence."""
 
 
 def _as_positive_int(name, value, or_else=""):
@@ -383,7 +408,13 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
     -> kl (N,), and the gradients (dm1 (N, Z), dS1 (N, Z, Z), dm0, dlogvar0).
     log det S1 comes from a Cholesky factor; the diagonal target needs no inverse."""
     Z = m1.shape[-1]
-    L = np.linalg.cholesky(S1)                                   # S1 = L L^T
+    try:
+        if not np.all(np.isfinite(S1)):
+            raise np.linalg.LinAlgError
+        L = np.linalg.cholesky(S1)                               # S1 = L L^T
+    except np.linalg.LinAlgError:
+        raise DivergenceError("consistency: a rollout covariance Sigma_hat is not positive "
+                              "definite (A_t has grown too large)") from None
     logdet1 = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     inv_var0 = np.exp(-logvar0)
     diff = m1 - m0
@@ -487,7 +518,7 @@ def param_specs(cfg):
                                          math.sqrt(gain / fan_in))
             specs[f"dec.deconv{i}.b"] = ((channels[i + 1],), 0.0)
     if cfg.transition == "locally_linear":
-        # Small heads: A, B, o start near 0 (A near I for the rank-one form).
+        # Small head weights: A, B, o start near their means (`_init_means`).
         width = cfg.transition_hidden[-1]
         head_std = 0.1 / math.sqrt(width)
         heads = {"B": Z * U, "o": Z}
@@ -496,19 +527,43 @@ def param_specs(cfg):
             specs[f"trans.{head}.W"] = ((width, size), head_std)
             specs[f"trans.{head}.b"] = ((size,), 0.0)
     elif cfg.transition == "global":
-        specs["trans.A"] = ((Z, Z), 0.1)
-        specs["trans.B"] = ((Z, U), 0.1)
+        std = 0.0 if cfg.transition_init == "identity" else 0.1     # exactly at the start
+        specs["trans.A"] = ((Z, Z), std)
+        specs["trans.B"] = ((Z, U), std)
         specs["trans.o"] = ((Z,), 0.0)
     return specs
 
 
+def _init_means(cfg):
+    """name -> the value a parameter starts around, where it is not 0.
+
+    transition_init="identity": the transition starts as z' = z + B_init a, the latent
+    state persisting and an action moving it (A_t's bias at I, B_t's at B_init I; the
+    global A and B exactly there). "small": A, B, o all start near 0, as E2C's heads do.
+    The rank-one form A = I + v r^T starts near I either way."""
+    Z, U = cfg.z_dim, cfg.u_dim
+    if cfg.transition_init == "small" or cfg.transition == "nonlinear":
+        return {}
+    A, B = np.eye(Z), cfg.B_init * np.eye(Z, U)
+    if cfg.transition == "global":
+        return {"trans.A": A, "trans.B": B}
+    means = {"trans.B.b": B.ravel()}
+    if cfg.A_form == "full":
+        means["trans.A.b"] = A.ravel()
+    return means
+
+
 def init_params(cfg, rng):
     """Draw a fresh parameter dict (name -> array of cfg.dtype) from `rng`, a
-    numpy.random.Generator. Weights are Gaussian (He before ReLUs), biases zero."""
+    numpy.random.Generator. Weights are Gaussian (He before ReLUs), biases zero, but
+    for the transition's starting point (`_init_means`)."""
     _check_config(cfg)
     _check_rng(rng)
-    return {name: (rng.standard_normal(shape) * std).astype(cfg.dtype)
-            for name, (shape, std) in param_specs(cfg).items()}
+    params = {name: rng.standard_normal(shape) * std
+              for name, (shape, std) in param_specs(cfg).items()}
+    for name, mean in _init_means(cfg).items():
+        params[name] = params[name] + mean
+    return {name: p.astype(cfg.dtype) for name, p in params.items()}
 
 
 def sample_noise(cfg, n, rng):
@@ -1117,8 +1172,859 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
 
 
 # =============================================================================
-# 7. Command line
+# 7. Training
 # =============================================================================
+#
+# One visible loop: draw a batch of windows, loss_and_grads, check, (weight decay, clip),
+# adam_step, log. Everything a run needs to go on (parameters, Adam's moments, the
+# generator, the step, the curves so far) is one TrainState, which a checkpoint holds whole.
+
+SCHEDULES = ("constant", "cosine", "step")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """The knobs of a training run, besides the model's Config and the number of steps.
+    The defaults are the ones measured to train best here (README, "Training");
+    `reference_settings()` gives the public code's."""
+
+    batch: int = 128                    # windows of K + 1 frames per step
+    lr: float = 1e-3                    # Adam's learning rate at its peak
+    schedule: str = "cosine"            # "constant"; "cosine" decay to lr_final; "step": lr
+                                        # halved after each third of the run (PCC's)
+    lr_final: float = 1e-5              # where "cosine" ends
+    warmup: int = 0                     # steps of linear warm-up from 0 to lr
+    weight_decay: float = 0.0           # L2 on every parameter, added to the gradient
+                                        # (the reference uses 1e-3, as PyTorch's Adam does)
+    clip_norm: float = 0.0              # clip the global gradient norm to this; 0: off
+    eval_every: int = 1000              # steps between test-set evaluations (0: none)
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
+        object.__setattr__(self, "batch", _as_positive_int("batch", self.batch))
+        for name in ("warmup", "eval_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        for name, zero_ok in (("lr", False), ("lr_final", True), ("weight_decay", True),
+                              ("clip_norm", True)):
+            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
+
+
+def reference_settings():
+    """The public ms-E2C code's optimiser: Adam, lr 1e-4, weight decay 1e-3, batch 128."""
+    return TrainSettings(batch=128, lr=1e-4, schedule="constant", weight_decay=1e-3)
+
+
+def learning_rate(settings, steps, step):
+    """The learning rate of step `step` (1-based) of a run of `steps` steps."""
+    lr = settings.lr
+    if settings.warmup and step <= settings.warmup:
+        return lr * step / settings.warmup
+    if settings.schedule == "cosine":
+        done = (step - settings.warmup) / max(1, steps - settings.warmup)
+        return settings.lr_final + 0.5 * (lr - settings.lr_final) * (1 + math.cos(math.pi * done))
+    if settings.schedule == "step":
+        return lr * 0.5 ** min(2, 3 * (step - 1) // steps)
+    return lr
+
+
+@dataclass
+class TrainState:
+    """Everything a run needs to go on, bit for bit.
+
+    params, adam: the model and Adam's state (`adam_init`); rng: the run's generator, which
+    drew the parameters and draws every batch and every noise sample; step: steps done;
+    curves: name -> one float per step (each loss term, "lr", "grad_norm"); evals: name ->
+    one float per evaluation ("step", "state_loss", "next_state_loss" on the test split);
+    diverged: None, or the message that stopped the run."""
+
+    params: dict
+    adam: dict
+    rng: np.random.Generator
+    step: int = 0
+    curves: dict = field(default_factory=dict)
+    evals: dict = field(default_factory=dict)
+    diverged: str | None = None
+
+
+def new_state(cfg, rng):
+    """A fresh TrainState: parameters drawn from rng, Adam at zero."""
+    params = init_params(cfg, rng)
+    return TrainState(params=params, adam=adam_init(params), rng=rng)
+
+
+def _windows(data):
+    """The arrays of a split: data is a planar.Dataset (its train split is used), or a
+    split itself with x (N, T+1, D) and u (N, T, U)."""
+    split = data.train if hasattr(data, "train") else data
+    return split.x, split.u
+
+
+def draw_batch(x, u, K, batch, rng):
+    """`batch` windows of K + 1 frames, uniform over trajectories and start offsets.
+    x (N, T+1, D), u (N, T, U) -> x (batch, K+1, D), u (batch, K, U)."""
+    starts = rng.integers(x.shape[1] - K, size=batch)
+    rows = rng.integers(x.shape[0], size=batch)[:, None]
+    frames = starts[:, None] + np.arange(K + 1)
+    return x[rows, frames], u[rows, frames[:, :-1]]
+
+
+def _first_non_finite(terms, grads, grad_norm, dtype):
+    """What is not finite in a step, or None: a loss term, a gradient, or a gradient so
+    large that its square, Adam's second moment, overflows the parameters' dtype."""
+    for name in LOSS_TERMS + ("total",):
+        if not math.isfinite(terms[name]):
+            return f"the {name} term is {terms[name]}"
+    for name, g in grads.items():
+        if not np.all(np.isfinite(g)):
+            return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
+    if not grad_norm < math.sqrt(np.finfo(dtype).max):
+        return f"the gradient norm {grad_norm:.3g} overflows {np.dtype(dtype).name} when squared"
+    return None
+
+
+def _global_norm(grads):
+    """sqrt(sum of every squared gradient entry), summed in float64 so that it cannot
+    overflow where the float32 squares would."""
+    return math.sqrt(sum(float(np.vdot(g, g)) if g.dtype == np.float64 else
+                         float(np.sum(np.square(g, dtype=np.float64))) for g in grads.values()))
+
+
+def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=None,
+          verbose=True, callback=None, checkpoint=None, checkpoint_every=1000, info=None):
+    """Train the model `cfg` for `steps` steps in all (a resumed run counts the steps done).
+
+    data: a planar.Dataset (its train split) or a split with x (N, T+1, D), u (N, T, U),
+    T >= K; rng: a numpy.random.Generator for a fresh run (it draws the parameters, every
+    batch and every noise sample); state: a TrainState to resume instead (from `load`);
+    settings: TrainSettings (default: TrainSettings()); eval_data: a split (x, u) on which
+    state and next state loss are measured every settings.eval_every steps; verbose: a
+    progress line every 5 seconds; callback(state, terms): called after every step;
+    checkpoint: a path, written every `checkpoint_every` steps and at the end; info: a dict
+    saved in the checkpoint (the command line stores its command there).
+
+    A step whose loss or gradient is not finite, or whose rollout covariance is not
+    positive definite, is not applied: the run stops, `state.diverged` says at which step
+    and in which term, and `state.params` are those the failing step started from, every
+    applied update having been finite. -> the TrainState."""
+    _check_config(cfg)
+    settings = TrainSettings() if settings is None else settings
+    if not isinstance(settings, TrainSettings):
+        raise ValueError(f"settings: expected a mse2c.TrainSettings, got {type(settings).__name__}")
+    steps = _as_positive_int("steps", steps)
+    if state is None:
+        _check_rng(rng)
+        state = new_state(cfg, rng)
+    elif rng is not None or not isinstance(state, TrainState):
+        raise ValueError("state: expected a TrainState to resume (with rng=None: the state "
+                         f"carries its generator), got state={type(state).__name__}, "
+                         f"rng={type(rng).__name__}")
+    x, u = _windows(data)
+    if x.ndim != 3 or x.shape[1] < cfg.K + 1:
+        raise ValueError(f"data: expected trajectories x (N, T+1, D) with T >= K = {cfg.K}, "
+                         f"got x of shape {x.shape}")
+    _check_inputs(state.params, cfg, x[:1, :cfg.K + 1], u[:1, :cfg.K],
+                  sample_noise(cfg, 1, np.random.default_rng(0)))
+    checkpoint_every = _as_positive_int("checkpoint_every", checkpoint_every)
+    params, adam, run_rng = state.params, state.adam, state.rng
+    first_step, started = state.step, time.perf_counter()
+    last_line, since_line = started, []
+
+    while state.step < steps and state.diverged is None:
+        step = state.step + 1
+        lr = learning_rate(settings, steps, step)
+        xb, ub = draw_batch(x, u, cfg.K, settings.batch, run_rng)
+        noise = sample_noise(cfg, settings.batch, run_rng)
+        try:
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                _, grads, terms = loss_and_grads(params, cfg, xb, ub, noise)
+                if settings.weight_decay:
+                    for name, g in grads.items():
+                        g += settings.weight_decay * params[name]
+                grad_norm = _global_norm(grads)
+            problem = _first_non_finite(terms, grads, grad_norm, cfg.dtype)
+        except DivergenceError as error:
+            problem = str(error)
+        if problem is not None:
+            state.diverged = f"step {step}: {problem}"
+            if verbose:
+                print(f"diverged at {state.diverged}; the parameters of step {step - 1} are kept",
+                      flush=True)
+            break
+        if settings.clip_norm and grad_norm > settings.clip_norm:
+            for g in grads.values():
+                g *= settings.clip_norm / grad_norm
+        adam_step(params, grads, adam, lr=lr)
+        state.step = step
+        for name, value in list(terms.items()) + [("lr", lr), ("grad_norm", grad_norm)]:
+            state.curves.setdefault(name, []).append(value)
+        if eval_data is not None and settings.eval_every and (
+                step % settings.eval_every == 0 or step == steps):
+            record = {"step": step, **_quick_eval(params, cfg, eval_data)}
+            for name, value in record.items():
+                state.evals.setdefault(name, []).append(value)
+        if callback is not None:
+            callback(state, terms)
+        since_line.append(terms)
+        now = time.perf_counter()
+        if verbose and (now - last_line > 5.0 or step == steps):
+            rate = (step - first_step) / (now - started)
+            print(_progress_line(step, steps, since_line, len(since_line) * settings.batch
+                                 / (now - last_line), (steps - step) / rate),
+                  flush=True)
+            last_line, since_line = now, []
+        if checkpoint is not None and (step % checkpoint_every == 0 or step == steps):
+            save(checkpoint, cfg, state, settings, steps, info)
+    if checkpoint is not None and state.diverged is not None:
+        save(checkpoint, cfg, state, settings, steps, info)
+    return state
+
+
+def _progress_line(step, steps, recent, examples_per_second, seconds_left):
+    """step | each term, averaged since the last line | examples/s | time left."""
+    short = {"reconstruction": "rec", "prediction": "pred", "kl_prior": "kl",
+             "consistency": "cons", "stability": "stab", "total": "total"}
+    means = "  ".join(f"{label} {np.mean([t[name] for t in recent]):.2f}"
+                      for name, label in short.items())
+    left = time.strftime("%H:%M:%S", time.gmtime(seconds_left))
+    return (f"step {step:>6}/{steps}  {means}  |  {examples_per_second:6.0f} ex/s  "
+            f"{left} left")
+
+
+# --- checkpoints ---------------------------------------------------------------
+#
+# A checkpoint is one .npz of plain arrays, read with allow_pickle=False: "param/<name>",
+# "adam_m/<name>", "adam_v/<name>", "curve/<name>", "eval/<name>", and "meta", a JSON
+# string holding the Config, the TrainSettings, the planned steps, the step, Adam's t, the
+# generator's state, the divergence message and the caller's info.
+
+CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mse2c-checkpoint", 1
+
+
+class CheckpointError(ValueError):
+    """A file that is not a complete, intact mse2c checkpoint. The message names the file."""
+
+
+@dataclass
+class Checkpoint:
+    """What `load` returns: everything `save` wrote."""
+
+    cfg: Config
+    state: TrainState
+    settings: TrainSettings
+    steps: int                  # the run's planned length
+    info: dict
+
+
+def save(path, cfg, state, settings=None, steps=None, info=None):
+    """Write cfg, the whole TrainState, the settings and the planned steps to `path`
+    (.npz), atomically: a temporary file in the same folder, then os.replace."""
+    path = Path(path)
+    settings = TrainSettings() if settings is None else settings
+    meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "config": dataclasses.asdict(cfg), "settings": dataclasses.asdict(settings),
+            "steps": state.step if steps is None else int(steps), "step": state.step,
+            "adam_t": state.adam["t"], "rng": state.rng.bit_generator.state,
+            "diverged": state.diverged, "info": {} if info is None else info}
+    arrays = {"meta": np.array(json.dumps(meta))}
+    for prefix, group in (("param", state.params), ("adam_m", state.adam["m"]),
+                          ("adam_v", state.adam["v"])):
+        arrays.update({f"{prefix}/{name}": value for name, value in group.items()})
+    for prefix, group in (("curve", state.curves), ("eval", state.evals)):
+        arrays.update({f"{prefix}/{name}": np.asarray(values, dtype=np.float64)
+                       for name, values in group.items()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def load(path):
+    """Read a checkpoint written by `save` -> Checkpoint. The model it holds gives
+    bit-identical losses, and `train(..., state=checkpoint.state)` goes on bit for bit.
+    A missing, truncated, tampered or foreign file raises CheckpointError naming it."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {name: f[name] for name in f.files}
+        meta = json.loads(str(arrays.pop("meta")))
+        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"format {meta.get('format')!r} version {meta.get('version')!r}, "
+                             f"expected {CHECKPOINT_FORMAT!r} version {CHECKPOINT_VERSION}")
+        cfg = Config(**meta["config"])
+        settings = TrainSettings(**meta["settings"])
+        groups = {}
+        for name, value in arrays.items():
+            prefix, _, key = name.partition("/")
+            groups.setdefault(prefix, {})[key] = value
+        specs = param_specs(cfg)
+        for prefix in ("param", "adam_m", "adam_v"):
+            group = groups.get(prefix, {})
+            if set(group) != set(specs) or any(
+                    group[k].shape != shape or group[k].dtype != np.dtype(cfg.dtype)
+                    for k, (shape, _) in specs.items()):
+                raise ValueError(f"its {prefix} arrays do not match the model its config "
+                                 f"describes")
+        curves = {k: v.tolist() for k, v in groups.get("curve", {}).items()}
+        if any(len(v) != meta["step"] for v in curves.values()):
+            raise ValueError(f"its curves do not have one value per step ({meta['step']})")
+        rng = np.random.Generator(getattr(np.random, meta["rng"]["bit_generator"])())
+        rng.bit_generator.state = meta["rng"]
+        state = TrainState(params=groups["param"], rng=rng, step=int(meta["step"]),
+                           adam={"t": int(meta["adam_t"]), "m": groups["adam_m"],
+                                 "v": groups["adam_v"]},
+                           curves=curves,
+                           evals={k: v.tolist() for k, v in groups.get("eval", {}).items()},
+                           diverged=meta["diverged"])
+        return Checkpoint(cfg=cfg, state=state, settings=settings, steps=int(meta["steps"]),
+                          info=meta["info"])
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint") from None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError,
+            zipfile.BadZipFile, json.JSONDecodeError) as error:
+        raise CheckpointError(f"{path}: not a readable mse2c checkpoint "
+                              f"({type(error).__name__}: {error})") from None
+
+
+# =============================================================================
+# 8. Evaluation
+# =============================================================================
+#
+# Every metric encodes a frame to its mean, mu_phi(s_t), and follows the transition's
+# mean: no sample is drawn, so a metric is a deterministic function of the parameters.
+
+def encode(params, cfg, x, chunk=2048):
+    """Q_phi's mean and log-variance of every image: x (M, D) -> mu, logvar (M, Z)."""
+    parts = [encoder_forward(params, cfg, x[i:i + chunk])[:2] for i in range(0, len(x), chunk)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def predict_means(params, cfg, z, u, hold=True):
+    """The transition's mean rollout from z (N, Z) under actions u (N, J, U) -> (N, J, Z).
+
+    hold=True: A_t, B_t, o_t evaluated once at z and held for every step, as ms-E2C's own
+    rollout (2) does; hold=False: re-evaluated at each predicted mean, as a controller
+    would use the model. The global and nonlinear transitions give the same either way.
+    A rollout that runs away overflows quietly to inf or nan; `_nll` scores it inf."""
+    means = []
+    with np.errstate(invalid="ignore", over="ignore"):      # a runaway scores inf in _nll
+        if cfg.transition != "nonlinear":
+            A, B, o, _ = transition_forward(params, cfg, z)
+        for j in range(u.shape[1]):
+            if cfg.transition == "nonlinear":
+                z, _ = mlp_forward(params, "trans", np.concatenate([z, u[:, j]], axis=1),
+                                   len(cfg.transition_hidden) + 1)
+            else:
+                if not hold and j > 0:
+                    A, B, o, _ = transition_forward(params, cfg, z)
+                z = _matvec(A, z) + _matvec(B, u[:, j]) + o                  # (2)
+            means.append(z)
+    return np.stack(means, axis=1)
+
+
+def _nll(params, cfg, z, x):
+    """The Bernoulli term (5) of each image x (M, D) decoded from z (M, Z) -> (M,); inf
+    where z is not finite (a rollout that has run away)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        nll = decoder_nll(params, cfg, np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0), x)[0]
+    nll[~np.all(np.isfinite(z), axis=1) | ~np.isfinite(nll)] = np.inf
+    return nll
+
+
+def _mean_std(values):
+    return {"mean": float(np.mean(values)), "std": float(np.std(values))}
+
+
+def evaluate(params, cfg, data, horizon=10):
+    """The paper's two metrics and the j-step prediction loss, on a split of trajectories.
+
+    data: a split with x (N, T+1, D), u (N, T, U) (e.g. planar's test split), T >= 1.
+    state loss: -log P(s_t | mu_phi(s_t)), every frame s_t, t < T, of every trajectory;
+    next state loss: -log P(s_{t+1} | mu^1), one step of the transition's mean from
+    mu_phi(s_t) under a_t, every t < T; j-step loss, j = 1..min(horizon, T): from s_0,
+    j steps of the mean, held ("held", the paper's rollout) or re-evaluated ("reevaluated").
+    Each is the Bernoulli NLL summed over the D pixels, in nats.
+    -> {"state_loss": {"mean", "std"}, "next_state_loss": {...}, "jstep_held": {"mean": [J],
+    "std": [J]}, "jstep_reevaluated": {...}}, mean and std over test samples."""
+    x, u = _windows(data)
+    N, T, D = x.shape[0], x.shape[1] - 1, cfg.x_dim
+    mu = encode(params, cfg, x.reshape(-1, D))[0].reshape(N, T + 1, -1)
+    frames = x[:, :T].reshape(-1, D)
+    state = _nll(params, cfg, mu[:, :T].reshape(-1, cfg.z_dim), frames)
+    one_step = predict_means(params, cfg, mu[:, :T].reshape(N * T, -1),
+                             u.reshape(N * T, 1, -1))[:, 0]
+    following = x[:, 1:].reshape(-1, D)
+    result = {"state_loss": _mean_std(state),
+              "next_state_loss": _mean_std(_nll(params, cfg, one_step, following))}
+    J = min(horizon, T)
+    for hold, name in ((True, "jstep_held"), (False, "jstep_reevaluated")):
+        means = predict_means(params, cfg, mu[:, 0], u[:, :J], hold=hold)
+        nll = _nll(params, cfg, means.reshape(N * J, -1),
+                   x[:, 1:J + 1].reshape(-1, D)).reshape(N, J)
+        result[name] = {"mean": nll.mean(axis=0).tolist(), "std": nll.std(axis=0).tolist()}
+    return result
+
+
+def _quick_eval(params, cfg, data, n=300):
+    """State and next state loss on the first n test trajectories, for the curves."""
+    x, u = _windows(data)
+    metrics = evaluate(params, cfg, SimpleNamespace(x=x[:n], u=u[:n]), horizon=1)
+    return {"state_loss": metrics["state_loss"]["mean"],
+            "next_state_loss": metrics["next_state_loss"]["mean"]}
+
+
+def latent_map(params, cfg):
+    """The paper's Fig 2: every valid Planar position encoded to its mean.
+    -> pos (M, 2) int (x, y), mu (M, Z)."""
+    pos = planar.valid_positions()
+    images = planar.render(pos, cfg.dtype).reshape(len(pos), -1)
+    return pos, encode(params, cfg, images)[0]
+
+
+def map_quality(pos, mu):
+    """How well a 2-D latent map shows the world: two numbers in [0, 1], 1 at best.
+
+    "unfolded": of the grid's unit triangles (p, p + (1, 0), p + (0, 1)) whose corners are
+    all valid, the share that keeps the majority's orientation in the latent space (a fold
+    or a tear flips the triangles on one side of it). "affine_r2": the share of the
+    positions' variance that the best affine map from mu explains (1 when the map is an
+    affine image of the grid: the true dynamics are translations, which a linear latent
+    model can only carry on such a map).
+    pos (M, 2) int valid positions, mu (M, 2) -> {"unfolded": float, "affine_r2": float}."""
+    pos, mu = np.asarray(pos), np.asarray(mu, dtype=np.float64)
+    if mu.ndim != 2 or mu.shape != (len(pos), 2):
+        raise ValueError(f"mu: expected shape ({len(pos)}, 2), a 2-D latent per position, "
+                         f"got {mu.shape}")
+    index = -np.ones((pos[:, 0].max() + 2, pos[:, 1].max() + 2), dtype=np.int64)
+    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
+    right, down = index[pos[:, 0] + 1, pos[:, 1]], index[pos[:, 0], pos[:, 1] + 1]
+    corner = (right >= 0) & (down >= 0)
+    e1 = mu[right[corner]] - mu[corner]
+    e2 = mu[down[corner]] - mu[corner]
+    orientation = np.sign(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    unfolded = max(np.mean(orientation > 0), np.mean(orientation < 0))
+    design = np.column_stack([mu, np.ones(len(mu))])
+    fit, *_ = np.linalg.lstsq(design, pos.astype(np.float64), rcond=None)
+    residual = pos - design @ fit
+    r2 = 1.0 - np.sum(residual ** 2) / np.sum((pos - pos.mean(axis=0)) ** 2)
+    return {"unfolded": float(unfolded), "affine_r2": float(r2)}
+
+
+# =============================================================================
+# 9. Command line
+# =============================================================================
+#
+# python mse2c.py            the main job: E2C and ms-E2C(5) on Planar, in a few minutes
+# python mse2c.py train ...  one model; evaluate CHECKPOINT; table1 ...; bench
+#
+# Runs of several models are parallel processes of `python mse2c.py train`, one BLAS
+# thread each (README, "Speed of a whole run"); every folder they write holds the command
+# that made it.
+
+DATA_N, DATA_T, DATA_SEED = 4000, 10, 0     # one Planar data set serves every method
+MAIN_STEPS = 8000                           # per model in the main job
+TABLE1_ROWS = (                             # name, Config overrides; the paper's Table 1
+    ("Non-linear E2C", dict(K=1, transition="nonlinear", stability="none")),
+    ("Global E2C", dict(K=1, transition="global", stability="none")),
+    ("E2C", dict(K=1, stability="none")),
+    ("ms-E2C(3)", dict(K=3)),               # stability "discrete", the Config default
+    ("ms-E2C(5)", dict(K=5)),
+    ("ms-E2C(7)", dict(K=7)),
+)
+PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)), "Global E2C": ((7.6, 5.7), (10.6, 5.2)),
+                "E2C": ((7.6, 2.3), (10.1, 2.7)), "ms-E2C(3)": ((7.3, 1.7), (8.7, 1.9)),
+                "ms-E2C(5)": ((7.6, 2.1), (7.5, 1.6)), "ms-E2C(7)": ((7.7, 2.0), (6.3, 0.9))}
+ABLATION_ROWS = tuple((f"ms-E2C(7), {kind}", dict(K=7, stability=kind)) for kind in ("gershgorin", "none"))
+
+
+def load_planar(n=DATA_N, seed=DATA_SEED, cache_dir="data"):
+    """The Planar data set every command uses: n trajectories of DATA_T steps, 75 % train."""
+    return planar.load_dataset(n, DATA_T, seed, cache_dir=cache_dir)
+
+
+def _slug(name):
+    """A folder name for a method: "ms-E2C(7), none" -> "ms-e2c-7-none"."""
+    return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
+
+
+def _model_metrics(checkpoint, data):
+    """Everything reported of a trained model: evaluate() on the test split, the latent
+    map's quality, and how the run ended."""
+    cfg, state = checkpoint.cfg, checkpoint.state
+    metrics = evaluate(state.params, cfg, data.test)
+    pos, mu = latent_map(state.params, cfg)
+    metrics.update(map_quality(pos, mu) if cfg.z_dim == 2 else {})
+    metrics.update(steps=state.step, planned_steps=checkpoint.steps, diverged=state.diverged)
+    return metrics
+
+
+def _write_json(path, value):
+    """JSON with a trailing newline, written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(value, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _config_from_args(args):
+    return Config(K=args.K, transition=args.transition, A_form=args.A_form,
+                  decoder=args.decoder, stability=args.stability, dtype=args.dtype,
+                  lambda_consistency=args.lambda_consistency,
+                  lambda_stability=args.lambda_stability, transition_init=args.transition_init,
+                  B_init=args.B_init, sigma_w=args.sigma_w)
+
+
+def _settings_from_args(args):
+    if args.reference:
+        return reference_settings()
+    return TrainSettings(batch=args.batch, lr=args.lr, schedule=args.schedule,
+                         lr_final=args.lr_final, warmup=args.warmup,
+                         weight_decay=args.weight_decay, clip_norm=args.clip_norm)
+
+
+def command_train(args, argv):
+    """Train one model into args.out: checkpoint.npz, metrics.json, command.txt."""
+    out = Path(args.out)
+    path = out / "checkpoint.npz"
+    data = load_planar(args.data_n, args.data_seed, args.data_dir)
+    if args.resume and path.exists():
+        ckpt = load(path)
+        cfg, settings, steps, state = ckpt.cfg, ckpt.settings, ckpt.steps, ckpt.state
+        info = ckpt.info
+        if not args.quiet:
+            print(f"resuming {path} at step {state.step} of {steps}", flush=True)
+    else:
+        cfg, settings, steps, state = _config_from_args(args), _settings_from_args(args), args.steps, None
+        info = {"command": "python mse2c.py " + " ".join(argv), "seed": args.seed,
+                "data_n": args.data_n, "data_seed": args.data_seed, "cores": os.cpu_count()}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "command.txt").write_text(info["command"] + "\n")
+    started = time.perf_counter()
+    if state is None or (state.step < steps and state.diverged is None):
+        state = train(cfg, data, steps, None if state else np.random.default_rng(args.seed),
+                      settings, state=state, eval_data=data.test, verbose=not args.quiet,
+                      checkpoint=path, info=info)
+        info["seconds"] = info.get("seconds", 0.0) + time.perf_counter() - started
+        save(path, cfg, state, settings, steps, info)
+    metrics = _model_metrics(load(path), data)
+    metrics["seconds"] = info.get("seconds")
+    _write_json(out / "metrics.json", metrics)
+    if not args.quiet:
+        print(_metrics_line(metrics))
+    return metrics
+
+
+def _metrics_line(metrics):
+    s, n = metrics["state_loss"], metrics["next_state_loss"]
+    line = (f"state loss {s['mean']:.2f} ± {s['std']:.2f}   next state loss "
+            f"{n['mean']:.2f} ± {n['std']:.2f}")
+    if "unfolded" in metrics:
+        line += f"   map: unfolded {metrics['unfolded']:.3f}, affine R² {metrics['affine_r2']:.3f}"
+    if metrics.get("diverged"):
+        line += f"   DIVERGED at {metrics['diverged']}"
+    return line
+
+
+def command_evaluate(args):
+    """Evaluate a checkpoint on the test split of the data it was trained on."""
+    ckpt = load(args.checkpoint)
+    data = load_planar(ckpt.info.get("data_n", DATA_N), ckpt.info.get("data_seed", DATA_SEED),
+                       args.data_dir)
+    metrics = _model_metrics(ckpt, data)
+    print(json.dumps(metrics, indent=1) if args.json else _metrics_line(metrics))
+    return metrics
+
+
+def _train_argv(overrides, seed, steps, out, settings_args=()):
+    """The `python mse2c.py train` arguments of one model."""
+    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume",
+            "--quiet"]
+    for key, value in overrides.items():
+        argv += ["--" + key.replace("_", "-"), str(value)]
+    return argv + list(settings_args)
+
+
+def _run_parallel(runs, jobs, stream=sys.stdout):
+    """Run `python mse2c.py train` for each (name, folder, argv) in runs, `jobs` processes
+    at a time, each with one BLAS thread and its progress in <folder>/train.log; a run
+    already complete in its folder only reloads (train --resume). Every 30 seconds, a line
+    with each running model's last progress. Raises if a run fails."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    pending, running, started, last = list(runs), {}, time.perf_counter(), 0.0
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                name, folder, argv = pending.pop(0)
+                Path(folder).mkdir(parents=True, exist_ok=True)
+                log = open(Path(folder) / "train.log", "a")
+                process = subprocess.Popen([sys.executable, str(Path(__file__).resolve())] + argv,
+                                           env=env, stdout=log, stderr=subprocess.STDOUT)
+                running[process] = (name, folder, log)
+            for process in [p for p in running if p.poll() is not None]:
+                name, folder, log = running.pop(process)
+                log.close()
+                if process.returncode != 0:
+                    raise RuntimeError(f"training {name} failed; see {folder}/train.log:\n"
+                                       + (Path(folder) / "train.log").read_text()[-2000:])
+                print(f"[{time.perf_counter() - started:6.0f} s] {name}: done", file=stream,
+                      flush=True)
+            now = time.perf_counter()
+            if running and now - last > 30:
+                last = now
+                for name, folder, _ in running.values():
+                    lines = (Path(folder) / "train.log").read_text().splitlines()
+                    print(f"[{now - started:6.0f} s] {name}: {lines[-1] if lines else 'starting'}",
+                          file=stream, flush=True)
+            time.sleep(0.2)
+    finally:
+        for process, (_, _, log) in running.items():
+            process.kill()
+            log.close()
+
+
+def _aggregate(rows, folders):
+    """Per method: the metrics of its seeds pooled. Mean over seeds of each model's mean;
+    "std" the test-sample spread (root mean square of the models' stds); "seed_std" the
+    spread of the models' means across seeds. -> name -> dict."""
+    table = {}
+    for name, _ in rows:
+        runs = [json.loads((f / "metrics.json").read_text()) for f in folders[name]]
+        entry = {"runs": len(runs), "diverged": sum(bool(r["diverged"]) for r in runs)}
+        for key in ("state_loss", "next_state_loss"):
+            means = [r[key]["mean"] for r in runs]
+            entry[key] = {"mean": float(np.mean(means)), "seed_std": float(np.std(means)),
+                          "std": float(np.sqrt(np.mean([r[key]["std"] ** 2 for r in runs])))}
+        for key in ("jstep_held", "jstep_reevaluated"):
+            entry[key] = np.mean([r[key]["mean"] for r in runs], axis=0).tolist()
+        for key in ("unfolded", "affine_r2"):
+            values = [r[key] for r in runs]
+            entry[key] = {"mean": float(np.mean(values)), "seed_std": float(np.std(values))}
+        table[name] = entry
+    return table
+
+
+def _markdown_table(table, paper=True):
+    """The table of `_aggregate` as Markdown, beside the paper's numbers."""
+    head = "| method | state loss | next state loss | map unfolded | map affine R² |"
+    rule = "|---|---|---|---|---|"
+    if paper:
+        head += " paper: state loss | paper: next state loss |"
+        rule += "---|---|"
+    lines = [head, rule]
+    for name, e in table.items():
+        cells = [name + (f" ({e['diverged']} of {e['runs']} diverged)" if e["diverged"] else "")]
+        for key in ("state_loss", "next_state_loss"):
+            cells.append(f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f} (± {e[key]['seed_std']:.2f})")
+        for key in ("unfolded", "affine_r2"):
+            cells.append(f"{e[key]['mean']:.3f} (± {e[key]['seed_std']:.3f})")
+        if paper:
+            cells += [f"{m} ± {s}" if name in PAPER_TABLE1 else "-" for m, s in
+                      (PAPER_TABLE1[name] if name in PAPER_TABLE1 else ((0, 0), (0, 0)))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- figures ---------------------------------------------------------------------
+
+def _figure_latent_maps(maps, path, columns=4):
+    """One panel per method: the latent means of every valid position, coloured by x."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = -(-len(maps) // columns)
+    fig, axes = plt.subplots(rows, min(columns, len(maps)), squeeze=False,
+                             figsize=(2.6 * min(columns, len(maps)), 2.8 * rows))
+    for ax in axes.flat[len(maps):]:
+        ax.axis("off")
+    for ax, (name, (pos, mu, quality)) in zip(axes.flat, maps.items()):
+        ax.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=2, linewidths=0)
+        ax.set_title(f"{name}\nunfolded {quality['unfolded']:.2f}, R² {quality['affine_r2']:.2f}",
+                     fontsize=8)
+        ax.set(xticks=[], yticks=[], aspect="equal")
+        ax.set_xlabel("z1", fontsize=7)
+        ax.set_ylabel("z2", fontsize=7)
+    fig.suptitle("Latent means of every valid position, coloured by the agent's x", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _figure_curves(curves, path):
+    """Training curves (each term, smoothed) and the test losses measured during training."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+    fig, axes = plt.subplots(1, len(names) + 1, figsize=(16, 3))
+    for label, (train_curves, evals) in curves.items():
+        for ax, name in zip(axes, names):
+            values = np.asarray(train_curves[name])
+            width = max(1, len(values) // 100)
+            smooth = values[:len(values) // width * width].reshape(-1, width).mean(axis=1)
+            ax.plot(np.arange(len(smooth)) * width + width, smooth, label=label, lw=1)
+        if evals:
+            line, = axes[-1].plot(evals["step"], evals["next_state_loss"], lw=1, label=label)
+            axes[-1].plot(evals["step"], evals["state_loss"], lw=1, ls="--", color=line.get_color())
+    for ax, name in zip(axes, names + ("test: state (--), next state (-)",)):
+        ax.set(title=name, xlabel="step")
+        ax.set_yscale("log")
+    axes[0].set_ylabel("nats per sample (training batches)")
+    axes[-1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _figure_jstep(table, path):
+    """The j-step prediction loss, held and re-evaluated, one curve per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for name, entry in table.items():
+        for ax, key in zip(axes, ("jstep_held", "jstep_reevaluated")):
+            ax.plot(np.arange(1, len(entry[key]) + 1), entry[key], marker="o", ms=3, label=name)
+    axes[0].set(title="A_t, B_t, o_t held at z_t (ms-E2C's rollout)", xlabel="steps ahead j",
+                ylabel="test NLL of s_{t+j}, nats")
+    axes[1].set(title="re-evaluated at each predicted mean (a controller's)", xlabel="steps ahead j")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _figure_predictions(models, data, path, index=0, horizon=10):
+    """A test trajectory's true frames above each model's reconstruction of s_0 and its
+    predicted frames j = 1..horizon (the held mean rollout, decoded)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    x, u = data.x[index:index + 1], data.u[index:index + 1, :horizon]
+    J = u.shape[1]
+    fig, axes = plt.subplots(1 + len(models), J + 1, figsize=(1.1 * (J + 1), 1.25 * (1 + len(models))))
+    rows = [("true", x[0, :J + 1])]
+    for name, (params, cfg) in models.items():
+        mu = encode(params, cfg, x[0, :1])[0]
+        z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
+        logits, _ = decoder_forward(params, cfg, z)
+        rows.append((name, 0.5 + 0.5 * np.tanh(0.5 * logits)))                # sigmoid
+    side = math.isqrt(data.x.shape[-1])
+    for r, (name, frames) in enumerate(rows):
+        for j in range(J + 1):
+            ax = axes[r, j]
+            ax.imshow(frames[j].reshape(side, side), cmap="gray", vmin=0, vmax=1)
+            ax.set(xticks=[], yticks=[])
+            if r == 0:
+                ax.set_title(f"t+{j}", fontsize=7)
+        axes[r, 0].set_ylabel(name, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+# --- the multi-model commands ------------------------------------------------------
+
+def _compare(rows, seeds, steps, out, jobs, settings_args, args, stream=sys.stdout):
+    """Train every (row, seed) in out/<method>-seed<s>/ (resumable), then gather their
+    metrics, curves and latent maps. -> (table, folders, the loaded checkpoints)."""
+    folders = {name: [out / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
+    data_args = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(settings_args)
+    runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, data_args))
+            for name, overrides in rows for s, folder in zip(seeds, folders[name])]
+    runs.sort(key=lambda run: -dict(rows)[run[0].rsplit(",", 1)[0]].get("K", 1))  # longest first
+    _run_parallel(runs, jobs, stream)
+    checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
+    return _aggregate(rows, folders), folders, checkpoints
+
+
+def _write_figures(out, table, checkpoints, data):
+    """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png."""
+    maps, curves, models = {}, {}, {}
+    for name, ckpts in checkpoints.items():
+        first = ckpts[0]
+        pos, mu = latent_map(first.state.params, first.cfg)
+        maps[name] = (pos, mu, map_quality(pos, mu))
+        curves[name] = (first.state.curves, first.state.evals)
+        models[name] = (first.state.params, first.cfg)
+    _figure_latent_maps(maps, out / "latent_maps.png")
+    _figure_curves(curves, out / "curves.png")
+    _figure_jstep(table, out / "jstep.png")
+    _figure_predictions(models, data.test, out / "predictions.png")
+
+
+def _run_record(out, argv, started, seeds, steps, jobs, settings_args, data_n=DATA_N):
+    record = {"command": "python mse2c.py " + " ".join(argv), "seeds": list(seeds),
+              "steps": steps, "jobs": jobs, "train_settings": settings_args or "defaults",
+              "data": {"n": data_n, "T": DATA_T, "seed": DATA_SEED},
+              "wall_seconds": round(time.perf_counter() - started, 1), "cores": os.cpu_count(),
+              "date": time.strftime("%Y-%m-%d")}
+    _write_json(out / "run.json", record)
+    return record
+
+
+def command_table1(args, argv):
+    """All six rows of Table 1 and the stability ablation, `args.seeds` seeds each."""
+    started, out = time.perf_counter(), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
+    rows = TABLE1_ROWS + (() if args.no_ablation else ABLATION_ROWS)
+    seeds = list(range(args.seeds))
+    table, _, checkpoints = _compare(rows, seeds, args.steps, out, args.jobs, args.train_args, args)
+    main_rows = {name: table[name] for name, _ in TABLE1_ROWS}
+    text = ["# Table 1, reproduced\n", _markdown_table(main_rows)]
+    if not args.no_ablation:
+        ablation = {name: table[name] for name in ("ms-E2C(7)",) + tuple(n for n, _ in ABLATION_ROWS)}
+        text += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
+                 _markdown_table(ablation, paper=False)]
+    record = _run_record(out, argv, started, seeds, args.steps, args.jobs, args.train_args, args.data_n)
+    text.append(_protocol_note(record))
+    (out / "table1.md").write_text("\n".join(text))
+    _write_json(out / "table1.json", table)
+    _write_figures(out, table, checkpoints, data)
+    record = _run_record(out, argv, started, seeds, args.steps, args.jobs, args.train_args, args.data_n)
+    print("\n".join(text))
+    print(f"wrote {out}/table1.md, table1.json, latent_maps.png, jstep.png, curves.png, "
+          f"predictions.png, run.json; {record['wall_seconds']:.0f} s")
+
+
+def _protocol_note(record):
+    return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
+            f"{record['seeds']}, {record['steps']} steps each; map columns: see README "
+            f"(\"How the maps are judged\"). Made by `{record['command']}` in "
+            f"{record['wall_seconds'] / 60:.1f} min on {record['cores']} cores.\n")
+
+
+def command_main(args, argv):
+    """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
+    started, out = time.perf_counter(), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_planar(args.data_n, cache_dir=args.data_dir)
+    rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
+    print(f"Training E2C and ms-E2C(5) on Planar for {args.steps} steps each, in parallel; "
+          f"progress every 30 s, output in {out}/", flush=True)
+    table, _, checkpoints = _compare(rows, [args.seed], args.steps, out, 2, [], args)
+    text = ["# mse2c main job: E2C and ms-E2C(5) on Planar\n", _markdown_table(table)]
+    record = _run_record(out, argv or [], started, [args.seed], args.steps, 2, [], args.data_n)
+    text.append(_protocol_note(record))
+    (out / "metrics.md").write_text("\n".join(text))
+    _write_json(out / "metrics.json", table)
+    _write_figures(out, table, checkpoints, data)
+    _run_record(out, argv or [], started, [args.seed], args.steps, 2, [], args.data_n)
+    print("\n".join(text))
+    print(f"wrote {out}/metrics.md, metrics.json, latent_maps.png, curves.png, jstep.png, "
+          f"predictions.png and one folder per model")
+
+
+# --- bench ------------------------------------------------------------------------
 
 def _matmul_flops(cfg, N):
     """2 x the multiply-adds of the dense and conv layers in one loss_and_grads call, the
@@ -1174,20 +2080,144 @@ def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
               f"{step * 1e3:9.1f}")
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(prog="mse2c", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command")
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit status 2, no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"mse2c: error: {message}\n")
+
+
+def _positive_int(text):
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _add_data_options(p, size=False):
+    p.add_argument("--data-dir", default="data",
+                   help="folder of the Planar data cache (default: data)")
+    if size:
+        p.add_argument("--data-n", type=_positive_int, default=DATA_N,
+                       help=f"trajectories in the data set, 75%% for training (default {DATA_N})")
+
+
+def _build_parser():
+    parser = _Parser(prog="python mse2c.py", description=__doc__.split("\n")[0] + " With no "
+                     "command: the main job (train E2C and ms-E2C(5), write results/main/).")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+    t = sub.add_parser("train", help="train one model; write OUT/checkpoint.npz, metrics.json",
+                       description="Train one model on the Planar data set and evaluate it. "
+                       "Writes OUT/checkpoint.npz (model, Adam, generator, curves), "
+                       "OUT/metrics.json and OUT/command.txt.")
+    m = t.add_argument_group("model")
+    model_defaults = Config()
+    m.add_argument("--K", type=_positive_int, default=5, help="prediction horizon; 1 is E2C (default 5)")
+    m.add_argument("--transition", choices=TRANSITIONS, default="locally_linear",
+                   help="locally_linear (E2C), global (Global E2C) or nonlinear (Non-linear E2C)")
+    m.add_argument("--A-form", choices=A_FORMS, default="full",
+                   help="locally_linear only: full Z x Z A_t, or rank1 (A = I + v r^T)")
+    m.add_argument("--decoder", choices=DECODERS, default="mlp",
+                   help="mlp (2-200-200-1600, the public code's) or deconv (the paper's)")
+    m.add_argument("--stability", choices=STABILITIES, default=model_defaults.stability,
+                   help="discrete (spectral radius < 1, the default), gershgorin (the paper's "
+                   "formula: every eigenvalue in Re < 0) or none")
+    m.add_argument("--lambda-consistency", type=float, default=model_defaults.lambda_consistency,
+                   help=f"lambda_1, the consistency KL's weight (default {model_defaults.lambda_consistency})")
+    m.add_argument("--lambda-stability", type=float, default=model_defaults.lambda_stability,
+                   help=f"lambda_2, the stability term's weight (default {model_defaults.lambda_stability})")
+    m.add_argument("--transition-init", choices=TRANSITION_INITS, default=model_defaults.transition_init,
+                   help="identity: start at z' = z + B_init a; small: A, B, o near 0 (E2C's)")
+    m.add_argument("--B-init", type=float, default=model_defaults.B_init,
+                   help=f"latent move per unit action at the start (default {model_defaults.B_init})")
+    m.add_argument("--sigma-w", type=float, default=model_defaults.sigma_w,
+                   help=f"transition noise, Sigma_W = sigma_w^2 I (default {model_defaults.sigma_w})")
+    m.add_argument("--dtype", choices=DTYPES, default="float32")
+    o = t.add_argument_group("training")
+    o.add_argument("--steps", type=_positive_int, default=20000, help="Adam steps (default 20000)")
+    o.add_argument("--seed", type=int, default=0, help="seed of the run's generator (default 0)")
+    defaults = TrainSettings()
+    o.add_argument("--lr", type=float, default=defaults.lr, help=f"peak learning rate (default {defaults.lr})")
+    o.add_argument("--batch", type=_positive_int, default=defaults.batch, help="windows per step")
+    o.add_argument("--schedule", choices=SCHEDULES, default=defaults.schedule,
+                   help="learning-rate schedule (default cosine)")
+    o.add_argument("--lr-final", type=float, default=defaults.lr_final, help="end of the cosine")
+    o.add_argument("--warmup", type=int, default=defaults.warmup, help="steps of linear warm-up")
+    o.add_argument("--weight-decay", type=float, default=defaults.weight_decay,
+                   help="L2 added to the gradient, as PyTorch's Adam (reference: 1e-3)")
+    o.add_argument("--clip-norm", type=float, default=defaults.clip_norm,
+                   help="clip the global gradient norm to this (0: off)")
+    o.add_argument("--reference", action="store_true",
+                   help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
+    t.add_argument("--data-seed", type=int, default=DATA_SEED, help="seed of the data set")
+    _add_data_options(t, size=True)
+    t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
+    t.add_argument("--resume", action="store_true",
+                   help="go on from OUT/checkpoint.npz if it exists, with its own config, "
+                   "settings and steps (a finished run is only re-evaluated)")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    e = sub.add_parser("evaluate", help="evaluate a checkpoint on its test split",
+                       description="State loss, next state loss, j-step losses and the "
+                       "latent map's quality of a checkpoint, on the test split of the data "
+                       "it was trained on.")
+    e.add_argument("checkpoint", help="a checkpoint.npz written by train")
+    e.add_argument("--json", action="store_true", help="print every metric as JSON")
+    _add_data_options(e)
+
+    r = sub.add_parser("table1", help="reproduce Table 1 and the stability ablation",
+                       description="Train every row of the paper's Table 1 (and ms-E2C(7) "
+                       "with discrete and no stability) for each seed, in parallel "
+                       "processes, and write OUT/table1.md and the figures. Resumable: "
+                       "models already trained in OUT are loaded, not retrained.")
+    r.add_argument("--seeds", type=_positive_int, default=3, help="seeds per method (default 3)")
+    r.add_argument("--steps", type=_positive_int, default=10000, help="steps per model (default 10000)")
+    r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
+    r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="models trained at once, one BLAS thread each (default: the cores)")
+    r.add_argument("--no-ablation", action="store_true", help="only the six rows of Table 1")
+    _add_data_options(r, size=True)
+
+    q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",
+                       description="Train E2C and ms-E2C(5) in parallel, print the two "
+                       "metrics, write metrics, curves, latent maps and predicted frames.")
+    q.add_argument("--steps", type=_positive_int, default=MAIN_STEPS,
+                   help=f"steps per model (default {MAIN_STEPS})")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--out", default="results/main", help="output folder (default results/main)")
+    _add_data_options(q, size=True)
+
     b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
-    b.add_argument("--N", type=int, default=128)
-    b.add_argument("--K", type=int, default=5)
-    b.add_argument("--repeats", type=int, default=20)
-    b.add_argument("--decode-chunk", type=int, default=None,
+    b.add_argument("--N", type=_positive_int, default=128)
+    b.add_argument("--K", type=_positive_int, default=5)
+    b.add_argument("--repeats", type=_positive_int, default=20)
+    b.add_argument("--decode-chunk", type=_positive_int, default=None,
                    help="images per decoder pass (default: 64 for deconv, all for mlp)")
-    args = parser.parse_args(argv)
-    if args.command == "bench":
-        bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
-    else:
-        parser.print_help()
+    return parser
+
+
+def main(argv=None):
+    """The command line. Bad options and bad values give one line on stderr and exit 2."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = _build_parser()
+    args, rest = parser.parse_known_args(argv or ["main"])
+    if args.command == "table1":
+        args.train_args = rest                 # passed on to every `train`, e.g. --lr 3e-4
+    elif rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    try:
+        if args.command == "train":
+            command_train(args, argv)
+        elif args.command == "evaluate":
+            command_evaluate(args)
+        elif args.command == "table1":
+            command_table1(args, argv)
+        elif args.command == "main":
+            command_main(args, argv)
+        else:
+            bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
+    except (ValueError, RuntimeError) as error:
+        parser.exit(1, f"mse2c: error: {error}\n")
 
 
 if __name__ == "__main__":

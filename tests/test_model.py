@@ -208,14 +208,15 @@ def test_nonlinear_transition_steps_an_mlp_with_covariance_sigma_w():
     assert mse2c.loss(params, cfg, x, u, noise)[1]["stability"] == 0.0
 
 
+@pytest.mark.parametrize("kind", ["gershgorin", "discrete"])
 @pytest.mark.parametrize("u_dim, covers_B", [(2, True), (1, False)])
-def test_stability_covers_B_only_when_it_is_square(u_dim, covers_B):
-    cfg = small_config(K=2, u_dim=u_dim, gersh_eps=0.5)
+def test_stability_covers_B_only_when_it_is_square(u_dim, covers_B, kind):
+    cfg = small_config(K=2, u_dim=u_dim, gersh_eps=0.5, stability=kind)
     params, x, u, noise = generic_problem(cfg)
     out = mse2c.forward(params, cfg, x, u, noise)
-    expected = mse2c.stability_loss(out["A"], "gershgorin", 0.5)[0]
+    expected = mse2c.stability_loss(out["A"], kind, 0.5)[0]
     if covers_B:
-        expected = expected + mse2c.stability_loss(out["B"], "gershgorin", 0.5)[0]
+        expected = expected + mse2c.stability_loss(out["B"], kind, 0.5)[0]
     assert mse2c.loss(params, cfg, x, u, noise)[1]["stability"] == pytest.approx(
         float(np.mean(expected)), rel=1e-12)
 

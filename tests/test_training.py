@@ -1,0 +1,409 @@
+"""Training: the loop lowers the loss, divergence is caught, checkpoints are exact."""
+
+import zipfile
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import mse2c
+from helpers import small_config
+
+
+def toy_data(seed=0, n=24, T=5, D=16):
+    """Binary 'images' whose bright pixel moves with the action: a learnable toy world."""
+    rng = np.random.default_rng(seed)
+    u = rng.uniform(-1, 1, (n, T, 2)).astype(np.float32)
+    position = rng.integers(0, D, size=n)[:, None] + np.concatenate(
+        [np.zeros((n, 1)), np.cumsum(np.rint(2 * u[:, :, 0]), axis=1)], axis=1)
+    x = np.zeros((n, T + 1, D), np.float32)
+    np.put_along_axis(x, (position.astype(int) % D)[..., None], 1.0, axis=2)
+    x[:, :, :4] = 1.0                                   # a fixed 'background'
+    return SimpleNamespace(x=x, u=u)
+
+
+def small_f32(**overrides):
+    return small_config(**{"dtype": "float32", "K": 2, **overrides})
+
+
+def run(cfg, steps, seed=0, data=None, **kwargs):
+    settings = kwargs.pop("settings", mse2c.TrainSettings(batch=8, eval_every=0))
+    return mse2c.train(cfg, toy_data() if data is None else data, steps,
+                       np.random.default_rng(seed), settings, verbose=False, **kwargs)
+
+
+@pytest.mark.slow
+def test_training_lowers_every_loss_term():
+    """400 steps on the toy world, in windows of 40 steps. The bound's data terms, the
+    stability term and the totals fall from their first window to below 0.8 of it (0.5 for
+    stability). The two KL terms start at ~0, the value of an encoder that carries no
+    information, rise as it begins to, and then fall: their last window is below
+    their peak (0.9)."""
+    cfg = small_f32(stability="discrete")
+    state = run(cfg, 400, settings=mse2c.TrainSettings(batch=16, lr=3e-3, eval_every=0))
+    windows = {k: np.asarray(v).reshape(10, 40).mean(axis=1) for k, v in state.curves.items()}
+    for name in ("reconstruction", "prediction", "upper", "total"):
+        assert windows[name][-1] < 0.8 * windows[name][0], (name, windows[name])
+    assert windows["stability"][-1] < 0.5 * windows["stability"][0], windows["stability"]
+    for name in ("kl_prior", "consistency"):
+        assert windows[name][-1] < 0.9 * windows[name].max(), (name, windows[name])
+
+
+def test_same_seed_gives_bit_identical_runs_and_metrics():
+    cfg = small_f32()
+    data = toy_data()
+    a, b = run(cfg, 30, seed=3), run(cfg, 30, seed=3)
+    assert all(np.array_equal(a.params[k], b.params[k]) for k in a.params)
+    assert a.curves == b.curves
+    assert mse2c.evaluate(a.params, cfg, data, horizon=3) == \
+        mse2c.evaluate(b.params, cfg, data, horizon=3)
+    c = run(cfg, 30, seed=4)
+    assert not np.array_equal(a.params["enc.0.W"], c.params["enc.0.W"])
+
+
+def test_checkpoint_reloads_a_model_with_bit_identical_losses(tmp_path):
+    cfg = small_f32()
+    data = toy_data()
+    state = run(cfg, 15)
+    path = tmp_path / "model.npz"
+    mse2c.save(path, cfg, state, mse2c.TrainSettings(batch=8), 15, {"note": "x"})
+    ckpt = mse2c.load(path)
+    assert ckpt.cfg == cfg and ckpt.steps == 15 and ckpt.info == {"note": "x"}
+    assert ckpt.state.step == 15 and ckpt.state.curves == state.curves
+    noise = mse2c.sample_noise(cfg, 4, np.random.default_rng(0))
+    x, u = data.x[:4, :3], data.u[:4, :2]
+    assert mse2c.loss(ckpt.state.params, cfg, x, u, noise) == mse2c.loss(state.params, cfg, x, u, noise)
+    for group in ("m", "v"):
+        assert all(np.array_equal(ckpt.state.adam[group][k], state.adam[group][k])
+                   for k in state.params)
+
+
+def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path):
+    """A 20-step run killed at step 10 (a KeyboardInterrupt from the callback) leaves its
+    step-8 checkpoint; resumed from it, it ends with the parameters, Adam moments,
+    generator state, curves and evaluations of the uninterrupted run, to the bit."""
+    cfg = small_f32(transition="global")
+    settings = mse2c.TrainSettings(batch=8, eval_every=5)
+    data = toy_data()
+    straight = run(cfg, 20, settings=settings, eval_data=data)
+
+    def killed_at_10(state, terms):
+        if state.step == 10:
+            raise KeyboardInterrupt
+
+    path = tmp_path / "ckpt.npz"
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, 20, settings=settings, eval_data=data, checkpoint=path, checkpoint_every=4,
+            callback=killed_at_10)
+    ckpt = mse2c.load(path)
+    assert ckpt.state.step == 8 and ckpt.steps == 20
+    resumed = mse2c.train(ckpt.cfg, data, ckpt.steps, None, ckpt.settings, state=ckpt.state,
+                          eval_data=data, verbose=False)
+    assert resumed.step == 20
+    for name in straight.params:
+        assert np.array_equal(resumed.params[name], straight.params[name])
+        assert np.array_equal(resumed.adam["m"][name], straight.adam["m"][name])
+        assert np.array_equal(resumed.adam["v"][name], straight.adam["v"][name])
+    assert resumed.adam["t"] == straight.adam["t"] == 20
+    assert resumed.rng.bit_generator.state == straight.rng.bit_generator.state
+    assert resumed.curves == straight.curves and resumed.evals == straight.evals
+
+
+def test_checkpoint_is_written_atomically(tmp_path, monkeypatch):
+    """A write that fails half-way leaves the previous checkpoint intact and no
+    temporary file behind."""
+    cfg = small_f32()
+    state = run(cfg, 3)
+    path = tmp_path / "ckpt.npz"
+    mse2c.save(path, cfg, state)
+    before = path.read_bytes()
+
+    def broken_savez(f, **arrays):
+        f.write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(mse2c.np, "savez", broken_savez)
+    with pytest.raises(OSError, match="disk full"):
+        mse2c.save(path, cfg, run(cfg, 4))
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.npz"]
+
+
+@pytest.fixture
+def checkpoint_file(tmp_path):
+    cfg = small_f32()
+    path = tmp_path / "ckpt.npz"
+    mse2c.save(path, cfg, run(cfg, 3))
+    return path
+
+
+def _rewrite(path, **changes):
+    """The checkpoint at path with some arrays replaced (None: removed)."""
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {name: f[name] for name in f.files}
+    for name, value in changes.items():
+        name = name.replace("__", "/")
+        if value is None:
+            del arrays[name]
+        else:
+            arrays[name] = value
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def _flip_a_byte_of_the_params(path):
+    data = bytearray(path.read_bytes())
+    i = data.index(b"param/enc.0.W") + 200       # inside that array's stored bytes
+    data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+DAMAGES = {
+    "missing": lambda p: p.unlink(),
+    "truncated": lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]),
+    "empty": lambda p: p.write_bytes(b""),
+    "not a zip": lambda p: p.write_text("hello"),
+    "a flipped byte": _flip_a_byte_of_the_params,
+    "foreign npz": lambda p: np.savez(p, weights=np.zeros(3)),
+    "pickled object": lambda p: np.save(open(p, "wb"), np.array([{"a": 1}], dtype=object)),
+    "bad meta json": lambda p: _rewrite(p, meta=np.array("{not json")),
+    "other format": lambda p: _rewrite(p, meta=np.array('{"format": "x", "version": 1}')),
+    "missing parameter": lambda p: _rewrite(p, **{"param__enc.0.W": None}),
+    "wrong shape": lambda p: _rewrite(p, **{"param__enc.0.W": np.zeros((2, 2), np.float32)}),
+    "wrong dtype": lambda p: _rewrite(p, **{"adam_m__enc.0.W": np.zeros((16, 5))}),
+    "short curve": lambda p: _rewrite(p, **{"curve__total": np.zeros(1)}),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGES)
+def test_damaged_checkpoint_raises_checkpoint_error_naming_the_file(checkpoint_file, damage):
+    DAMAGES[damage](checkpoint_file)
+    with pytest.raises(mse2c.CheckpointError, match=str(checkpoint_file.name)) as error:
+        mse2c.load(checkpoint_file)
+    assert isinstance(error.value, ValueError)
+    assert "\n" not in str(error.value)
+
+
+# --- divergence -------------------------------------------------------------------
+
+def _step_params(cfg, steps, **kwargs):
+    """Train, remembering the parameters every step started from."""
+    seen = {}
+
+    def remember(state, terms):
+        seen[state.step] = {k: v.copy() for k, v in state.params.items()}
+
+    state = run(cfg, steps, callback=remember, **kwargs)
+    return state, seen
+
+
+def test_growing_rollout_covariance_stops_the_run_and_keeps_the_last_good_parameters():
+    """The issue's recipe: rank-one A, K = 4, transition weights scaled up 8x. The rollout
+    covariance leaves the positive-definite cone within a few steps: the run records it,
+    names the step and the term, and keeps the parameters that step started from."""
+    cfg = small_f32(A_form="rank1", K=4, stability="none")
+    rng = np.random.default_rng(0)
+    state = mse2c.new_state(cfg, rng)
+    for name in state.params:
+        if name.startswith("trans."):
+            state.params[name] *= 8.0
+    data = toy_data(T=4)
+    with pytest.raises(mse2c.DivergenceError, match="not positive definite"):
+        mse2c.loss_and_grads(state.params, cfg, data.x[:8], data.u[:8],
+                             mse2c.sample_noise(cfg, 8, rng))
+    seen = {0: {k: v.copy() for k, v in state.params.items()}}
+
+    def remember(s, terms):
+        seen[s.step] = {k: v.copy() for k, v in s.params.items()}
+
+    out = mse2c.train(cfg, data, 50, None, mse2c.TrainSettings(batch=8), state=state,
+                      verbose=False, callback=remember)
+    step = out.step + 1
+    assert out.diverged == (f"step {step}: consistency: a rollout covariance Sigma_hat is not "
+                            "positive definite (A_t has grown too large)")
+    assert step < 50 and out.adam["t"] == out.step and len(out.curves["total"]) == out.step
+    assert all(np.array_equal(out.params[k], seen[out.step][k]) for k in out.params)
+
+
+def test_non_finite_loss_stops_the_run_naming_the_term_and_keeps_the_parameters():
+    """A decoder weight of 3e38 sends the float32 logits, and the reconstruction term, to
+    infinity at step 7 (set by the callback after step 6). Step 7 is not applied."""
+    cfg = small_f32()
+    seen = {}
+
+    def break_after_6(state, terms):
+        seen[state.step] = {k: v.copy() for k, v in state.params.items()}
+        if state.step == 6:
+            state.params["dec.1.W"][...] = 3e38
+
+    state = run(cfg, 20, callback=break_after_6)
+    assert state.diverged.startswith("step 7: the reconstruction term is")
+    assert state.step == 6 and len(state.curves["total"]) == 6 and state.adam["t"] == 6
+    assert all(np.array_equal(state.params[k], seen[6][k]) for k in state.params
+               if k != "dec.1.W")
+    assert np.all(state.params["dec.1.W"] == np.float32(3e38))   # as step 7 received it
+
+
+def test_gradient_too_large_for_adam_stops_the_run():
+    """A decoder weight of 1e30 keeps the loss finite but makes gradients whose float32
+    squares (Adam's second moment) overflow: the run stops before Adam sees them."""
+    cfg = small_f32()
+
+    def huge_after_3(state, terms):
+        if state.step == 3:
+            state.params["dec.1.W"][...] = 1e30
+
+    state = run(cfg, 20, callback=huge_after_3)
+    assert state.diverged.startswith("step 4: the gradient norm")
+    assert state.diverged.endswith("overflows float32 when squared")
+    assert state.step == 3 and all(np.all(np.isfinite(v)) for v in state.adam["v"].values())
+
+
+def test_non_finite_gradient_stops_the_run_naming_the_parameter(monkeypatch):
+    """A gradient gone NaN with a finite loss (forced by wrapping loss_and_grads): the
+    step is not applied."""
+    cfg = small_f32()
+    original = mse2c.loss_and_grads
+    calls = []
+
+    def nan_at_call_5(*args, **kwargs):
+        total, grads, terms = original(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 5:
+            grads["trans.B.W"][0, 0] = np.nan
+        return total, grads, terms
+
+    monkeypatch.setattr(mse2c, "loss_and_grads", nan_at_call_5)
+    state, seen = _step_params(cfg, 20)
+    assert state.diverged == "step 5: the gradient of trans.B.W has 1 non-finite entries"
+    assert state.step == 4
+    assert all(np.array_equal(state.params[k], seen[4][k]) for k in state.params)
+
+
+def test_diverged_run_is_saved_and_reloads_as_diverged(tmp_path):
+    cfg = small_f32()
+    path = tmp_path / "ckpt.npz"
+
+    def inf_after_2(state, terms):
+        if state.step == 2:
+            state.params["dec.1.W"][...] = 3e38
+
+    state = run(cfg, 10, callback=inf_after_2, checkpoint=path)
+    ckpt = mse2c.load(path)
+    assert ckpt.state.diverged == state.diverged and ckpt.state.step == 2
+    again = mse2c.train(cfg, toy_data(), 10, None, ckpt.settings, state=ckpt.state, verbose=False)
+    assert again.step == 2                                  # a diverged run does not go on
+
+
+# --- settings and arguments ---------------------------------------------------------
+
+def test_learning_rate_schedules():
+    cosine = mse2c.TrainSettings(lr=1e-3, lr_final=1e-5, warmup=10)
+    assert mse2c.learning_rate(cosine, 110, 5) == pytest.approx(5e-4)
+    assert mse2c.learning_rate(cosine, 110, 10) == pytest.approx(1e-3)
+    assert mse2c.learning_rate(cosine, 110, 110) == pytest.approx(1e-5)
+    assert mse2c.learning_rate(cosine, 110, 60) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    step = mse2c.TrainSettings(lr=1e-3, schedule="step")
+    assert [mse2c.learning_rate(step, 30, s) for s in (1, 10, 11, 20, 21, 30)] == \
+        [1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]
+    assert mse2c.learning_rate(mse2c.TrainSettings(schedule="constant"), 30, 29) == 1e-3
+
+
+def test_reference_settings_are_the_public_codes():
+    ref = mse2c.reference_settings()
+    assert (ref.lr, ref.weight_decay, ref.batch, ref.schedule) == (1e-4, 1e-3, 128, "constant")
+
+
+def test_weight_decay_adds_l2_to_the_gradient(monkeypatch):
+    """With a zero loss gradient, weight decay alone drives Adam: its first step moves
+    every non-zero parameter by lr against its sign."""
+    cfg = small_f32()
+    original = mse2c.loss_and_grads
+
+    def zero_grads(*args, **kwargs):
+        total, grads, terms = original(*args, **kwargs)
+        return total, {k: np.zeros_like(g) for k, g in grads.items()}, terms
+
+    monkeypatch.setattr(mse2c, "loss_and_grads", zero_grads)
+    rng = np.random.default_rng(0)
+    state = mse2c.new_state(cfg, rng)
+    start = {k: v.copy() for k, v in state.params.items()}
+    settings = mse2c.TrainSettings(batch=4, lr=1e-3, schedule="constant", weight_decay=1e-3)
+    mse2c.train(cfg, toy_data(), 1, None, settings, state=state, verbose=False)
+    w = start["enc.0.W"].astype(np.float64)
+    g = 1e-3 * w                                             # the L2 gradient, wd * p
+    np.testing.assert_allclose(state.params["enc.0.W"], w - 1e-3 * g / (np.abs(g) + 1e-8),
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_clipping_bounds_the_applied_gradient_norm(monkeypatch):
+    cfg = small_f32()
+    seen = []
+    original = mse2c.adam_step
+
+    def record(params, grads, state, lr):
+        seen.append(np.sqrt(sum(float(np.vdot(g, g)) for g in grads.values())))
+        original(params, grads, state, lr=lr)
+
+    monkeypatch.setattr(mse2c, "adam_step", record)
+    state = run(cfg, 10, settings=mse2c.TrainSettings(batch=8, clip_norm=0.5, eval_every=0))
+    assert max(seen) == pytest.approx(0.5, rel=1e-5)
+    assert max(state.curves["grad_norm"]) > 0.5              # the raw norm is recorded
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(batch=0), "batch: expected a positive int"),
+    (dict(lr=0.0), "lr: expected a positive finite float"),
+    (dict(lr=float("nan")), "lr: expected a positive"),
+    (dict(schedule="linear"), "schedule: expected one of"),
+    (dict(warmup=-1), "warmup: expected a non-negative int"),
+    (dict(weight_decay=-1e-3), "weight_decay: expected a non-negative"),
+    (dict(clip_norm=-1.0), "clip_norm: expected a non-negative"),
+])
+def test_bad_settings_raise_value_error_naming_the_field(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        mse2c.TrainSettings(**kwargs)
+
+
+def test_bad_train_arguments_raise_value_error_naming_them():
+    cfg = small_f32()
+    data = toy_data()
+    with pytest.raises(ValueError, match="steps: expected a positive int"):
+        mse2c.train(cfg, data, 0, np.random.default_rng(0), verbose=False)
+    with pytest.raises(ValueError, match="rng: expected a numpy.random.Generator"):
+        mse2c.train(cfg, data, 5, 0, verbose=False)
+    with pytest.raises(ValueError, match="settings: expected a mse2c.TrainSettings"):
+        mse2c.train(cfg, data, 5, np.random.default_rng(0), {"lr": 1e-3}, verbose=False)
+    with pytest.raises(ValueError, match="data: expected trajectories .* T >= K = 6"):
+        mse2c.train(small_f32(K=6), data, 5, np.random.default_rng(0), verbose=False)
+    with pytest.raises(ValueError, match="x: expected pixel values in"):
+        mse2c.train(cfg, SimpleNamespace(x=data.x * 2, u=data.u), 5, np.random.default_rng(0),
+                    verbose=False)
+    state = mse2c.new_state(cfg, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="state: expected a TrainState to resume"):
+        mse2c.train(cfg, data, 5, np.random.default_rng(0), state=state, verbose=False)
+
+
+def test_progress_lines_name_the_step_each_term_the_rate_and_the_time_left(capsys):
+    cfg = small_f32()
+    mse2c.train(cfg, toy_data(), 5, np.random.default_rng(0), mse2c.TrainSettings(batch=4))
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    for part in ("step      5/5", "rec ", "pred ", "kl ", "cons ", "stab ", "total ", "ex/s",
+                 "left"):
+        assert part in line
+    mse2c.train(cfg, toy_data(), 5, np.random.default_rng(0), mse2c.TrainSettings(batch=4),
+                verbose=False)
+    assert capsys.readouterr().out == ""
+
+
+def test_windows_are_k_plus_1_consecutive_frames_of_one_trajectory():
+    data = toy_data(T=6)
+    x = np.arange(24 * 7, dtype=np.float32).reshape(24, 7, 1) * np.ones((1, 1, 3), np.float32)
+    u = x[:, :6, :2] + 0.5
+    xb, ub = mse2c.draw_batch(x, u, 3, 500, np.random.default_rng(0))
+    assert xb.shape == (500, 4, 3) and ub.shape == (500, 3, 2)
+    assert np.all(np.diff(xb[:, :, 0], axis=1) == 1)        # consecutive frames
+    np.testing.assert_array_equal(ub[..., 0], xb[:, :3, 0] + 0.5)  # a_t belongs to s_t
+    starts = xb[:, 0, 0] % 7
+    assert set(starts.astype(int)) == {0, 1, 2, 3}             # every offset that fits
+    assert data.x.shape == (24, 7, 16)

@@ -1197,13 +1197,16 @@ class TrainSettings:
     weight_decay: float = 0.0           # L2 on every parameter, added to the gradient
                                         # (the reference uses 1e-3, as PyTorch's Adam does)
     clip_norm: float = 0.0              # clip the global gradient norm to this; 0: off
+    freeze_transition: int = 2000       # steps during which the transition keeps its
+                                        # starting point (z' = z + B_init a) while the
+                                        # encoder and decoder learn a map that obeys it
     eval_every: int = 1000              # steps between test-set evaluations (0: none)
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
         object.__setattr__(self, "batch", _as_positive_int("batch", self.batch))
-        for name in ("warmup", "eval_every"):
+        for name in ("warmup", "freeze_transition", "eval_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
                 raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
@@ -1215,7 +1218,8 @@ class TrainSettings:
 
 def reference_settings():
     """The public ms-E2C code's optimiser: Adam, lr 1e-4, weight decay 1e-3, batch 128."""
-    return TrainSettings(batch=128, lr=1e-4, schedule="constant", weight_decay=1e-3)
+    return TrainSettings(batch=128, lr=1e-4, schedule="constant", weight_decay=1e-3,
+                         freeze_transition=0)
 
 
 def learning_rate(settings, steps, step):
@@ -1354,6 +1358,10 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
                 print(f"diverged at {state.diverged}; the parameters of step {step - 1} are kept",
                       flush=True)
             break
+        if step <= settings.freeze_transition:
+            for name, g in grads.items():
+                if name.startswith("trans."):
+                    g[...] = 0.0                        # Adam's step is then exactly 0
         if settings.clip_norm and grad_norm > settings.clip_norm:
             for g in grads.values():
                 g *= settings.clip_norm / grad_norm
@@ -1688,7 +1696,8 @@ def _settings_from_args(args):
         return reference_settings()
     return TrainSettings(batch=args.batch, lr=args.lr, schedule=args.schedule,
                          lr_final=args.lr_final, warmup=args.warmup,
-                         weight_decay=args.weight_decay, clip_norm=args.clip_norm)
+                         weight_decay=args.weight_decay, clip_norm=args.clip_norm,
+                         freeze_transition=args.freeze_transition)
 
 
 def command_train(args, argv):
@@ -2147,6 +2156,9 @@ def _build_parser():
                    help="L2 added to the gradient, as PyTorch's Adam (reference: 1e-3)")
     o.add_argument("--clip-norm", type=float, default=defaults.clip_norm,
                    help="clip the global gradient norm to this (0: off)")
+    o.add_argument("--freeze-transition", type=int, default=defaults.freeze_transition,
+                   help="first steps in which the transition keeps its starting point "
+                   f"(default {defaults.freeze_transition}; 0: off)")
     o.add_argument("--reference", action="store_true",
                    help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
     t.add_argument("--data-seed", type=int, default=DATA_SEED, help="seed of the data set")

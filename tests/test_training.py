@@ -22,12 +22,17 @@ def toy_data(seed=0, n=24, T=5, D=16):
     return SimpleNamespace(x=x, u=u)
 
 
+def _settings(**overrides):
+    """TrainSettings for the small models: no transition freeze unless asked for."""
+    return mse2c.TrainSettings(**{"freeze_transition": 0, **overrides})
+
+
 def small_f32(**overrides):
     return small_config(**{"dtype": "float32", "K": 2, **overrides})
 
 
 def run(cfg, steps, seed=0, data=None, **kwargs):
-    settings = kwargs.pop("settings", mse2c.TrainSettings(batch=8, eval_every=0))
+    settings = kwargs.pop("settings", _settings(batch=8, eval_every=0))
     return mse2c.train(cfg, toy_data() if data is None else data, steps,
                        np.random.default_rng(seed), settings, verbose=False, **kwargs)
 
@@ -40,7 +45,7 @@ def test_training_lowers_every_loss_term():
     information, rise as it begins to, and then fall: their last window is below
     their peak (0.9)."""
     cfg = small_f32(stability="discrete")
-    state = run(cfg, 400, settings=mse2c.TrainSettings(batch=16, lr=3e-3, eval_every=0))
+    state = run(cfg, 400, settings=_settings(batch=16, lr=3e-3, eval_every=0))
     windows = {k: np.asarray(v).reshape(10, 40).mean(axis=1) for k, v in state.curves.items()}
     for name in ("reconstruction", "prediction", "upper", "total"):
         assert windows[name][-1] < 0.8 * windows[name][0], (name, windows[name])
@@ -66,7 +71,7 @@ def test_checkpoint_reloads_a_model_with_bit_identical_losses(tmp_path):
     data = toy_data()
     state = run(cfg, 15)
     path = tmp_path / "model.npz"
-    mse2c.save(path, cfg, state, mse2c.TrainSettings(batch=8), 15, {"note": "x"})
+    mse2c.save(path, cfg, state, _settings(batch=8), 15, {"note": "x"})
     ckpt = mse2c.load(path)
     assert ckpt.cfg == cfg and ckpt.steps == 15 and ckpt.info == {"note": "x"}
     assert ckpt.state.step == 15 and ckpt.state.curves == state.curves
@@ -83,7 +88,7 @@ def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path)
     step-8 checkpoint; resumed from it, it ends with the parameters, Adam moments,
     generator state, curves and evaluations of the uninterrupted run, to the bit."""
     cfg = small_f32(transition="global")
-    settings = mse2c.TrainSettings(batch=8, eval_every=5)
+    settings = _settings(batch=8, eval_every=5)
     data = toy_data()
     straight = run(cfg, 20, settings=settings, eval_data=data)
 
@@ -216,7 +221,7 @@ def test_growing_rollout_covariance_stops_the_run_and_keeps_the_last_good_parame
     def remember(s, terms):
         seen[s.step] = {k: v.copy() for k, v in s.params.items()}
 
-    out = mse2c.train(cfg, data, 50, None, mse2c.TrainSettings(batch=8), state=state,
+    out = mse2c.train(cfg, data, 50, None, _settings(batch=8), state=state,
                       verbose=False, callback=remember)
     step = out.step + 1
     assert out.diverged == (f"step {step}: consistency: a rollout covariance Sigma_hat is not "
@@ -298,15 +303,15 @@ def test_diverged_run_is_saved_and_reloads_as_diverged(tmp_path):
 # --- settings and arguments ---------------------------------------------------------
 
 def test_learning_rate_schedules():
-    cosine = mse2c.TrainSettings(lr=1e-3, lr_final=1e-5, warmup=10)
+    cosine = _settings(lr=1e-3, lr_final=1e-5, warmup=10)
     assert mse2c.learning_rate(cosine, 110, 5) == pytest.approx(5e-4)
     assert mse2c.learning_rate(cosine, 110, 10) == pytest.approx(1e-3)
     assert mse2c.learning_rate(cosine, 110, 110) == pytest.approx(1e-5)
     assert mse2c.learning_rate(cosine, 110, 60) == pytest.approx(0.5 * (1e-3 + 1e-5))
-    step = mse2c.TrainSettings(lr=1e-3, schedule="step")
+    step = _settings(lr=1e-3, schedule="step")
     assert [mse2c.learning_rate(step, 30, s) for s in (1, 10, 11, 20, 21, 30)] == \
         [1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]
-    assert mse2c.learning_rate(mse2c.TrainSettings(schedule="constant"), 30, 29) == 1e-3
+    assert mse2c.learning_rate(_settings(schedule="constant"), 30, 29) == 1e-3
 
 
 def test_reference_settings_are_the_public_codes():
@@ -328,12 +333,30 @@ def test_weight_decay_adds_l2_to_the_gradient(monkeypatch):
     rng = np.random.default_rng(0)
     state = mse2c.new_state(cfg, rng)
     start = {k: v.copy() for k, v in state.params.items()}
-    settings = mse2c.TrainSettings(batch=4, lr=1e-3, schedule="constant", weight_decay=1e-3)
+    settings = _settings(batch=4, lr=1e-3, schedule="constant", weight_decay=1e-3)
     mse2c.train(cfg, toy_data(), 1, None, settings, state=state, verbose=False)
     w = start["enc.0.W"].astype(np.float64)
     g = 1e-3 * w                                             # the L2 gradient, wd * p
     np.testing.assert_allclose(state.params["enc.0.W"], w - 1e-3 * g / (np.abs(g) + 1e-8),
                                rtol=1e-6, atol=1e-9)
+
+
+def test_frozen_transition_keeps_its_starting_point_then_learns():
+    """freeze_transition=5: the transition's parameters are exactly their initial values
+    after 5 steps, while the encoder and decoder have moved; after 10 they have moved too."""
+    cfg = small_f32()
+    start = mse2c.init_params(cfg, np.random.default_rng(0))
+    seen = {}
+
+    def remember(state, terms):
+        seen[state.step] = {k: v.copy() for k, v in state.params.items()}
+
+    run(cfg, 10, settings=_settings(batch=8, freeze_transition=5), callback=remember)
+    transition = [k for k in start if k.startswith("trans.")]
+    assert transition and all(np.array_equal(seen[5][k], start[k]) for k in transition)
+    assert not np.array_equal(seen[5]["enc.0.W"], start["enc.0.W"])
+    assert not np.array_equal(seen[5]["dec.0.W"], start["dec.0.W"])
+    assert all(not np.array_equal(seen[10][k], start[k]) for k in transition if k.endswith(".W"))
 
 
 def test_clipping_bounds_the_applied_gradient_norm(monkeypatch):
@@ -346,7 +369,7 @@ def test_clipping_bounds_the_applied_gradient_norm(monkeypatch):
         original(params, grads, state, lr=lr)
 
     monkeypatch.setattr(mse2c, "adam_step", record)
-    state = run(cfg, 10, settings=mse2c.TrainSettings(batch=8, clip_norm=0.5, eval_every=0))
+    state = run(cfg, 10, settings=_settings(batch=8, clip_norm=0.5, eval_every=0))
     assert max(seen) == pytest.approx(0.5, rel=1e-5)
     assert max(state.curves["grad_norm"]) > 0.5              # the raw norm is recorded
 
@@ -357,6 +380,7 @@ def test_clipping_bounds_the_applied_gradient_norm(monkeypatch):
     (dict(lr=float("nan")), "lr: expected a positive"),
     (dict(schedule="linear"), "schedule: expected one of"),
     (dict(warmup=-1), "warmup: expected a non-negative int"),
+    (dict(freeze_transition=1.5), "freeze_transition: expected a non-negative int"),
     (dict(weight_decay=-1e-3), "weight_decay: expected a non-negative"),
     (dict(clip_norm=-1.0), "clip_norm: expected a non-negative"),
 ])
@@ -386,12 +410,12 @@ def test_bad_train_arguments_raise_value_error_naming_them():
 
 def test_progress_lines_name_the_step_each_term_the_rate_and_the_time_left(capsys):
     cfg = small_f32()
-    mse2c.train(cfg, toy_data(), 5, np.random.default_rng(0), mse2c.TrainSettings(batch=4))
+    mse2c.train(cfg, toy_data(), 5, np.random.default_rng(0), _settings(batch=4))
     line = capsys.readouterr().out.strip().splitlines()[-1]
     for part in ("step      5/5", "rec ", "pred ", "kl ", "cons ", "stab ", "total ", "ex/s",
                  "left"):
         assert part in line
-    mse2c.train(cfg, toy_data(), 5, np.random.default_rng(0), mse2c.TrainSettings(batch=4),
+    mse2c.train(cfg, toy_data(), 5, np.random.default_rng(0), _settings(batch=4),
                 verbose=False)
     assert capsys.readouterr().out == ""
 

@@ -1755,8 +1755,7 @@ def command_evaluate(args):
 
 def _train_argv(overrides, seed, steps, out, settings_args=()):
     """The `python mse2c.py train` arguments of one model."""
-    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume",
-            "--quiet"]
+    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
     for key, value in overrides.items():
         argv += ["--" + key.replace("_", "-"), str(value)]
     return argv + list(settings_args)

@@ -406,7 +406,8 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
 
     m1 (N, Z), S1 (N, Z, Z) symmetric positive definite, m0 and logvar0 (N, Z)
     -> kl (N,), and the gradients (dm1 (N, Z), dS1 (N, Z, Z), dm0, dlogvar0).
-    log det S1 comes from a Cholesky factor; the diagonal target needs no inverse."""
+    log det S1 comes from a Cholesky factor; the diagonal target needs no inverse. An S1
+    that is not finite or not positive definite raises DivergenceError."""
     Z = m1.shape[-1]
     try:
         if not np.all(np.isfinite(S1)):
@@ -1310,10 +1311,13 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     checkpoint: a path, written every `checkpoint_every` steps and at the end; info: a dict
     saved in the checkpoint (the command line stores its command there).
 
-    A step whose loss or gradient is not finite, or whose rollout covariance is not
-    positive definite, is not applied: the run stops, `state.diverged` says at which step
-    and in which term, and `state.params` are those the failing step started from, every
-    applied update having been finite. -> the TrainState."""
+    Each step: a batch of windows, `loss_and_grads`, the frozen transition's gradients
+    zeroed (settings.freeze_transition), weight decay, the checks, clipping, `adam_step`.
+    A step whose loss or gradient is not finite, whose gradient would overflow Adam's
+    second moment, or whose rollout covariance is not positive definite, is not applied:
+    the run stops, `state.diverged` says at which step and in which term, and
+    `state.params` are those the failing step started from, every applied update having
+    been finite. -> the TrainState."""
     _check_config(cfg)
     settings = TrainSettings() if settings is None else settings
     if not isinstance(settings, TrainSettings):
@@ -1345,8 +1349,11 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 _, grads, terms = loss_and_grads(params, cfg, xb, ub, noise)
-                if settings.weight_decay:
-                    for name, g in grads.items():
+                frozen = step <= settings.freeze_transition
+                for name, g in grads.items():
+                    if frozen and name.startswith("trans."):
+                        g[...] = 0.0               # the transition keeps its start: Adam's step is 0
+                    elif settings.weight_decay:
                         g += settings.weight_decay * params[name]
                 grad_norm = _global_norm(grads)
             problem = _first_non_finite(terms, grads, grad_norm, cfg.dtype)
@@ -1358,10 +1365,6 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
                 print(f"diverged at {state.diverged}; the parameters of step {step - 1} are kept",
                       flush=True)
             break
-        if step <= settings.freeze_transition:
-            for name, g in grads.items():
-                if name.startswith("trans."):
-                    g[...] = 0.0                        # Adam's step is then exactly 0
         if settings.clip_norm and grad_norm > settings.clip_norm:
             for g in grads.values():
                 g *= settings.clip_norm / grad_norm
@@ -1547,8 +1550,16 @@ def _nll(params, cfg, z, x):
     return nll
 
 
-def _mean_std(values):
-    return {"mean": float(np.mean(values)), "std": float(np.std(values))}
+def _mean_std(values, axis=None):
+    """Mean and standard deviation over test samples, in float64; both inf where a sample
+    is inf (a runaway rollout). -> {"mean", "std"}: floats, or lists along the other axis."""
+    values = np.asarray(values, dtype=np.float64)
+    finite = np.all(np.isfinite(values), axis=axis)
+    safe = np.where(np.isfinite(values), values, 0.0)
+    with np.errstate(over="ignore", invalid="ignore"):     # huge losses: std -> inf
+        mean = np.where(finite, safe.mean(axis=axis), np.inf)
+        std = np.where(finite, np.nan_to_num(safe.std(axis=axis), nan=np.inf), np.inf)
+    return {"mean": mean.tolist(), "std": std.tolist()}
 
 
 def evaluate(params, cfg, data, horizon=10):
@@ -1577,7 +1588,7 @@ def evaluate(params, cfg, data, horizon=10):
         means = predict_means(params, cfg, mu[:, 0], u[:, :J], hold=hold)
         nll = _nll(params, cfg, means.reshape(N * J, -1),
                    x[:, 1:J + 1].reshape(-1, D)).reshape(N, J)
-        result[name] = {"mean": nll.mean(axis=0).tolist(), "std": nll.std(axis=0).tolist()}
+        result[name] = _mean_std(nll, axis=0)
     return result
 
 
@@ -1630,12 +1641,13 @@ def map_quality(pos, mu):
 # 9. Command line
 # =============================================================================
 #
-# python mse2c.py            the main job: E2C and ms-E2C(5) on Planar, in a few minutes
+# python mse2c.py            the main job: E2C and ms-E2C(5) on Planar, in about 8 minutes
 # python mse2c.py train ...  one model; evaluate CHECKPOINT; table1 ...; bench
 #
-# Runs of several models are parallel processes of `python mse2c.py train`, one BLAS
-# thread each (README, "Speed of a whole run"); every folder they write holds the command
-# that made it.
+# A command that trains several models runs each as a process of `python mse2c.py train`:
+# table1 two at a time with one BLAS thread each, the main job one after the other with
+# both (README, "Speed of a whole run"). Every folder they write holds the command that
+# made it.
 
 DATA_N, DATA_T, DATA_SEED = 4000, 10, 0     # one Planar data set serves every method
 MAIN_STEPS = 8000                           # per model in the main job
@@ -1763,10 +1775,12 @@ def _train_argv(overrides, seed, steps, out, settings_args=()):
 
 def _run_parallel(runs, jobs, stream=sys.stdout):
     """Run `python mse2c.py train` for each (name, folder, argv) in runs, `jobs` processes
-    at a time, each with one BLAS thread and its progress in <folder>/train.log; a run
+    at a time, sharing the cores' BLAS threads, each with its progress in <folder>/train.log; a run
     already complete in its folder only reloads (train --resume). Every 30 seconds, a line
     with each running model's last progress. Raises if a run fails."""
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    threads = str(max(1, (os.cpu_count() or 1) // jobs))     # the cores, shared out
+    env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
+               MKL_NUM_THREADS=threads)
     pending, running, started, last = list(runs), {}, time.perf_counter(), 0.0
     try:
         while pending or running:
@@ -1816,14 +1830,17 @@ def _aggregate(rows, folders):
         for key in ("unfolded", "affine_r2"):
             values = [r[key] for r in runs]
             entry[key] = {"mean": float(np.mean(values)), "seed_std": float(np.std(values))}
+        entry["right_maps"] = sum(r["unfolded"] > 0.95 and r["affine_r2"] > 0.95 for r in runs)
+        entry["seeds"] = [{key: r[key] for key in ("state_loss", "next_state_loss", "unfolded",
+                                                   "affine_r2", "diverged")} for r in runs]
         table[name] = entry
     return table
 
 
 def _markdown_table(table, paper=True):
     """The table of `_aggregate` as Markdown, beside the paper's numbers."""
-    head = "| method | state loss | next state loss | map unfolded | map affine R² |"
-    rule = "|---|---|---|---|---|"
+    head = "| method | state loss | next state loss | map unfolded | map affine R² | right maps |"
+    rule = "|---|---|---|---|---|---|"
     if paper:
         head += " paper: state loss | paper: next state loss |"
         rule += "---|---|"
@@ -1834,10 +1851,23 @@ def _markdown_table(table, paper=True):
             cells.append(f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f} (± {e[key]['seed_std']:.2f})")
         for key in ("unfolded", "affine_r2"):
             cells.append(f"{e[key]['mean']:.3f} (± {e[key]['seed_std']:.3f})")
+        cells.append(f"{e['right_maps']} of {e['runs']}")
         if paper:
-            cells += [f"{m} ± {s}" if name in PAPER_TABLE1 else "-" for m, s in
-                      (PAPER_TABLE1[name] if name in PAPER_TABLE1 else ((0, 0), (0, 0)))]
+            theirs = PAPER_TABLE1.get(name)
+            cells += [f"{m} ± {sd}" for m, sd in theirs] if theirs else ["-", "-"]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _markdown_runs(table):
+    """Every model of `_aggregate`, one row each."""
+    lines = ["| method | seed | state loss | next state loss | unfolded | affine R² | diverged |",
+             "|---|---|---|---|---|---|---|"]
+    for name, e in table.items():
+        for seed, r in enumerate(e["seeds"]):
+            lines.append(f"| {name} | {seed} | {r['state_loss']['mean']:.2f} | "
+                         f"{r['next_state_loss']['mean']:.2f} | {r['unfolded']:.3f} | "
+                         f"{r['affine_r2']:.3f} | {r['diverged'] or '-'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -1854,10 +1884,11 @@ def _figure_latent_maps(maps, path, columns=4):
     for ax in axes.flat[len(maps):]:
         ax.axis("off")
     for ax, (name, (pos, mu, quality)) in zip(axes.flat, maps.items()):
-        ax.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=2, linewidths=0)
+        ax.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=4, linewidths=0)
         ax.set_title(f"{name}\nunfolded {quality['unfolded']:.2f}, R² {quality['affine_r2']:.2f}",
                      fontsize=8)
-        ax.set(xticks=[], yticks=[], aspect="equal")
+        ax.set(xticks=[], yticks=[])
+        ax.set_aspect("equal", adjustable="datalim")        # panels of one size, true shape
         ax.set_xlabel("z1", fontsize=7)
         ax.set_ylabel("z2", fontsize=7)
     fig.suptitle("Latent means of every valid position, coloured by the agent's x", fontsize=9)
@@ -1941,17 +1972,30 @@ def _figure_predictions(models, data, path, index=0, horizon=10):
 
 # --- the multi-model commands ------------------------------------------------------
 
-def _compare(rows, seeds, steps, out, jobs, settings_args, args, stream=sys.stdout):
-    """Train every (row, seed) in out/<method>-seed<s>/ (resumable), then gather their
-    metrics, curves and latent maps. -> (table, folders, the loaded checkpoints)."""
+def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
+    """Train every (row, seed) in out/<method>-seed<s>/, `jobs` at a time; a model already
+    trained there is loaded, not retrained. args: data_n, data_dir, train_args (passed on
+    to every `train`). -> (table of `_aggregate`, the checkpoints, how many were trained)."""
     folders = {name: [out / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
-    data_args = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(settings_args)
-    runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, data_args))
+    passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
+    runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, passed_on))
             for name, overrides in rows for s, folder in zip(seeds, folders[name])]
-    runs.sort(key=lambda run: -dict(rows)[run[0].rsplit(",", 1)[0]].get("K", 1))  # longest first
+    if jobs > 1:                                   # longest first, for the load balance
+        runs.sort(key=lambda run: -dict(rows)[run[0].rsplit(",", 1)[0]].get("K", 1))
+    trained = sum(not _finished(folder) for _, folder, _ in runs)
     _run_parallel(runs, jobs, stream)
     checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
-    return _aggregate(rows, folders), folders, checkpoints
+    return _aggregate(rows, folders), checkpoints, trained
+
+
+def _finished(folder):
+    """Whether folder holds a model whose run is over (all its steps, or diverged)."""
+    try:
+        ckpt = load(Path(folder) / "checkpoint.npz")
+    except CheckpointError:
+        return False
+    return (Path(folder) / "metrics.json").exists() and (
+        ckpt.state.step >= ckpt.steps or ckpt.state.diverged is not None)
 
 
 def _write_figures(out, table, checkpoints, data):
@@ -1969,14 +2013,43 @@ def _write_figures(out, table, checkpoints, data):
     _figure_predictions(models, data.test, out / "predictions.png")
 
 
-def _run_record(out, argv, started, seeds, steps, jobs, settings_args, data_n=DATA_N):
-    record = {"command": "python mse2c.py " + " ".join(argv), "seeds": list(seeds),
-              "steps": steps, "jobs": jobs, "train_settings": settings_args or "defaults",
+def _run_record(out, argv, started, trained, **settings):
+    """out/run.json: the command, its settings, the machine, and every invocation of it
+    (a stopped run resumed by the same command adds one), with the wall time summed."""
+    path, command = out / "run.json", " ".join(["python mse2c.py"] + list(argv))
+    data_n = settings.pop("data_n")
+    try:
+        previous = json.loads(path.read_text())
+        invocations = previous["invocations"] if previous.get("command") == command else []
+    except (OSError, ValueError, KeyError):
+        invocations = []
+    invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
+                        "wall_seconds": round(time.perf_counter() - started, 1)})
+    record = {"command": command, **settings, "cores": os.cpu_count(),
               "data": {"n": data_n, "T": DATA_T, "seed": DATA_SEED},
-              "wall_seconds": round(time.perf_counter() - started, 1), "cores": os.cpu_count(),
-              "date": time.strftime("%Y-%m-%d")}
-    _write_json(out / "run.json", record)
+              "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1),
+              "invocations": invocations}
+    _write_json(path, record)
     return record
+
+
+def _protocol_note(record):
+    runs = len(record["invocations"])
+    return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
+            f"{record['seeds']}, {record['steps']} steps each. Map columns: see the README, "
+            f"\"How the maps are judged\"; a map is right when both are above 0.95. Made by "
+            f"`{record['command']}` in {record['wall_seconds'] / 60:.1f} min on "
+            f"{record['cores']} cores" + (f" ({runs} invocations)" if runs > 1 else "") + ".\n")
+
+
+def _report(out, name, title, sections, table, checkpoints, data, record):
+    """Write out/<name>.md and .json, the figures, and print the tables."""
+    text = [f"# {title}\n"] + sections + [_protocol_note(record)]
+    (out / f"{name}.md").write_text("\n".join(text))
+    _write_json(out / f"{name}.json", table)
+    print("\n".join(text))
+    print(f"wrote {out}/{name}.md, {name}.json, latent_maps.png, curves.png, jstep.png, "
+          f"predictions.png, run.json and one folder per model")
 
 
 def command_table1(args, argv):
@@ -1986,29 +2059,17 @@ def command_table1(args, argv):
     data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
     rows = TABLE1_ROWS + (() if args.no_ablation else ABLATION_ROWS)
     seeds = list(range(args.seeds))
-    table, _, checkpoints = _compare(rows, seeds, args.steps, out, args.jobs, args.train_args, args)
-    main_rows = {name: table[name] for name, _ in TABLE1_ROWS}
-    text = ["# Table 1, reproduced\n", _markdown_table(main_rows)]
+    table, checkpoints, trained = _compare(rows, seeds, args.steps, out, args.jobs, args)
+    sections = [_markdown_table({name: table[name] for name, _ in TABLE1_ROWS})]
     if not args.no_ablation:
-        ablation = {name: table[name] for name in ("ms-E2C(7)",) + tuple(n for n, _ in ABLATION_ROWS)}
-        text += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
-                 _markdown_table(ablation, paper=False)]
-    record = _run_record(out, argv, started, seeds, args.steps, args.jobs, args.train_args, args.data_n)
-    text.append(_protocol_note(record))
-    (out / "table1.md").write_text("\n".join(text))
-    _write_json(out / "table1.json", table)
+        ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
+        sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
+                     _markdown_table({name: table[name] for name in ablation}, paper=False)]
+    sections += ["\n## Every model\n", _markdown_runs(table)]
     _write_figures(out, table, checkpoints, data)
-    record = _run_record(out, argv, started, seeds, args.steps, args.jobs, args.train_args, args.data_n)
-    print("\n".join(text))
-    print(f"wrote {out}/table1.md, table1.json, latent_maps.png, jstep.png, curves.png, "
-          f"predictions.png, run.json; {record['wall_seconds']:.0f} s")
-
-
-def _protocol_note(record):
-    return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
-            f"{record['seeds']}, {record['steps']} steps each; map columns: see README "
-            f"(\"How the maps are judged\"). Made by `{record['command']}` in "
-            f"{record['wall_seconds'] / 60:.1f} min on {record['cores']} cores.\n")
+    record = _run_record(out, argv, started, trained, seeds=seeds, steps=args.steps,
+                         jobs=args.jobs, train_args=args.train_args, data_n=args.data_n)
+    _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
 
 
 def command_main(args, argv):
@@ -2017,19 +2078,15 @@ def command_main(args, argv):
     out.mkdir(parents=True, exist_ok=True)
     data = load_planar(args.data_n, cache_dir=args.data_dir)
     rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
-    print(f"Training E2C and ms-E2C(5) on Planar for {args.steps} steps each, in parallel; "
-          f"progress every 30 s, output in {out}/", flush=True)
-    table, _, checkpoints = _compare(rows, [args.seed], args.steps, out, 2, [], args)
-    text = ["# mse2c main job: E2C and ms-E2C(5) on Planar\n", _markdown_table(table)]
-    record = _run_record(out, argv or [], started, [args.seed], args.steps, 2, [], args.data_n)
-    text.append(_protocol_note(record))
-    (out / "metrics.md").write_text("\n".join(text))
-    _write_json(out / "metrics.json", table)
+    print(f"Training E2C, then ms-E2C(5), on Planar for {args.steps} steps each; progress "
+          f"every 30 s, output in {out}/", flush=True)
+    args.train_args = []
+    table, checkpoints, trained = _compare(rows, [args.seed], args.steps, out, 1, args)
     _write_figures(out, table, checkpoints, data)
-    _run_record(out, argv or [], started, [args.seed], args.steps, 2, [], args.data_n)
-    print("\n".join(text))
-    print(f"wrote {out}/metrics.md, metrics.json, latent_maps.png, curves.png, jstep.png, "
-          f"predictions.png and one folder per model")
+    record = _run_record(out, argv, started, trained, seeds=[args.seed],
+                         steps=args.steps, jobs=1, train_args=[], data_n=args.data_n)
+    _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
+            [_markdown_table(table)], table, checkpoints, data, record)
 
 
 # --- bench ------------------------------------------------------------------------

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# The measurements behind the training defaults (README, "The defaults, and how they were
+# chosen"). Each line trains one model on the Planar data set (seed 0) for 5000 steps and
+# writes results/tuning/<name>/metrics.json; two at a time, one BLAS thread each, about
+# 25 minutes on 2 cores. Run from anywhere: ./results/tuning/run.sh
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+export OPENBLAS_NUM_THREADS=1
+xargs -P 2 -L 1 sh -c 'name=$0; shift; python mse2c.py train --steps 5000 --quiet \
+    --out results/tuning/$name "$@" > /dev/null && echo "$name done"' <<'RUNS'
+defaults --K 5
+no-freeze --K 5 --freeze-transition 0
+gershgorin --K 5 --stability gershgorin
+lambda-0.25 --K 5 --lambda-consistency 0.25
+small-init --K 5 --transition-init small
+previous-recipe --K 5 --transition-init small --lambda-consistency 0.25 --stability gershgorin --freeze-transition 0
+constant-lr --K 5 --schedule constant
+clip-5000 --K 5 --clip-norm 5000
+reference --K 5 --reference
+e2c-defaults --K 1 --stability none
+e2c-previous-recipe --K 1 --stability none --transition-init small --lambda-consistency 0.25 --freeze-transition 0
+RUNS

@@ -13,8 +13,9 @@ autodiff. Read it top to bottom with the paper open:
     6. Optimiser                   Adam
     7. Training                    the loop, divergence, checkpoints
     8. Evaluation                  the paper's metrics, j-step losses, the latent map
-    9. Command line                `python mse2c.py` (the main job), train, evaluate,
-                                   table1, bench
+    9. Control                     iLQR in the latent space, the oracle, curvature
+   10. Command line                `python mse2c.py` (the main job), train, evaluate,
+                                   control, table1, bench
 
 What this file leaves out: BatchNorm (the public PyTorch code has it; plain ReLU MLPs train
 without it and keep every gradient easy to check), GPU support, and any automatic
@@ -1638,7 +1639,250 @@ def map_quality(pos, mu):
 
 
 # =============================================================================
-# 9. Command line
+# 9. Control
+# =============================================================================
+#
+# What E2C is for: planning in the learned latent space. Receding-horizon iLQR (Li and
+# Todorov, 2004) with the model's transition: encode the goal image once; at every
+# environment step encode the current image, plan `horizon` actions against
+#
+#     J = sum_{t=1..T} (z_t - z_goal)^T Q (z_t - z_goal) + sum_{t=0..T-1} a_t^T R a_t,
+#
+# execute the first action, and plan again from the next image. The linearisation is the
+# model's own: A_t, B_t for the locally-linear and global transitions (as E2C's controller
+# uses them), the Jacobians of the MLP for the non-linear one. Actions are clamped to the
+# box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not solved as a box QP.
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """iLQR and the task protocol: PCC's on Planar (REFERENCE.md, section 4)."""
+
+    horizon: int = 10                   # T, actions per plan
+    iterations: int = 4                 # iLQR iterations per plan
+    Q: float = 10.0                     # state cost weight, Q = 10 I
+    R: float = 1.0                      # action cost weight, R = 1 I
+    random_plans: int = 4               # initial plans drawn uniform in the box, besides
+                                        # the previous plan shifted, zero, and the 4 extremes
+    steps: int = 40                     # environment steps per task
+    goal_radius: float = 2.0            # "in the goal": within this distance, in pixels
+
+
+def latent_step(params, cfg, z, a):
+    """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
+    F_z (P, Z, Z), F_a (P, Z, U). locally_linear, global: z' = A_t z + B_t a + o_t with
+    F_z = A_t, F_a = B_t, A_t, B_t, o_t at z; nonlinear: z' = f(z, a) and its Jacobians,
+    one backward pass of the MLP per output."""
+    if cfg.transition != "nonlinear":
+        A, B, o, _ = transition_forward(params, cfg, z)
+        return _matvec(A, z) + _matvec(B, a) + o, A, B
+    out, caches = mlp_forward(params, "trans", np.concatenate([z, a], axis=1),
+                              len(cfg.transition_hidden) + 1)
+    rows = []
+    for i in range(cfg.z_dim):
+        unit = np.zeros_like(out)
+        unit[:, i] = 1.0
+        rows.append(mlp_backward(unit, caches, "trans", {}))        # d out_i / d [z, a]
+    J = np.stack(rows, axis=1)                                          # (P, Z, Z + U)
+    return out, J[:, :, :cfg.z_dim], J[:, :, cfg.z_dim:]
+
+
+def _plan_cost(z, a, goal, settings):
+    """J of each plan: z (P, T+1, Z) from z_0, a (P, T, U) -> (P,)."""
+    d = z[:, 1:] - goal
+    return settings.Q * np.sum(d * d, axis=(1, 2)) + settings.R * np.sum(a * a, axis=(1, 2))
+
+
+def _rollout(step, z0, a, bound, k=None, K=None, z_ref=None, alpha=1.0):
+    """Run the plans a (P, T, U) from z0 (P, Z); with the gains k (P, T, U), K (P, T, U, Z)
+    of a backward pass, a_t + alpha k_t + K_t (z_t - z_ref_t) instead. Actions are clamped
+    to [-bound, bound]. -> z (P, T+1, Z), a (P, T, U), F_z (P, T, Z, Z), F_a (P, T, Z, U)."""
+    z, actions, Fz, Fa = [z0], [], [], []
+    for t in range(a.shape[1]):
+        at = a[:, t] if k is None else a[:, t] + alpha * k[:, t] + _matvec(K[:, t], z[-1] - z_ref[:, t])
+        at = np.clip(at, -bound, bound)
+        nxt, fz, fa = step(z[-1], at)
+        z.append(nxt)
+        actions.append(at)
+        Fz.append(fz)
+        Fa.append(fa)
+    return (np.stack(z, axis=1), np.stack(actions, axis=1), np.stack(Fz, axis=1),
+            np.stack(Fa, axis=1))
+
+
+def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND):
+    """iLQR from z0 (Z,) towards goal (Z,), from each initial plan (P, T, U) at once.
+
+    step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: a backward
+    pass (the Riccati recursion of the quadratic model, with a small damping of Q_uu),
+    then a forward pass that tries the step sizes 1, 1/2, 1/4, 1/8 and keeps, plan by plan,
+    the best that lowers J. -> the best plan a (T, U), its latent path z (T+1, Z), its J."""
+    settings = ControlSettings() if settings is None else settings
+    P, T, U = plans.shape
+    Z = z0.shape[-1]
+    eye_z, eye_u = np.eye(Z), np.eye(U)
+    z, a, Fz, Fa = _rollout(step, np.repeat(z0[None], P, axis=0), plans, bound)
+    cost = _plan_cost(z, a, goal, settings)
+    for _ in range(settings.iterations):
+        Vx = 2 * settings.Q * (z[:, T] - goal)                       # (P, Z)
+        Vxx = np.broadcast_to(2 * settings.Q * eye_z, (P, Z, Z))
+        k, K = np.zeros((P, T, U)), np.zeros((P, T, U, Z))
+        for t in reversed(range(T)):
+            fz, fa = Fz[:, t], Fa[:, t]
+            fzT, faT = np.swapaxes(fz, 1, 2), np.swapaxes(fa, 1, 2)
+            Qx, Qu = _matvec(fzT, Vx), 2 * settings.R * a[:, t] + _matvec(faT, Vx)
+            Qxx, Qux = fzT @ Vxx @ fz, faT @ Vxx @ fz
+            Quu = 2 * settings.R * eye_u + faT @ Vxx @ fa + 1e-6 * eye_u
+            k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
+            K[:, t] = -np.linalg.solve(Quu, Qux)
+            KT = np.swapaxes(K[:, t], 1, 2)
+            Vx = Qx + _matvec(KT, _matvec(Quu, k[:, t])) + _matvec(KT, Qu) + _matvec(
+                np.swapaxes(Qux, 1, 2), k[:, t])
+            Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + np.swapaxes(Qux, 1, 2) @ K[:, t]
+            Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+            if t > 0:                                                   # the cost of z_t
+                Vx = Vx + 2 * settings.Q * (z[:, t] - goal)
+                Vxx = Vxx + 2 * settings.Q * eye_z
+        for alpha in (1.0, 0.5, 0.25, 0.125):
+            trial = _rollout(step, z[:, 0], a, bound, k, K, z[:, :T], alpha)
+            trial_cost = _plan_cost(trial[0], trial[1], goal, settings)
+            better = trial_cost < cost
+            for mine, theirs in zip((z, a, Fz, Fa), trial):
+                mine[better] = theirs[better]
+            cost = np.where(better, trial_cost, cost)
+    best = int(np.argmin(cost))
+    return a[best], z[best], float(cost[best])
+
+
+def _initial_plans(previous, settings, rng, bound=planar.ACTION_BOUND):
+    """The plans iLQR starts from: the previous plan shifted by a step, zero, the four
+    extreme constant actions (+-bound, +-bound), and random ones in the box. -> (P, T, U)."""
+    T, U = previous.shape
+    shifted = np.concatenate([previous[1:], previous[-1:]])
+    corners = [np.full((T, U), [sx, sy]) * bound for sx in (-1, 1) for sy in (-1, 1)]
+    random = rng.uniform(-bound, bound, (settings.random_plans, T, U))
+    return np.concatenate([shifted[None], np.zeros((1, T, U)), np.stack(corners), random])
+
+
+def control_tasks(n, rng):
+    """n tasks of the protocol: start uniform in [3, 7]^2, goal one of (37, 37), (37, 3),
+    (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
+    starts = rng.integers(3, 8, size=(n, 2))
+    goals = np.array([(37, 37), (37, 3), (3, 37)])[rng.integers(3, size=n)]
+    return starts, goals
+
+
+def _score(path, goal, settings):
+    """The protocol's numbers of one episode: path (steps+1, 2) positions from the start."""
+    distance = np.linalg.norm(path[1:] - goal, axis=1)
+    return {"score": float(np.mean(distance <= settings.goal_radius)),
+            "final_distance": float(distance[-1]),
+            "ends_in_goal": bool(distance[-1] <= settings.goal_radius)}
+
+
+def control_episode(params, cfg, start, goal, rng, settings=None):
+    """One task: receding-horizon iLQR from the image of `start` to the image of `goal`.
+    -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent" (steps+1,
+    Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent path."""
+    settings = ControlSettings() if settings is None else settings
+    image = lambda p: planar.render(p, cfg.dtype).reshape(1, -1)      # noqa: E731
+    z_goal = encode(params, cfg, image(goal))[0][0].astype(np.float64)
+    step = lambda z, a: latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))  # noqa: E731
+    plan, pos, path, latent, first = np.zeros((settings.horizon, cfg.u_dim)), start, [start], [], None
+    for _ in range(settings.steps):
+        z = encode(params, cfg, image(pos))[0][0].astype(np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            plan, planned, _ = ilqr(step, z, z_goal, _initial_plans(plan, settings, rng), settings)
+        if not np.all(np.isfinite(plan)):
+            plan = np.zeros_like(plan)                 # a model that runs away: stand still
+        first = planned if first is None else first
+        pos, _ = planar.step(pos, np.clip(plan[0], -planar.ACTION_BOUND, planar.ACTION_BOUND))
+        path.append(pos)
+        latent.append(z)
+    latent.append(encode(params, cfg, image(pos))[0][0])
+    path = np.array(path)
+    return {**_score(path, goal, settings), "path": path, "latent": np.array(latent),
+            "plan": first}
+
+
+def oracle_episode(start, goal, settings=None):
+    """The ceiling: the shortest path on the true grid (`planar.shortest_path`), one move
+    per step, then standing on the goal. -> the protocol's numbers and "path"."""
+    settings = ControlSettings() if settings is None else settings
+    route = planar.shortest_path(start, goal)
+    path = np.concatenate([route, np.repeat(route[-1:], max(0, settings.steps + 1 - len(route)), axis=0)])
+    path = path[:settings.steps + 1]
+    return {**_score(path, goal, settings), "path": path}
+
+
+def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0):
+    """The protocol for one model: n_tasks tasks drawn from `seed` (the same for every
+    model), iLQR against the oracle on each. -> {"model": {"score", "final_distance",
+    "ends_in_goal"}: mean over tasks, "oracle": the same, "episodes": the first `keep`
+    episodes with their paths}."""
+    settings = ControlSettings() if settings is None else settings
+    starts, goals = control_tasks(n_tasks, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    model = [control_episode(params, cfg, s, g, rng, settings) for s, g in zip(starts, goals)]
+    oracle = [oracle_episode(s, g, settings) for s, g in zip(starts, goals)]
+    mean = lambda eps: {k: float(np.mean([e[k] for e in eps]))             # noqa: E731
+                        for k in ("score", "final_distance", "ends_in_goal")}
+    return {"model": mean(model), "oracle": mean(oracle), "episodes": model[:keep],
+            "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
+
+
+# --- curvature ---------------------------------------------------------------------
+
+def transition_jacobians(params, cfg, z, a):
+    """The exact Jacobians of the one-step mean f(z, a) (for locally_linear, of
+    A(z) z + B(z) a + o(z), through the network that makes A, B, o): z (P, Z), a (P, U) ->
+    f (P, Z), J_z (P, Z, Z), J_a (P, Z, U)."""
+    if cfg.transition != "locally_linear":
+        return latent_step(params, cfg, z, a)          # linear in z (global) or the MLP's
+    A, B, o, cache = transition_forward(params, cfg, z)
+    f = _matvec(A, z) + _matvec(B, a) + o
+    rows = []
+    for i in range(cfg.z_dim):
+        unit = np.zeros_like(f)
+        unit[:, i] = 1.0
+        through = transition_backward(_outer(unit, z), _outer(unit, a), unit, cache, cfg, {})
+        rows.append(A[:, i] + through)                 # d f_i / dz: A's row, and A, B, o's
+    return f, np.stack(rows, axis=1), B                # dependence on z
+
+
+def curvature(params, cfg, rng, relative_step=0.05, samples=4):
+    """How far the one-step mean map is from linear, on the encoded valid Planar states.
+
+    "taylor_error": PCC's local curvature made scale-free, E ||f(z + dz, a + da) - f(z, a)
+    - J_z dz - J_a da||^2 / E ||J_z dz + J_a da||^2, with dz ~ N(0, (s relative_step)^2 I),
+    s the RMS spread of the encoded states, da ~ N(0, (3 relative_step)^2 I), a uniform in
+    the action box: 0 for a linear map. "A_spread": the RMS distance of A_t from its mean
+    over the states, relative to the mean's norm: 0 when the dynamics are the same
+    everywhere. -> {"taylor_error": float, "A_spread": float}."""
+    pos, mu = latent_map(params, cfg)
+    z = np.repeat(mu.astype(np.float64), samples, axis=0)
+    a = rng.uniform(-planar.ACTION_BOUND, planar.ACTION_BOUND, (len(z), cfg.u_dim))
+    p64 = {k: v.astype(np.float64) for k, v in params.items()}
+    cfg64 = dataclasses.replace(cfg, dtype="float64")
+    spread = np.sqrt(np.mean(np.sum((mu - mu.mean(axis=0)) ** 2, axis=1)))
+    dz = rng.standard_normal(z.shape) * spread * relative_step
+    da = rng.standard_normal(a.shape) * planar.ACTION_BOUND * relative_step
+    f, Jz, Ja = transition_jacobians(p64, cfg64, z, a)
+    f_moved = transition_jacobians(p64, cfg64, z + dz, a + da)[0]
+    linear = _matvec(Jz, dz) + _matvec(Ja, da)
+    error = np.sum((f_moved - f - linear) ** 2, axis=1)
+    result = {"taylor_error": float(np.mean(error) / np.mean(np.sum(linear ** 2, axis=1)))}
+    if cfg.transition == "nonlinear":
+        result["A_spread"] = None
+    else:
+        A = transition_forward(p64, cfg64, mu.astype(np.float64))[0]
+        mean_A = A.mean(axis=0)
+        result["A_spread"] = float(np.sqrt(np.mean(np.sum((A - mean_A) ** 2, axis=(1, 2))))
+                                   / np.linalg.norm(mean_A))
+    return result
+
+
+# =============================================================================
+# 10. Command line
 # =============================================================================
 #
 # python mse2c.py            the main job: E2C and ms-E2C(5) on Planar, in about 8 minutes
@@ -1763,6 +2007,27 @@ def command_evaluate(args):
     metrics = _model_metrics(ckpt, data)
     print(json.dumps(metrics, indent=1) if args.json else _metrics_line(metrics))
     return metrics
+
+
+def command_control(args):
+    """Run the control protocol on a checkpoint, beside the oracle on the same tasks."""
+    ckpt = load(args.checkpoint)
+    report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=args.tasks, seed=args.seed)
+    report["curvature"] = curvature(ckpt.state.params, ckpt.cfg, np.random.default_rng(args.seed))
+    del report["episodes"]
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        for who in ("model", "oracle"):
+            r = report[who]
+            print(f"{who:>6}: score {r['score']:.3f}, final distance {r['final_distance']:.2f}, "
+                  f"ends in the goal {r['ends_in_goal']:.2f}  ({args.tasks} tasks)")
+        c = report["curvature"]
+        print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
+              + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
+    if args.figure:
+        _figure_control({"model": [ckpt]}, Path(args.figure), methods=("model",))
+    return report
 
 
 def _train_argv(overrides, seed, steps, out, settings_args=()):
@@ -1941,6 +2206,37 @@ def _figure_jstep(table, path):
     plt.close(fig)
 
 
+def _figure_control(checkpoints, path, methods=("E2C", "ms-E2C(5)"), tasks=3):
+    """For a few methods (seed 0): the agent's path on the world for a few tasks, and on
+    the latent map the path of its encodings and the first plan."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    methods = [m for m in methods if m in checkpoints]
+    fig, axes = plt.subplots(2, len(methods), figsize=(4.5 * len(methods), 8.5), squeeze=False)
+    for col, name in enumerate(methods):
+        ckpt = checkpoints[name][0]
+        report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=tasks, seed=0, keep=tasks)
+        world, latent = axes[0, col], axes[1, col]
+        planar.plot_world(world)
+        pos, mu = latent_map(ckpt.state.params, ckpt.cfg)
+        latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
+        for k, (episode, goal) in enumerate(zip(report["episodes"], report["tasks"]["goals"])):
+            colour = f"C{k}"
+            world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
+                       color=colour, lw=1.5)
+            world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
+            latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2, color=colour)
+            latent.plot(episode["plan"][:, 0], episode["plan"][:, 1], ":", color=colour, lw=2)
+        world.set_title(f"{name}: the agent's paths (score {report['model']['score']:.2f} "
+                        f"on these {tasks})", fontsize=8)
+        latent.set_title("the encoded path (solid) and the first plan (dotted)", fontsize=8)
+        latent.set_aspect("equal", adjustable="datalim")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 def _figure_predictions(models, data, path, index=0, horizon=10):
     """A test trajectory's true frames above each model's reconstruction of s_0 and its
     predicted frames j = 1..horizon (the held mean rollout, decoded)."""
@@ -1996,6 +2292,38 @@ def _finished(folder):
         return False
     return (Path(folder) / "metrics.json").exists() and (
         ckpt.state.step >= ckpt.steps or ckpt.state.diverged is not None)
+
+
+def _analysis(folder, ckpt, n_tasks=10):
+    """Control (the protocol's tasks, seed 0: the same for every model) and curvature of a
+    trained model, cached in folder/analysis.json."""
+    path = Path(folder) / "analysis.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=n_tasks, seed=0)
+    result = {"control": report["model"], "oracle": report["oracle"],
+              "curvature": curvature(ckpt.state.params, ckpt.cfg, np.random.default_rng(0))}
+    _write_json(path, result)
+    return result
+
+
+def _markdown_control(rows, analyses):
+    """Control score and curvature per method, mean ± std across its models."""
+    lines = ["| method | control score | final distance | ends in goal | Taylor error | A_t spread |",
+             "|---|---|---|---|---|---|"]
+    stat = lambda values: (f"{np.mean(values):.3f} ± {np.std(values):.3f}"     # noqa: E731
+                           if all(v is not None for v in values) else "-")
+    for name, _ in rows:
+        a = analyses[name]
+        lines.append(f"| {name} | " + " | ".join(
+            [stat([x["control"][k] for x in a]) for k in ("score", "final_distance", "ends_in_goal")]
+            + [stat([x["curvature"][k] for x in a]) for k in ("taylor_error", "A_spread")]) + " |")
+    oracle = next(iter(analyses.values()))[0]["oracle"]
+    lines.append(f"| oracle (shortest path on the true grid) | {oracle['score']:.3f} | "
+                 f"{oracle['final_distance']:.3f} | {oracle['ends_in_goal']:.3f} | - | - |")
+    lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - |",
+              "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - |"]
+    return "\n".join(lines) + "\n"
 
 
 def _write_figures(out, table, checkpoints, data):
@@ -2065,8 +2393,20 @@ def command_table1(args, argv):
         ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
         sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
                      _markdown_table({name: table[name] for name in ablation}, paper=False)]
-    sections += ["\n## Every model\n", _markdown_runs(table)]
+    folders = {name: [out / f"{_slug(name)}-seed{seed}" for seed in seeds] for name, _ in rows}
+    analyses = {name: [_analysis(f, c, args.control_tasks)
+                       for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
+    sections += ["\n## Control in the latent space, and curvature\n",
+                 _markdown_control(rows, analyses),
+                 f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
+                 "(start in [3, 7]^2, "
+                 "goal (37, 37), (37, 3) or (3, 37), 40 steps); score = share of steps within "
+                 "2 pixels of the goal. Taylor error: the one-step mean map's relative "
+                 "second-order error; A_t spread: A_t's relative spread over the valid "
+                 "states (README, \"Control\").\n",
+                 "\n## Every model\n", _markdown_runs(table)]
     _write_figures(out, table, checkpoints, data)
+    _figure_control(checkpoints, out / "control.png", tasks=min(3, args.control_tasks))
     record = _run_record(out, argv, started, trained, seeds=seeds, steps=args.steps,
                          jobs=args.jobs, train_args=args.train_args, data_n=args.data_n)
     _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
@@ -2233,6 +2573,17 @@ def _build_parser():
     e.add_argument("--json", action="store_true", help="print every metric as JSON")
     _add_data_options(e)
 
+    c = sub.add_parser("control", help="control with a checkpoint's latent model",
+                       description="Receding-horizon iLQR in the latent space of a checkpoint "
+                       "on the control protocol (start in [3, 7]^2, goal (37, 37), (37, 3) or "
+                       "(3, 37), 40 steps), beside the oracle on the same tasks, and the "
+                       "model's curvature.")
+    c.add_argument("checkpoint", help="a checkpoint.npz written by train")
+    c.add_argument("--tasks", type=_positive_int, default=10, help="tasks (default 10)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
+    c.add_argument("--figure", help="also draw the paths of the first 3 tasks into this PNG")
+    c.add_argument("--json", action="store_true", help="print the numbers as JSON")
+
     r = sub.add_parser("table1", help="reproduce Table 1 and the stability ablation",
                        description="Train every row of the paper's Table 1 (and ms-E2C(7) "
                        "with discrete and no stability) for each seed, in parallel "
@@ -2244,6 +2595,8 @@ def _build_parser():
     r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="models trained at once, one BLAS thread each (default: the cores)")
     r.add_argument("--no-ablation", action="store_true", help="only the six rows of Table 1")
+    r.add_argument("--control-tasks", type=_positive_int, default=10,
+                   help="control tasks per model (default 10)")
     _add_data_options(r, size=True)
 
     q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",
@@ -2278,6 +2631,8 @@ def main(argv=None):
             command_train(args, argv)
         elif args.command == "evaluate":
             command_evaluate(args)
+        elif args.command == "control":
+            command_control(args)
         elif args.command == "table1":
             command_table1(args, argv)
         elif args.command == "main":

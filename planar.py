@@ -5,7 +5,8 @@ image of a grid world with six white circular obstacles and a white disc for the
 (paper, "Planar system"; REFERENCE.md section 3). The state is the agent's integer pixel
 position, the action a 2-D displacement in [-3, 3]^2. This file holds the world
 (`render`, `is_valid`, `valid_positions`, `step`), the data (`sample_trajectories`,
-`load_dataset`) and the pictures (`position_colours`, `plot_world`, `plot_trajectory`).
+`load_dataset`), the oracle (`shortest_path`) and the pictures (`position_colours`,
+`plot_world`, `plot_trajectory`).
 It leaves out the model, training and control (mse2c.py).
 
 Symbols: N trajectories, K steps per trajectory, S = 40 image side, D = S*S = 1600
@@ -492,6 +493,60 @@ def load_dataset(n, K, seed, cache_dir="data", test_fraction=0.25, dtype=np.floa
     n_train = n - n_test
     return Dataset(train=Trajectories(x[:n_train], u[:n_train], pos[:n_train]),
                    test=Trajectories(x[n_train:], u[n_train:], pos[n_train:]))
+
+
+# ---------------------------------------------------------------------------
+# Shortest paths: the oracle that knows the world
+# ---------------------------------------------------------------------------
+
+@functools.cache
+def _moves():
+    """(49, 2) int64: every integer move an action in [-3, 3]^2 can round to."""
+    r = np.arange(-int(ACTION_BOUND), int(ACTION_BOUND) + 1)
+    return np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def shortest_path(start, goal):
+    """The fewest moves from `start` to `goal`, by breadth-first search over valid positions.
+
+    A move is any integer (dx, dy) with |dx|, |dy| <= 3 whose destination is valid: exactly
+    what `step` executes for an action that rounds to it. This is the oracle of the control
+    protocol: it knows the positions and the obstacles, and its path is a ceiling on what a
+    controller can do.
+
+    Parameters
+    ----------
+    start, goal : int array (2,)
+        Valid positions (x, y).
+
+    Returns
+    -------
+    path : int64 array (L+1, 2) or None
+        The positions from start to goal, both included; None if the goal cannot be reached.
+    """
+    start, goal = _as_positions(start, "start"), _as_positions(goal, "goal")
+    for name, p in (("start", start), ("goal", goal)):
+        if p.shape != (2,) or not is_valid(p):
+            raise ValueError(f"{name} must be one valid position (x, y); got {p.tolist()}")
+    parent = -np.ones((IMAGE_SIZE, IMAGE_SIZE, 2), np.int64)      # [x, y] -> previous (x, y)
+    parent[start[0], start[1]] = start
+    frontier = start[None]
+    while len(frontier) and parent[goal[0], goal[1], 0] < 0:
+        nxt = (frontier[:, None] + _moves()[None]).reshape(-1, 2)          # (F * 49, 2)
+        origin = np.repeat(frontier, len(_moves()), axis=0)
+        ok = is_valid(nxt)
+        nxt, origin = nxt[ok], origin[ok]
+        new = parent[nxt[:, 0], nxt[:, 1], 0] < 0
+        nxt, origin = nxt[new], origin[new]
+        nxt, first = np.unique(nxt, axis=0, return_index=True)
+        parent[nxt[:, 0], nxt[:, 1]] = origin[first]
+        frontier = nxt
+    if parent[goal[0], goal[1], 0] < 0:
+        return None
+    path = [goal]
+    while not np.array_equal(path[-1], start):
+        path.append(parent[path[-1][0], path[-1][1]])
+    return np.array(path[::-1], dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------

@@ -20,8 +20,8 @@ def cli(*args, cwd=None, timeout=600):
                           capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("command", [[], ["train"], ["evaluate"], ["table1"], ["main"],
-                                     ["bench"]])
+@pytest.mark.parametrize("command", [[], ["train"], ["evaluate"], ["control"], ["table1"],
+                                     ["main"], ["bench"]])
 def test_help_explains_every_option(command):
     result = cli(*command, "--help")
     assert result.returncode == 0 and result.stderr == ""
@@ -40,6 +40,8 @@ def test_help_explains_every_option(command):
     (["train", "--sigma-w", "0", "--steps", "1", "--data-n", "8"], "sigma_w: expected a positive"),
     (["train", "--bogus"], "unrecognized arguments: --bogus"),
     (["evaluate", "no/such/file.npz"], "no/such/file.npz: no such checkpoint"),
+    (["control", "no/such/file.npz"], "no/such/file.npz: no such checkpoint"),
+    (["control", "x.npz", "--tasks", "0"], "argument --tasks: expected a positive integer"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),
 ])
 def test_bad_options_give_one_line_and_a_non_zero_exit(args, message, tmp_path):
@@ -86,6 +88,15 @@ def test_tiny_train_then_evaluate_then_resume(tmp_path):
                 "unfolded", "affine_r2"):
         assert again[key] == metrics[key]
 
+    figure = tmp_path / "control.png"
+    controlled = cli("control", str(run / "checkpoint.npz"), "--tasks", "1", "--json",
+                     "--figure", str(figure))
+    assert controlled.returncode == 0, controlled.stderr
+    report = json.loads(controlled.stdout)
+    assert set(report) == {"model", "oracle", "tasks", "curvature"}
+    assert 0 <= report["model"]["score"] <= 1 and report["oracle"]["ends_in_goal"] == 1.0
+    assert figure.stat().st_size > 10_000
+
     before = (run / "checkpoint.npz").read_bytes()
     resumed = cli(*args, "--resume", cwd=tmp_path)
     assert resumed.returncode == 0 and "resuming" in resumed.stdout
@@ -100,14 +111,15 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     every model instead of training it."""
     out = tmp_path / "t1"
     args = ["table1", "--seeds", "1", "--steps", "3", "--out", str(out),
-            "--data-dir", str(tmp_path / "data"), "--data-n", "60"]
+            "--data-dir", str(tmp_path / "data"), "--data-n", "60", "--control-tasks", "1"]
     result = cli(*args, cwd=tmp_path)
     assert result.returncode == 0, result.stderr + result.stdout
     table = (out / "table1.md").read_text()
     for name, _ in mse2c.TABLE1_ROWS + mse2c.ABLATION_ROWS:
         assert f"| {name} |" in table or f"| {name} (" in table
     assert "7.3 ± 1.7" in table                                   # the paper's ms-E2C(3)
-    for figure in ("latent_maps.png", "curves.png", "jstep.png", "predictions.png"):
+    assert "| oracle (shortest path on the true grid) |" in table
+    for figure in ("latent_maps.png", "curves.png", "jstep.png", "predictions.png", "control.png"):
         assert (out / figure).stat().st_size > 10_000
     record = json.loads((out / "run.json").read_text())
     assert record["command"] == "python mse2c.py " + " ".join(args)

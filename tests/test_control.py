@@ -1,0 +1,220 @@
+"""Control in the latent space: iLQR, the oracle, the protocol, the curvature measure."""
+
+import numpy as np
+import pytest
+
+import mse2c
+import planar
+from helpers import generic_problem, small_config
+
+
+def linear_step(A, B, o):
+    """A known linear latent system, as `latent_step` returns it, batched."""
+    def step(z, a):
+        P = len(z)
+        return z @ A.T + a @ B.T + o, np.broadcast_to(A, (P,) + A.shape), \
+            np.broadcast_to(B, (P,) + B.shape)
+    return step
+
+
+def lqr_plan(A, B, o, z0, goal, T, Q, R):
+    """The exact minimiser of J over unbounded actions: z_t is affine in the stacked
+    actions, so J is a quadratic in them; solve its normal equations."""
+    Z, U = B.shape
+    G = np.zeros((T, Z, T * U))        # z_t = c_t + G_t a
+    c = np.zeros((T, Z))
+    z, Gt = z0, np.zeros((Z, T * U))
+    for t in range(T):
+        Gt = A @ Gt
+        Gt[:, t * U:(t + 1) * U] += B
+        z = A @ z + o
+        G[t], c[t] = Gt, z
+    H = Q * sum(G[t].T @ G[t] for t in range(T)) + R * np.eye(T * U)
+    g = Q * sum(G[t].T @ (c[t] - goal) for t in range(T))
+    return np.linalg.solve(H, -g).reshape(T, U)
+
+
+def test_ilqr_solves_a_linear_latent_system_to_the_lqr_optimum():
+    rng = np.random.default_rng(0)
+    A = np.array([[0.98, 0.1], [-0.05, 1.01]])
+    B = np.array([[0.3, -0.1], [0.05, 0.25]])
+    o = np.array([0.02, -0.01])
+    z0, goal = np.array([0.5, -0.3]), np.array([-0.4, 0.6])
+    settings = mse2c.ControlSettings(horizon=8, iterations=2)
+    plans = rng.uniform(-1, 1, (3, 8, 2))
+    plan, path, cost = mse2c.ilqr(linear_step(A, B, o), z0, goal, plans, settings, bound=1e9)
+    expected = lqr_plan(A, B, o, z0, goal, 8, settings.Q, settings.R)
+    np.testing.assert_allclose(plan, expected, rtol=1e-8, atol=1e-10)
+    z = z0
+    for t in range(8):                          # the path is the plan's rollout
+        z = A @ z + B @ plan[t] + o
+        np.testing.assert_allclose(path[t + 1], z, rtol=1e-10)
+    assert cost == pytest.approx(settings.Q * np.sum((path[1:] - goal) ** 2)
+                                 + settings.R * np.sum(plan ** 2), rel=1e-10)
+
+
+def test_ilqr_keeps_every_action_inside_the_box():
+    """A goal far away asks for large actions: every planned action is clamped to
+    [-bound, bound], and the plan is still better than doing nothing."""
+    A, B, o = np.eye(2), 0.1 * np.eye(2), np.zeros(2)
+    settings = mse2c.ControlSettings(horizon=6)
+    plans = np.zeros((2, 6, 2))
+    plan, path, cost = mse2c.ilqr(linear_step(A, B, o), np.zeros(2), np.array([50.0, -50.0]),
+                                  plans, settings, bound=3.0)
+    assert np.abs(plan).max() <= 3.0
+    assert np.allclose(plan, [3.0, -3.0])        # the bound is active on every step
+    idle = settings.Q * 6 * (50 ** 2 + 50 ** 2)
+    assert cost < idle
+
+
+def test_initial_plans_hold_the_shifted_plan_zero_the_corners_and_random_ones():
+    previous = np.arange(20, dtype=float).reshape(10, 2) / 10
+    plans = mse2c._initial_plans(previous, mse2c.ControlSettings(), np.random.default_rng(0))
+    assert plans.shape == (1 + 1 + 4 + 4, 10, 2)
+    np.testing.assert_array_equal(plans[0, :9], previous[1:])
+    assert not plans[1].any()
+    assert {tuple(p[0]) for p in plans[2:6]} == {(-3, -3), (-3, 3), (3, -3), (3, 3)}
+    assert np.abs(plans).max() <= 3.0
+
+
+def test_latent_step_gives_the_models_linearisation():
+    for transition in mse2c.TRANSITIONS:
+        cfg = small_config(K=1, transition=transition)
+        params, _, _, _ = generic_problem(cfg)
+        rng = np.random.default_rng(1)
+        z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, 2))
+        f, Fz, Fa = mse2c.latent_step(params, cfg, z, a)
+        if transition == "nonlinear":              # the MLP's Jacobians, by differences
+            h = 1e-6
+            for i in range(2):
+                e = np.zeros(2)
+                e[i] = h
+                numeric_z = (mse2c.latent_step(params, cfg, z + e, a)[0]
+                             - mse2c.latent_step(params, cfg, z - e, a)[0]) / (2 * h)
+                numeric_a = (mse2c.latent_step(params, cfg, z, a + e)[0]
+                             - mse2c.latent_step(params, cfg, z, a - e)[0]) / (2 * h)
+                np.testing.assert_allclose(Fz[:, :, i], numeric_z, rtol=1e-6, atol=1e-8)
+                np.testing.assert_allclose(Fa[:, :, i], numeric_a, rtol=1e-6, atol=1e-8)
+        else:                                       # A_t and B_t, as E2C's controller
+            A, B, o, _ = mse2c.transition_forward(params, cfg, z)
+            np.testing.assert_array_equal(Fz, A)
+            np.testing.assert_array_equal(Fa, B)
+            np.testing.assert_allclose(f, np.einsum("nij,nj->ni", A, z)
+                                       + np.einsum("nij,nj->ni", B, a) + o, rtol=1e-12)
+
+
+def test_transition_jacobians_are_exact_for_the_locally_linear_map():
+    """The Jacobian of A(z) z + B(z) a + o(z) includes how A, B, o change with z."""
+    cfg = small_config(K=1)
+    params, _, _, _ = generic_problem(cfg)
+    rng = np.random.default_rng(2)
+    z, a = rng.standard_normal((3, 2)), rng.standard_normal((3, 2))
+    f, Jz, Ja = mse2c.transition_jacobians(params, cfg, z, a)
+    h = 1e-6
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = h
+        numeric = (mse2c.transition_jacobians(params, cfg, z + e, a)[0]
+                   - mse2c.transition_jacobians(params, cfg, z - e, a)[0]) / (2 * h)
+        np.testing.assert_allclose(Jz[:, :, i], numeric, rtol=1e-6, atol=1e-8)
+    assert not np.allclose(Jz, mse2c.transition_forward(params, cfg, z)[0])
+
+
+def test_oracle_reaches_every_reachable_goal_with_valid_moves():
+    """From a start in the top-left room, every valid position is reachable, and each
+    path is made of moves within the action box whose destinations are valid."""
+    start = np.array([5, 5])
+    goals = planar.valid_positions()[::7]
+    lengths = []
+    for goal in goals:
+        path = planar.shortest_path(start, goal)
+        assert path is not None and np.array_equal(path[0], start) and np.array_equal(path[-1], goal)
+        moves = np.diff(path, axis=0)
+        assert np.abs(moves).max(initial=0) <= 3 and planar.is_valid(path).all()
+        new, blocked = planar.step(path[:-1], moves.astype(float)) if len(moves) else (path[1:], [])
+        assert np.array_equal(new, path[1:]) and not np.any(blocked)
+        lengths.append(len(path) - 1)
+    assert max(lengths) <= 20
+
+
+def test_oracle_path_is_the_fewest_moves():
+    """Against distances computed another way: relax d(p) = min over moves m of d(p - m) + 1
+    over the whole grid until nothing changes (Bellman-Ford on the move graph)."""
+    start = np.array([5, 5])
+    valid = planar.valid_positions()
+    d = np.full((40, 40), np.inf)
+    d[5, 5] = 0
+    r = np.arange(-3, 4)
+    moves = np.stack(np.meshgrid(r, r), -1).reshape(-1, 2)
+    while True:
+        before = d.copy()
+        for m in moves:
+            src = valid - m
+            inside = planar.is_valid(src)
+            d[valid[inside, 0], valid[inside, 1]] = np.minimum(
+                d[valid[inside, 0], valid[inside, 1]], before[src[inside, 0], src[inside, 1]] + 1)
+        if np.array_equal(before, d):
+            break
+    for goal in valid[::37]:
+        assert len(planar.shortest_path(start, goal)) - 1 == d[goal[0], goal[1]]
+    # along a free row of the top-left room, 9 pixels take ceil(9 / 3) = 3 moves
+    assert len(planar.shortest_path(np.array([2, 5]), np.array([11, 5]))) - 1 == 3
+
+
+def test_shortest_path_rejects_invalid_positions():
+    with pytest.raises(ValueError, match=r"goal must be one valid position"):
+        planar.shortest_path(np.array([5, 5]), np.array([20, 5]))
+    with pytest.raises(ValueError, match=r"start must be one valid position"):
+        planar.shortest_path(np.array([0, 0]), np.array([5, 5]))
+
+
+def test_protocol_tasks_and_the_oracle_score():
+    starts, goals = mse2c.control_tasks(50, np.random.default_rng(0))
+    assert starts.min() >= 3 and starts.max() <= 7
+    assert {tuple(g) for g in goals} == {(37, 37), (37, 3), (3, 37)}
+    settings = mse2c.ControlSettings()
+    for s, g in zip(starts[:5], goals[:5]):
+        episode = mse2c.oracle_episode(s, g, settings)
+        steps_needed = len(planar.shortest_path(s, g)) - 1
+        assert episode["ends_in_goal"] and episode["final_distance"] == 0.0
+        # at most 3 pixels per axis per step: the score can't beat the steps left on arrival
+        assert episode["score"] <= 1 - (steps_needed - 1) / settings.steps + 1e-12
+        assert episode["score"] >= 1 - steps_needed / settings.steps - 1e-12
+
+
+@pytest.mark.slow
+def test_control_with_a_true_latent_space_reaches_an_open_goal_within_the_bounds():
+    """A Global E2C made true by hand: the encoder reads the agent's centroid (a linear map
+    of the image), mu = 0.15 (x, y), and the transition starts at z' = z + 0.15 a, which is
+    then exact. iLQR must take it to the goal and keep it there, every move in the box."""
+    cfg = mse2c.Config(K=1, transition="global", encoder_hidden=(2,), dtype="float64")
+    params = mse2c.init_params(cfg, np.random.default_rng(0))
+    ys, xs = np.divmod(np.arange(planar.PIXELS), planar.IMAGE_SIZE)
+    W = np.stack([xs, ys], axis=1) / 9.0                   # 9 agent pixels around (x, y)
+    params["enc.0.W"] = W
+    params["enc.0.b"] = -(planar._obstacle_image().reshape(-1) @ W)  # minus the obstacles
+    params["enc.1.W"] = np.array([[0.15, 0, 0, 0], [0, 0.15, 0, 0]])
+    params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
+    pos, mu = mse2c.latent_map(params, cfg)
+    np.testing.assert_allclose(mu, 0.15 * pos, atol=1e-9)
+    episode = mse2c.control_episode(params, cfg, np.array([5, 5]), np.array([12, 10]),
+                                    np.random.default_rng(0))
+    assert np.abs(np.diff(episode["path"], axis=0)).max() <= 3
+    assert episode["ends_in_goal"] and episode["score"] >= 0.9
+
+
+def test_curvature_is_zero_for_a_global_model_and_positive_for_a_curved_one():
+    rng = np.random.default_rng(0)
+    flat = mse2c.Config(K=1, transition="global")
+    params = mse2c.init_params(flat, rng)
+    params["trans.A"] = np.array([[0.9, 0.2], [-0.1, 1.0]], np.float32)
+    result = mse2c.curvature(params, flat, np.random.default_rng(1))
+    assert result["taylor_error"] < 1e-20 and result["A_spread"] == 0.0
+    curved = mse2c.Config(K=1)
+    params = {k: v * (3.0 if k.startswith("trans.") and k.endswith(".W") else 1.0)
+              for k, v in mse2c.init_params(curved, rng).items()}
+    result = mse2c.curvature(params, curved, np.random.default_rng(1))
+    assert result["taylor_error"] > 1e-6 and result["A_spread"] > 1e-3
+    nonlinear = mse2c.Config(K=1, transition="nonlinear")
+    result = mse2c.curvature(mse2c.init_params(nonlinear, rng), nonlinear, np.random.default_rng(1))
+    assert result["taylor_error"] > 1e-6 and result["A_spread"] is None

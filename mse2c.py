@@ -416,7 +416,7 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
         L = np.linalg.cholesky(S1)                               # S1 = L L^T
     except np.linalg.LinAlgError:
         raise DivergenceError("consistency: a rollout covariance Sigma_hat is not positive "
-                              "definite (A_t has grown too large)") from None
+                              "definite (A_t or the encoder's variance has run away)") from None
     logdet1 = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     inv_var0 = np.exp(-logvar0)
     diff = m1 - m0
@@ -1213,8 +1213,8 @@ class TrainSettings:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
                 raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
             object.__setattr__(self, name, int(value))
-        for name, zero_ok in (("lr", False), ("lr_final", True), ("weight_decay", True),
-                              ("clip_norm", True)):
+        for name, zero_ok in (("lr", False), ("lr_final", False), ("weight_decay", True),
+                              ("clip_norm", True)):         # lr_final > 0: Adam needs lr > 0
             object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
 
 
@@ -1314,6 +1314,9 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
 
     Each step: a batch of windows, `loss_and_grads`, the frozen transition's gradients
     zeroed (settings.freeze_transition), weight decay, the checks, clipping, `adam_step`.
+    Adam keeps one step count for every parameter, so when the transition is released its
+    moments start from zero under a late step's bias correction: its first updates are
+    larger than lr (about 3-6 lr over the first 50 steps, 2 lr by step 300).
     A step whose loss or gradient is not finite, whose gradient would overflow Adam's
     second moment, or whose rollout covariance is not positive definite, is not applied:
     the run stops, `state.diverged` says at which step and in which term, and
@@ -1338,6 +1341,8 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     _check_inputs(state.params, cfg, x[:1, :cfg.K + 1], u[:1, :cfg.K],
                   sample_noise(cfg, 1, np.random.default_rng(0)))
     checkpoint_every = _as_positive_int("checkpoint_every", checkpoint_every)
+    if checkpoint is not None:
+        _check_checkpointable(state.rng)
     params, adam, run_rng = state.params, state.adam, state.rng
     first_step, started = state.step, time.perf_counter()
     last_line, since_line = started, []
@@ -1436,6 +1441,7 @@ def save(path, cfg, state, settings=None, steps=None, info=None):
     (.npz), atomically: a temporary file in the same folder, then os.replace."""
     path = Path(path)
     settings = TrainSettings() if settings is None else settings
+    _check_checkpointable(state.rng)
     meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "config": dataclasses.asdict(cfg), "settings": dataclasses.asdict(settings),
             "steps": state.step if steps is None else int(steps), "step": state.step,
@@ -1457,6 +1463,13 @@ def save(path, cfg, state, settings=None, steps=None, info=None):
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def _check_checkpointable(rng):
+    """Checkpoints store the generator's state as JSON: PCG64's (np.random.default_rng)."""
+    if not isinstance(rng.bit_generator, np.random.PCG64):
+        raise ValueError(f"rng: a checkpointed run needs a PCG64 generator "
+                         f"(numpy.random.default_rng), got {type(rng.bit_generator).__name__}")
 
 
 def load(path):
@@ -1500,9 +1513,8 @@ def load(path):
                           info=meta["info"])
     except FileNotFoundError:
         raise CheckpointError(f"{path}: no such checkpoint") from None
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError,
-            zipfile.BadZipFile, json.JSONDecodeError) as error:
-        raise CheckpointError(f"{path}: not a readable mse2c checkpoint "
+    except Exception as error:          # a damaged file can fail in any of NumPy's, zipfile's
+        raise CheckpointError(f"{path}: not a readable mse2c checkpoint "   # or json's ways
                               f"({type(error).__name__}: {error})") from None
 
 
@@ -1559,7 +1571,8 @@ def _mean_std(values, axis=None):
     safe = np.where(np.isfinite(values), values, 0.0)
     with np.errstate(over="ignore", invalid="ignore"):     # huge losses: std -> inf
         mean = np.where(finite, safe.mean(axis=axis), np.inf)
-        std = np.where(finite, np.nan_to_num(safe.std(axis=axis), nan=np.inf), np.inf)
+        std = np.where(finite, np.nan_to_num(safe.std(axis=axis), nan=np.inf, posinf=np.inf),
+                       np.inf)
     return {"mean": mean.tolist(), "std": std.tolist()}
 
 
@@ -1666,6 +1679,15 @@ class ControlSettings:
     steps: int = 40                     # environment steps per task
     goal_radius: float = 2.0            # "in the goal": within this distance, in pixels
 
+    def __post_init__(self):
+        for name in ("horizon", "iterations", "steps"):
+            object.__setattr__(self, name, _as_positive_int(name, getattr(self, name)))
+        if isinstance(self.random_plans, bool) or not isinstance(self.random_plans, int) \
+                or self.random_plans < 0:
+            raise ValueError(f"random_plans: expected a non-negative int, got {self.random_plans!r}")
+        for name, zero_ok in (("Q", False), ("R", False), ("goal_radius", True)):
+            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
+
 
 def latent_step(params, cfg, z, a):
     """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
@@ -1709,48 +1731,67 @@ def _rollout(step, z0, a, bound, k=None, K=None, z_ref=None, alpha=1.0):
             np.stack(Fa, axis=1))
 
 
+def ilqr_backward(z, a, Fz, Fa, goal, settings):
+    """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
+    plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
+    (P, T, Z, U); Q_uu is damped by 1e-6 I. -> the feed-forward gains k (P, T, U) and the
+    feedback gains K (P, T, U, Z) (this K is a gain, not the horizon)."""
+    P, T, U = a.shape
+    Z = z.shape[-1]
+    eye_z, eye_u = np.eye(Z), np.eye(U)
+    Vx = 2 * settings.Q * (z[:, T] - goal)                               # (P, Z)
+    Vxx = np.broadcast_to(2 * settings.Q * eye_z, (P, Z, Z))
+    k, K = np.zeros((P, T, U)), np.zeros((P, T, U, Z))
+    for t in reversed(range(T)):
+        fz, fa = Fz[:, t], Fa[:, t]
+        fzT, faT = np.swapaxes(fz, 1, 2), np.swapaxes(fa, 1, 2)
+        Qx, Qu = _matvec(fzT, Vx), 2 * settings.R * a[:, t] + _matvec(faT, Vx)
+        Qxx, Qux = fzT @ Vxx @ fz, faT @ Vxx @ fz
+        Quu = 2 * settings.R * eye_u + faT @ Vxx @ fa + 1e-6 * eye_u
+        k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
+        K[:, t] = -np.linalg.solve(Quu, Qux)
+        KT, QuxT = np.swapaxes(K[:, t], 1, 2), np.swapaxes(Qux, 1, 2)
+        Vx = Qx + _matvec(KT, _matvec(Quu, k[:, t])) + _matvec(KT, Qu) + _matvec(QuxT, k[:, t])
+        Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + QuxT @ K[:, t]
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+        if t > 0:                                                       # the cost of z_t
+            Vx = Vx + 2 * settings.Q * (z[:, t] - goal)
+            Vxx = Vxx + 2 * settings.Q * eye_z
+    return k, K
+
+
+LINE_SEARCH = (1.0, 0.5, 0.25, 0.125)
+
+
 def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND):
     """iLQR from z0 (Z,) towards goal (Z,), from each initial plan (P, T, U) at once.
 
-    step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: a backward
-    pass (the Riccati recursion of the quadratic model, with a small damping of Q_uu),
-    then a forward pass that tries the step sizes 1, 1/2, 1/4, 1/8 and keeps, plan by plan,
-    the best that lowers J. -> the best plan a (T, U), its latent path z (T+1, Z), its J."""
+    step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: the
+    backward pass (`ilqr_backward`), then forward passes with the step sizes LINE_SEARCH,
+    all from the same plan, keeping, plan by plan, the one with the lowest J if it is lower
+    than before. A plan that runs away costs inf. -> the best plan a (T, U), its latent
+    path z (T+1, Z), its J (inf if every plan ran away)."""
     settings = ControlSettings() if settings is None else settings
-    P, T, U = plans.shape
-    Z = z0.shape[-1]
-    eye_z, eye_u = np.eye(Z), np.eye(U)
-    z, a, Fz, Fa = _rollout(step, np.repeat(z0[None], P, axis=0), plans, bound)
-    cost = _plan_cost(z, a, goal, settings)
+    T = plans.shape[1]
+    z, a, Fz, Fa = _rollout(step, np.repeat(z0[None], len(plans), axis=0), plans, bound)
+    cost = _finite(_plan_cost(z, a, goal, settings))
     for _ in range(settings.iterations):
-        Vx = 2 * settings.Q * (z[:, T] - goal)                       # (P, Z)
-        Vxx = np.broadcast_to(2 * settings.Q * eye_z, (P, Z, Z))
-        k, K = np.zeros((P, T, U)), np.zeros((P, T, U, Z))
-        for t in reversed(range(T)):
-            fz, fa = Fz[:, t], Fa[:, t]
-            fzT, faT = np.swapaxes(fz, 1, 2), np.swapaxes(fa, 1, 2)
-            Qx, Qu = _matvec(fzT, Vx), 2 * settings.R * a[:, t] + _matvec(faT, Vx)
-            Qxx, Qux = fzT @ Vxx @ fz, faT @ Vxx @ fz
-            Quu = 2 * settings.R * eye_u + faT @ Vxx @ fa + 1e-6 * eye_u
-            k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
-            K[:, t] = -np.linalg.solve(Quu, Qux)
-            KT = np.swapaxes(K[:, t], 1, 2)
-            Vx = Qx + _matvec(KT, _matvec(Quu, k[:, t])) + _matvec(KT, Qu) + _matvec(
-                np.swapaxes(Qux, 1, 2), k[:, t])
-            Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + np.swapaxes(Qux, 1, 2) @ K[:, t]
-            Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
-            if t > 0:                                                   # the cost of z_t
-                Vx = Vx + 2 * settings.Q * (z[:, t] - goal)
-                Vxx = Vxx + 2 * settings.Q * eye_z
-        for alpha in (1.0, 0.5, 0.25, 0.125):
-            trial = _rollout(step, z[:, 0], a, bound, k, K, z[:, :T], alpha)
-            trial_cost = _plan_cost(trial[0], trial[1], goal, settings)
-            better = trial_cost < cost
+        k, K = ilqr_backward(z, a, Fz, Fa, goal, settings)
+        base = tuple(x.copy() for x in (z, a))                  # every step size from here
+        for alpha in LINE_SEARCH:
+            trial = _rollout(step, base[0][:, 0], base[1], bound, k, K, base[0][:, :T], alpha)
+            trial_cost = _finite(_plan_cost(trial[0], trial[1], goal, settings))
+            better = trial_cost < cost                              # the best so far, per plan
             for mine, theirs in zip((z, a, Fz, Fa), trial):
                 mine[better] = theirs[better]
             cost = np.where(better, trial_cost, cost)
     best = int(np.argmin(cost))
     return a[best], z[best], float(cost[best])
+
+
+def _finite(cost):
+    """A plan whose rollout ran away (inf or nan) costs inf, so that it never wins."""
+    return np.where(np.isfinite(cost), cost, np.inf)
 
 
 def _initial_plans(previous, settings, rng, bound=planar.ACTION_BOUND):
@@ -1766,9 +1807,9 @@ def _initial_plans(previous, settings, rng, bound=planar.ACTION_BOUND):
 def control_tasks(n, rng):
     """n tasks of the protocol: start uniform in [3, 7]^2, goal one of (37, 37), (37, 3),
     (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
-    starts = rng.integers(3, 8, size=(n, 2))
-    goals = np.array([(37, 37), (37, 3), (3, 37)])[rng.integers(3, size=n)]
-    return starts, goals
+    draws = rng.integers([3, 3, 0], [8, 8, 3], size=(n, 3))        # task by task: the first
+    goals = np.array([(37, 37), (37, 3), (3, 37)])[draws[:, 2]]    # k tasks of any n agree
+    return draws[:, :2], goals
 
 
 def _score(path, goal, settings):
@@ -1784,31 +1825,38 @@ def control_episode(params, cfg, start, goal, rng, settings=None):
     -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent" (steps+1,
     Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent path."""
     settings = ControlSettings() if settings is None else settings
-    image = lambda p: planar.render(p, cfg.dtype).reshape(1, -1)      # noqa: E731
-    z_goal = encode(params, cfg, image(goal))[0][0].astype(np.float64)
-    step = lambda z, a: latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))  # noqa: E731
+
+    def encoded(p):                                    # the mean of the image at p, (Z,)
+        return encode(params, cfg, planar.render(p, cfg.dtype).reshape(1, -1))[0][0]
+
+    def step(z, a):                                    # the model, in its own dtype
+        return latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))
+
+    z_goal = encoded(goal).astype(np.float64)
     plan, pos, path, latent, first = np.zeros((settings.horizon, cfg.u_dim)), start, [start], [], None
     for _ in range(settings.steps):
-        z = encode(params, cfg, image(pos))[0][0].astype(np.float64)
+        z = encoded(pos).astype(np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
-            plan, planned, _ = ilqr(step, z, z_goal, _initial_plans(plan, settings, rng), settings)
-        if not np.all(np.isfinite(plan)):
-            plan = np.zeros_like(plan)                 # a model that runs away: stand still
+            plan, planned, cost = ilqr(step, z, z_goal, _initial_plans(plan, settings, rng),
+                                       settings)
+        if not np.isfinite(cost):                      # every plan ran away: stand still
+            plan = np.zeros_like(plan)
         first = planned if first is None else first
         pos, _ = planar.step(pos, np.clip(plan[0], -planar.ACTION_BOUND, planar.ACTION_BOUND))
         path.append(pos)
         latent.append(z)
-    latent.append(encode(params, cfg, image(pos))[0][0])
+    latent.append(encoded(pos))
     path = np.array(path)
     return {**_score(path, goal, settings), "path": path, "latent": np.array(latent),
             "plan": first}
 
 
 def oracle_episode(start, goal, settings=None):
-    """The ceiling: the shortest path on the true grid (`planar.shortest_path`), one move
-    per step, then standing on the goal. -> the protocol's numbers and "path"."""
+    """The ceiling: the fewest moves on the true grid into the goal's disc, then onto the
+    goal (`planar.shortest_path` with the goal radius), one move per step, then standing
+    there. -> the protocol's numbers and "path"."""
     settings = ControlSettings() if settings is None else settings
-    route = planar.shortest_path(start, goal)
+    route = planar.shortest_path(start, goal, radius=settings.goal_radius)
     path = np.concatenate([route, np.repeat(route[-1:], max(0, settings.steps + 1 - len(route)), axis=0)])
     path = path[:settings.steps + 1]
     return {**_score(path, goal, settings), "path": path}
@@ -1824,8 +1872,10 @@ def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0):
     rng = np.random.default_rng(seed + 1)
     model = [control_episode(params, cfg, s, g, rng, settings) for s, g in zip(starts, goals)]
     oracle = [oracle_episode(s, g, settings) for s, g in zip(starts, goals)]
-    mean = lambda eps: {k: float(np.mean([e[k] for e in eps]))             # noqa: E731
-                        for k in ("score", "final_distance", "ends_in_goal")}
+    def mean(episodes):
+        return {key: float(np.mean([e[key] for e in episodes]))
+                for key in ("score", "final_distance", "ends_in_goal")}
+
     return {"model": mean(model), "oracle": mean(oracle), "episodes": model[:keep],
             "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
 
@@ -1960,17 +2010,18 @@ def command_train(args, argv):
     """Train one model into args.out: checkpoint.npz, metrics.json, command.txt."""
     out = Path(args.out)
     path = out / "checkpoint.npz"
-    data = load_planar(args.data_n, args.data_seed, args.data_dir)
     if args.resume and path.exists():
         ckpt = load(path)
         cfg, settings, steps, state = ckpt.cfg, ckpt.settings, ckpt.steps, ckpt.state
         info = ckpt.info
+        args.data_n, args.data_seed = info["data_n"], info["data_seed"]   # its own data
         if not args.quiet:
             print(f"resuming {path} at step {state.step} of {steps}", flush=True)
     else:
         cfg, settings, steps, state = _config_from_args(args), _settings_from_args(args), args.steps, None
         info = {"command": "python mse2c.py " + " ".join(argv), "seed": args.seed,
                 "data_n": args.data_n, "data_seed": args.data_seed, "cores": os.cpu_count()}
+    data = load_planar(args.data_n, args.data_seed, args.data_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "command.txt").write_text(info["command"] + "\n")
     started = time.perf_counter()
@@ -2276,8 +2327,10 @@ def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
     passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
     runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, passed_on))
             for name, overrides in rows for s, folder in zip(seeds, folders[name])]
-    if jobs > 1:                                   # longest first, for the load balance
-        runs.sort(key=lambda run: -dict(rows)[run[0].rsplit(",", 1)[0]].get("K", 1))
+    if jobs > 1:                                   # the largest K first, for the load balance
+        horizon = {folder: overrides.get("K", Config.K)
+                   for name, overrides in rows for folder in folders[name]}
+        runs.sort(key=lambda run: -horizon[run[1]])
     trained = sum(not _finished(folder) for _, folder, _ in runs)
     _run_parallel(runs, jobs, stream)
     checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
@@ -2311,8 +2364,11 @@ def _markdown_control(rows, analyses):
     """Control score and curvature per method, mean ± std across its models."""
     lines = ["| method | control score | final distance | ends in goal | Taylor error | A_t spread |",
              "|---|---|---|---|---|---|"]
-    stat = lambda values: (f"{np.mean(values):.3f} ± {np.std(values):.3f}"     # noqa: E731
-                           if all(v is not None for v in values) else "-")
+    def stat(values):
+        if any(v is None for v in values):                       # no A_t: nonlinear
+            return "-"
+        return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+
     for name, _ in rows:
         a = analyses[name]
         lines.append(f"| {name} | " + " | ".join(
@@ -2586,11 +2642,11 @@ def _build_parser():
 
     r = sub.add_parser("table1", help="reproduce Table 1 and the stability ablation",
                        description="Train every row of the paper's Table 1 (and ms-E2C(7) "
-                       "with discrete and no stability) for each seed, in parallel "
+                       "with the paper's Gershgorin term and with none) for each seed, in parallel "
                        "processes, and write OUT/table1.md and the figures. Resumable: "
                        "models already trained in OUT are loaded, not retrained.")
     r.add_argument("--seeds", type=_positive_int, default=3, help="seeds per method (default 3)")
-    r.add_argument("--steps", type=_positive_int, default=10000, help="steps per model (default 10000)")
+    r.add_argument("--steps", type=_positive_int, default=9000, help="steps per model (default 9000)")
     r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
     r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="models trained at once, one BLAS thread each (default: the cores)")
@@ -2600,8 +2656,8 @@ def _build_parser():
     _add_data_options(r, size=True)
 
     q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",
-                       description="Train E2C and ms-E2C(5) in parallel, print the two "
-                       "metrics, write metrics, curves, latent maps and predicted frames.")
+                       description="Train E2C, then ms-E2C(5), print the two metrics, "
+                       "write metrics, curves, latent maps and predicted frames.")
     q.add_argument("--steps", type=_positive_int, default=MAIN_STEPS,
                    help=f"steps per model (default {MAIN_STEPS})")
     q.add_argument("--seed", type=int, default=0)

@@ -506,8 +506,10 @@ def _moves():
     return np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
 
 
-def shortest_path(start, goal):
-    """The fewest moves from `start` to `goal`, by breadth-first search over valid positions.
+def shortest_path(start, goal, radius=0.0):
+    """The fewest moves from `start` to `goal`, by breadth-first search over valid positions;
+    with a radius, the fewest moves into the disc of that radius around the goal, then one
+    more onto the goal (every valid position within 3 pixels per axis is one move away).
 
     A move is any integer (dx, dy) with |dx|, |dy| <= 3 whose destination is valid: exactly
     what `step` executes for an action that rounds to it. This is the oracle of the control
@@ -518,6 +520,8 @@ def shortest_path(start, goal):
     ----------
     start, goal : int array (2,)
         Valid positions (x, y).
+    radius : float >= 0
+        Reach any position within this distance of the goal first (at most 3).
 
     Returns
     -------
@@ -528,10 +532,18 @@ def shortest_path(start, goal):
     for name, p in (("start", start), ("goal", goal)):
         if p.shape != (2,) or not is_valid(p):
             raise ValueError(f"{name} must be one valid position (x, y); got {p.tolist()}")
+    if not 0 <= radius <= ACTION_BOUND:
+        raise ValueError(f"radius must be in [0, {ACTION_BOUND}]; got {radius!r}")
     parent = -np.ones((IMAGE_SIZE, IMAGE_SIZE, 2), np.int64)      # [x, y] -> previous (x, y)
     parent[start[0], start[1]] = start
-    frontier = start[None]
-    while len(frontier) and parent[goal[0], goal[1], 0] < 0:
+    frontier, reached = start[None], None
+
+    def inside(points):
+        return np.linalg.norm(points - goal, axis=1) <= radius
+
+    if inside(frontier).any():
+        reached = start
+    while len(frontier) and reached is None:
         nxt = (frontier[:, None] + _moves()[None]).reshape(-1, 2)          # (F * 49, 2)
         origin = np.repeat(frontier, len(_moves()), axis=0)
         ok = is_valid(nxt)
@@ -541,12 +553,16 @@ def shortest_path(start, goal):
         nxt, first = np.unique(nxt, axis=0, return_index=True)
         parent[nxt[:, 0], nxt[:, 1]] = origin[first]
         frontier = nxt
-    if parent[goal[0], goal[1], 0] < 0:
+        if len(nxt) and inside(nxt).any():
+            hits = nxt[inside(nxt)]                              # the nearest to the goal
+            reached = hits[np.argmin(np.linalg.norm(hits - goal, axis=1))]
+    if reached is None:
         return None
-    path = [goal]
+    path = [reached]
     while not np.array_equal(path[-1], start):
         path.append(parent[path[-1][0], path[-1][1]])
-    return np.array(path[::-1], dtype=np.int64)
+    path = path[::-1] + ([] if np.array_equal(reached, goal) else [goal])
+    return np.array(path, dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------

@@ -137,13 +137,13 @@ def test_oracle_reaches_every_reachable_goal_with_valid_moves():
     assert max(lengths) <= 20
 
 
-def test_oracle_path_is_the_fewest_moves():
-    """Against distances computed another way: relax d(p) = min over moves m of d(p - m) + 1
-    over the whole grid until nothing changes (Bellman-Ford on the move graph)."""
-    start = np.array([5, 5])
+def move_distances(start):
+    """The fewest moves from start to every position, computed another way than by
+    breadth-first search: relax d(p) = min over moves m of d(p - m) + 1 over the whole
+    grid until nothing changes (Bellman-Ford on the move graph). -> (40, 40), [x, y]."""
     valid = planar.valid_positions()
     d = np.full((40, 40), np.inf)
-    d[5, 5] = 0
+    d[start[0], start[1]] = 0
     r = np.arange(-3, 4)
     moves = np.stack(np.meshgrid(r, r), -1).reshape(-1, 2)
     while True:
@@ -154,8 +154,13 @@ def test_oracle_path_is_the_fewest_moves():
             d[valid[inside, 0], valid[inside, 1]] = np.minimum(
                 d[valid[inside, 0], valid[inside, 1]], before[src[inside, 0], src[inside, 1]] + 1)
         if np.array_equal(before, d):
-            break
-    for goal in valid[::37]:
+            return d
+
+
+def test_oracle_path_is_the_fewest_moves():
+    start = np.array([5, 5])
+    d = move_distances(start)
+    for goal in planar.valid_positions()[::37]:
         assert len(planar.shortest_path(start, goal)) - 1 == d[goal[0], goal[1]]
     # along a free row of the top-left room, 9 pixels take ceil(9 / 3) = 3 moves
     assert len(planar.shortest_path(np.array([2, 5]), np.array([11, 5]))) - 1 == 3
@@ -169,17 +174,78 @@ def test_shortest_path_rejects_invalid_positions():
 
 
 def test_protocol_tasks_and_the_oracle_score():
+    """The oracle enters the goal's disc in the fewest moves m (against the Bellman-Ford
+    distances), then stays in it: its score is exactly (steps + 1 - m) / steps."""
     starts, goals = mse2c.control_tasks(50, np.random.default_rng(0))
     assert starts.min() >= 3 and starts.max() <= 7
     assert {tuple(g) for g in goals} == {(37, 37), (37, 3), (3, 37)}
+    first, _ = mse2c.control_tasks(3, np.random.default_rng(0))
+    np.testing.assert_array_equal(first, starts[:3])        # the first tasks of any n agree
     settings = mse2c.ControlSettings()
-    for s, g in zip(starts[:5], goals[:5]):
+    valid = planar.valid_positions()
+    for s, g in zip(starts[:6], goals[:6]):
         episode = mse2c.oracle_episode(s, g, settings)
-        steps_needed = len(planar.shortest_path(s, g)) - 1
+        d = move_distances(s)
+        disc = valid[np.linalg.norm(valid - g, axis=1) <= settings.goal_radius]
+        m = d[disc[:, 0], disc[:, 1]].min()
         assert episode["ends_in_goal"] and episode["final_distance"] == 0.0
-        # at most 3 pixels per axis per step: the score can't beat the steps left on arrival
-        assert episode["score"] <= 1 - (steps_needed - 1) / settings.steps + 1e-12
-        assert episode["score"] >= 1 - steps_needed / settings.steps - 1e-12
+        assert episode["score"] == pytest.approx((settings.steps + 1 - m) / settings.steps)
+        assert np.abs(np.diff(episode["path"], axis=0)).max() <= 3
+
+
+def test_bad_control_settings_raise_value_error_naming_the_field():
+    with pytest.raises(ValueError, match="horizon: expected a positive int"):
+        mse2c.ControlSettings(horizon=0)
+    with pytest.raises(ValueError, match="Q: expected a positive finite float"):
+        mse2c.ControlSettings(Q=-1.0)
+    with pytest.raises(ValueError, match="random_plans: expected a non-negative int"):
+        mse2c.ControlSettings(random_plans=-1)
+    with pytest.raises(ValueError, match="radius must be in"):
+        planar.shortest_path(np.array([5, 5]), np.array([9, 9]), radius=5.0)
+
+
+def test_ilqr_line_search_keeps_the_best_step_size_from_the_same_plan():
+    """On a curved system, one iteration tries every step size of LINE_SEARCH from the same
+    plan with the same gains: its result is the cheapest of those rollouts."""
+    def curved(z, a):
+        P = len(z)
+        A = np.broadcast_to(np.eye(2), (P, 2, 2))
+        B = np.broadcast_to(0.5 * np.eye(2), (P, 2, 2))
+        return z + 0.5 * a + 0.3 * np.sin(3 * z), A, B        # a crude linearisation
+
+    settings = mse2c.ControlSettings(horizon=5, iterations=1)
+    plans = np.random.default_rng(0).uniform(-1, 1, (1, 5, 2))
+    z0, goal = np.zeros(2), np.array([2.0, -1.0])
+    z, a, Fz, Fa = mse2c._rollout(curved, z0[None], plans, 3.0)
+    k, K = mse2c.ilqr_backward(z, a, Fz, Fa, goal, settings)
+    costs = [mse2c._plan_cost(z, a, goal, settings)[0]]
+    for alpha in mse2c.LINE_SEARCH:
+        trial = mse2c._rollout(curved, z[:, 0], a, 3.0, k, K, z[:, :5], alpha)
+        costs.append(mse2c._plan_cost(trial[0], trial[1], goal, settings)[0])
+    assert len(set(np.round(costs, 9))) == len(costs)          # the step sizes differ
+    plan, path, cost = mse2c.ilqr(curved, z0, goal, plans, settings, bound=3.0)
+    assert cost == pytest.approx(min(costs), rel=1e-12)
+
+
+def test_a_plan_that_runs_away_never_wins():
+    """One initial plan sends the rollout to inf: iLQR returns a finite plan."""
+    def explosive(z, a):
+        P = len(z)
+        out = z + a
+        out[np.abs(a).max(axis=1) > 2.5] = np.inf             # large actions blow it up
+        return out, np.broadcast_to(np.eye(2), (P, 2, 2)), np.broadcast_to(np.eye(2), (P, 2, 2))
+
+    settings = mse2c.ControlSettings(horizon=3, iterations=2)
+    plans = np.stack([np.full((3, 2), 3.0), np.zeros((3, 2))])
+    with np.errstate(invalid="ignore"):
+        plan, path, cost = mse2c.ilqr(explosive, np.zeros(2), np.array([1.0, 1.0]), plans,
+                                      settings, bound=3.0)
+    assert np.isfinite(cost) and np.all(np.isfinite(path))
+    all_bad = np.stack([np.full((3, 2), 3.0)])
+    with np.errstate(invalid="ignore"):
+        cost = mse2c.ilqr(explosive, np.zeros(2), np.array([9.0, 9.0]), all_bad, settings,
+                          bound=3.0)[2]
+    assert cost == np.inf
 
 
 @pytest.mark.slow

@@ -72,6 +72,8 @@ def test_metrics_equal_a_direct_computation_sample_by_sample(transition):
     np.testing.assert_allclose(metrics["jstep_held"]["std"], held.std(axis=0), rtol=1e-8)
     np.testing.assert_allclose(metrics["jstep_reevaluated"]["mean"], reevaluated.mean(axis=0),
                                rtol=1e-10)
+    np.testing.assert_allclose(metrics["jstep_reevaluated"]["std"], reevaluated.std(axis=0),
+                               rtol=1e-8)
     assert metrics["jstep_held"]["mean"][0] == pytest.approx(
         np.mean(following[::T]), rel=1e-10)             # j = 1 from s_0 is a next state loss
     if transition == "locally_linear":                  # holding differs from re-evaluating

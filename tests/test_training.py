@@ -1,6 +1,6 @@
 """Training: the loop lowers the loss, divergence is caught, checkpoints are exact."""
 
-import zipfile
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -88,7 +88,7 @@ def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path)
     step-8 checkpoint; resumed from it, it ends with the parameters, Adam moments,
     generator state, curves and evaluations of the uninterrupted run, to the bit."""
     cfg = small_f32(transition="global")
-    settings = _settings(batch=8, eval_every=5)
+    settings = _settings(batch=8, eval_every=5, freeze_transition=9)   # spans the checkpoint
     data = toy_data()
     straight = run(cfg, 20, settings=settings, eval_data=data)
 
@@ -163,6 +163,21 @@ def _flip_a_byte_of_the_params(path):
     path.write_bytes(bytes(data))
 
 
+def _meta_with(path, **changes):
+    """The checkpoint's meta JSON with some fields replaced by raw JSON text."""
+    with np.load(path, allow_pickle=False) as f:
+        meta = str(f["meta"])
+    for key, text in changes.items():
+        meta = re.sub(rf'"{key}": [^,}}]+', f'"{key}": {text}', meta)
+    _rewrite(path, meta=np.array(meta))
+
+
+def _flag_the_first_member_encrypted(path):
+    data = bytearray(path.read_bytes())
+    data[data.index(b"PK\x01\x02") + 8] |= 0x01   # the central directory's flag bits
+    path.write_bytes(bytes(data))
+
+
 DAMAGES = {
     "missing": lambda p: p.unlink(),
     "truncated": lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]),
@@ -177,6 +192,9 @@ DAMAGES = {
     "wrong shape": lambda p: _rewrite(p, **{"param__enc.0.W": np.zeros((2, 2), np.float32)}),
     "wrong dtype": lambda p: _rewrite(p, **{"adam_m__enc.0.W": np.zeros((16, 5))}),
     "short curve": lambda p: _rewrite(p, **{"curve__total": np.zeros(1)}),
+    "an encrypted member": _flag_the_first_member_encrypted,
+    "infinite step count": lambda p: _meta_with(p, adam_t="Infinity"),
+    "a step that is a string": lambda p: _meta_with(p, step='"three"'),
 }
 
 
@@ -225,7 +243,7 @@ def test_growing_rollout_covariance_stops_the_run_and_keeps_the_last_good_parame
                       verbose=False, callback=remember)
     step = out.step + 1
     assert out.diverged == (f"step {step}: consistency: a rollout covariance Sigma_hat is not "
-                            "positive definite (A_t has grown too large)")
+                            "positive definite (A_t or the encoder's variance has run away)")
     assert step < 50 and out.adam["t"] == out.step and len(out.curves["total"]) == out.step
     assert all(np.array_equal(out.params[k], seen[out.step][k]) for k in out.params)
 
@@ -381,12 +399,22 @@ def test_clipping_bounds_the_applied_gradient_norm(monkeypatch):
     (dict(schedule="linear"), "schedule: expected one of"),
     (dict(warmup=-1), "warmup: expected a non-negative int"),
     (dict(freeze_transition=1.5), "freeze_transition: expected a non-negative int"),
+    (dict(lr_final=0.0), "lr_final: expected a positive finite float"),
     (dict(weight_decay=-1e-3), "weight_decay: expected a non-negative"),
     (dict(clip_norm=-1.0), "clip_norm: expected a non-negative"),
 ])
 def test_bad_settings_raise_value_error_naming_the_field(kwargs, message):
     with pytest.raises(ValueError, match=message):
         mse2c.TrainSettings(**kwargs)
+
+
+def test_a_checkpointed_run_needs_a_generator_whose_state_json_can_hold():
+    cfg = small_f32()
+    rng = np.random.Generator(np.random.MT19937(0))
+    with pytest.raises(ValueError, match="rng: a checkpointed run needs a PCG64 generator"):
+        mse2c.train(cfg, toy_data(), 2, rng, verbose=False, checkpoint="unused.npz")
+    state = mse2c.train(cfg, toy_data(), 2, rng, verbose=False)     # without: fine
+    assert state.step == 2
 
 
 def test_bad_train_arguments_raise_value_error_naming_them():
@@ -421,7 +449,6 @@ def test_progress_lines_name_the_step_each_term_the_rate_and_the_time_left(capsy
 
 
 def test_windows_are_k_plus_1_consecutive_frames_of_one_trajectory():
-    data = toy_data(T=6)
     x = np.arange(24 * 7, dtype=np.float32).reshape(24, 7, 1) * np.ones((1, 1, 3), np.float32)
     u = x[:, :6, :2] + 0.5
     xb, ub = mse2c.draw_batch(x, u, 3, 500, np.random.default_rng(0))
@@ -430,4 +457,3 @@ def test_windows_are_k_plus_1_consecutive_frames_of_one_trajectory():
     np.testing.assert_array_equal(ub[..., 0], xb[:, :3, 0] + 0.5)  # a_t belongs to s_t
     starts = xb[:, 0, 0] % 7
     assert set(starts.astype(int)) == {0, 1, 2, 3}             # every offset that fits
-    assert data.x.shape == (24, 7, 16)

@@ -11,10 +11,10 @@ xargs -P 2 -L 1 sh -c 'name=$0; shift; python mse2c.py train --steps 5000 --quie
 defaults --K 5
 no-freeze --K 5 --freeze-transition 0
 gershgorin --K 5 --stability gershgorin
+gershgorin-no-freeze --K 5 --stability gershgorin --freeze-transition 0
 lambda-0.25 --K 5 --lambda-consistency 0.25
 small-init --K 5 --transition-init small
 previous-recipe --K 5 --transition-init small --lambda-consistency 0.25 --stability gershgorin --freeze-transition 0
-constant-lr --K 5 --schedule constant
 clip-5000 --K 5 --clip-norm 5000
 reference --K 5 --reference
 e2c-defaults --K 1 --stability none

@@ -2404,9 +2404,12 @@ def _run_record(out, argv, started, trained, **settings):
     data_n = settings.pop("data_n")
     try:
         previous = json.loads(path.read_text())
-        invocations = previous["invocations"] if previous.get("command") == command else []
-    except (OSError, ValueError, KeyError):
-        invocations = []
+    except (OSError, ValueError):
+        previous = {}
+    invocations = previous.get("invocations", []) if previous.get("command") == command else []
+    if previous.get("command") == command and not invocations and "wall_seconds" in previous:
+        invocations = [{"date": previous.get("date"), "models_trained": None,   # a record
+                        "wall_seconds": previous["wall_seconds"]}]               # of one run
     invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
                         "wall_seconds": round(time.perf_counter() - started, 1)})
     record = {"command": command, **settings, "cores": os.cpu_count(),

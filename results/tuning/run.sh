@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OPENBLAS_NUM_THREADS=1
-xargs -P 2 -L 1 sh -c 'name=$0; shift; python mse2c.py train --steps 5000 --quiet \
+xargs -P 2 -L 1 sh -c 'name=$0; python mse2c.py train --steps 5000 --quiet \
     --out results/tuning/$name "$@" > /dev/null && echo "$name done"' <<'RUNS'
 defaults --K 5
 no-freeze --K 5 --freeze-transition 0

@@ -81,6 +81,11 @@ STABILITIES = ("gershgorin", "discrete", "none")
 DTYPES = ("float32", "float64")
 TRANSITION_INITS = ("identity", "small")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+# lambda_1 by default: 8 per step of the rollout for K > 1, and 40 for K = 1. A window has
+# one prior term, KL(Q(z_t) || N(0, I)), which pulls the map together, and K consistency
+# terms, which hold its pieces in place; at K = 1 and lambda_1 = 8 the prior wins and the
+# world's quarters come apart. 40 is ms-E2C(5)'s K lambda_1 (README, "The defaults").
+LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
 
 # Every convolution here halves (or, transposed, doubles) the side: kernel 4, stride 2,
 # padding 1, as in DCGAN-style decoders.
@@ -112,7 +117,8 @@ class Config:
                                             # A, B, o near 0 (E2C's heads). See _init_means
     B_init: float = 0.15                    # latent move per unit action at the start
     sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
-    lambda_consistency: float = 8.0         # lambda_1 (E2C and the public code: 0.25)
+    lambda_consistency: float | None = None  # lambda_1; None: 8, or 40 at K = 1 (see
+                                            # LAMBDA_CONSISTENCY; E2C's code: 0.25)
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"
@@ -140,6 +146,9 @@ class Config:
                     for v in value)):
                 raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
             object.__setattr__(self, name, tuple(int(v) for v in value))
+        if self.lambda_consistency is None:
+            object.__setattr__(self, "lambda_consistency",
+                               LAMBDA_CONSISTENCY_K1 if self.K == 1 else LAMBDA_CONSISTENCY)
         for name, zero_ok in (("sigma_w", False), ("gersh_eps", False), ("B_init", True),
                               ("lambda_consistency", True), ("lambda_stability", True)):
             object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
@@ -500,7 +509,11 @@ def param_specs(cfg):
             relu_after = (i < n_layers - 1 or (net == "trans" and cfg.transition == "locally_linear")
                           or (net == "dec" and cfg.decoder == "deconv"))
             gain = 2.0 if relu_after else 1.0
-            specs[f"{net}.{i}.W"] = ((sizes[i], sizes[i + 1]), math.sqrt(gain / sizes[i]))
+            std = math.sqrt(gain / sizes[i])
+            if (net == "trans" and cfg.transition == "nonlinear" and i == n_layers - 1
+                    and cfg.transition_init == "identity"):
+                std = 0.1 / math.sqrt(sizes[i])     # g small: f starts near z + B_init a
+            specs[f"{net}.{i}.W"] = ((sizes[i], sizes[i + 1]), std)
             specs[f"{net}.{i}.b"] = ((sizes[i + 1],), 0.0)
     k = CONV_KERNEL
     if cfg.encoder == "conv":
@@ -542,7 +555,8 @@ def _init_means(cfg):
     transition_init="identity": the transition starts as z' = z + B_init a, the latent
     state persisting and an action moving it (A_t's bias at I, B_t's at B_init I; the
     global A and B exactly there). "small": A, B, o all start near 0, as E2C's heads do.
-    The rank-one form A = I + v r^T starts near I either way."""
+    The rank-one form A = I + v r^T starts near I either way; the nonlinear transition
+    starts there by its skip (`nonlinear_step_forward`)."""
     Z, U = cfg.z_dim, cfg.u_dim
     if cfg.transition_init == "small" or cfg.transition == "nonlinear":
         return {}
@@ -819,18 +833,40 @@ def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
     return dA, dB, do, dmean, dvar, dsample
 
 
+def nonlinear_step_forward(params, cfg, z, a):
+    """Non-linear E2C's mean f(z, a): z (N, Z), a (N, U) -> (f (N, Z), cache).
+
+    transition_init="identity": f = z + B_init a + g([z, a]), a fixed skip and an MLP g
+    with a small last layer, so that f starts near where the linear transitions do (the
+    skip changes where f starts, not what f can be); "small": f = g, E2C's."""
+    g, cache = mlp_forward(params, "trans", np.concatenate([z, a], axis=1),
+                           len(cfg.transition_hidden) + 1)
+    if cfg.transition_init == "small":
+        return g, cache
+    return z + cfg.B_init * a @ np.eye(cfg.u_dim, cfg.z_dim, dtype=z.dtype) + g, cache
+
+
+def nonlinear_step_backward(df, cache, cfg, grads):
+    """Reverse of `nonlinear_step_forward`: df (N, Z) -> (dz (N, Z), da (N, U)); writes
+    g's gradients into grads."""
+    dinput = mlp_backward(df, cache, "trans", grads)
+    dz, da = dinput[:, :cfg.z_dim], dinput[:, cfg.z_dim:]
+    if cfg.transition_init == "small":
+        return dz, da
+    return dz + df, da + cfg.B_init * df @ np.eye(cfg.z_dim, cfg.u_dim, dtype=df.dtype)
+
+
 def nonlinear_rollout_forward(params, cfg, z, u, w):
-    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j with an MLP f.
+    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, f an MLP
+    (`nonlinear_step_forward`).
 
     Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W): the exact law of each sample given the
     one before it. Shapes as in `linear_rollout_forward`."""
     N, K, Z = u.shape[0], u.shape[1], cfg.z_dim
-    n_layers = len(cfg.transition_hidden) + 1
     Sigma = np.broadcast_to(cfg.sigma_w ** 2 * np.eye(Z, dtype=z.dtype), (N, K, Z, Z))
     means, samples, caches = [], [z], []
     for j in range(K):
-        mean, cache = mlp_forward(params, "trans", np.concatenate([samples[-1], u[:, j]], 1),
-                                  n_layers)
+        mean, cache = nonlinear_step_forward(params, cfg, samples[-1], u[:, j])
         means.append(mean)
         samples.append(mean + cfg.sigma_w * w[:, j])
         caches.append(cache)
@@ -840,15 +876,13 @@ def nonlinear_rollout_forward(params, cfg, z, u, w):
 def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
     """Reverse of `nonlinear_rollout_forward`; f's gradients are summed over the K steps.
     -> dz (N, Z), the gradient at z_t."""
-    Z = cfg.z_dim
     dsample = np.zeros_like(dz_hat[:, -1])
     for j in reversed(range(len(caches))):
         dsample = dsample + dz_hat[:, j]
         step = {}
         # z^_{t+j} = f(...) + sigma_w w_j: its gradient flows into the mean f(...) too.
-        dinput = mlp_backward(dmu_hat[:, j] + dsample, caches[j], "trans", step)
+        dsample, _ = nonlinear_step_backward(dmu_hat[:, j] + dsample, caches[j], cfg, step)
         _add_gradients(grads, step)                   # f is shared by the K steps
-        dsample = dinput[:, :Z]                       # undoes the concatenation [z, a]
     return dsample
 
 
@@ -1136,8 +1170,10 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
 # =============================================================================
 
 def adam_init(params):
-    """Adam's state for params: the step count, and first and second moments at zero."""
-    return {"t": 0, "m": {name: np.zeros_like(p) for name, p in params.items()},
+    """Adam's state for params: a step count per parameter, and first and second moments,
+    all at zero."""
+    return {"t": {name: 0 for name in params},
+            "m": {name: np.zeros_like(p) for name, p in params.items()},
             "v": {name: np.zeros_like(p) for name, p in params.items()}}
 
 
@@ -1147,7 +1183,11 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
         m = beta1 m + (1 - beta1) g,    v = beta2 v + (1 - beta2) g^2,
         p = p - lr m^ / (sqrt(v^) + eps),  m^ = m / (1 - beta1^t),  v^ = v / (1 - beta2^t).
 
-    params, grads: dicts with the same keys and shapes; state from `adam_init(params)`.
+    params: a dict of arrays; grads: gradients for some or all of them; state from
+    `adam_init(params)`. A parameter missing from grads is left as it is, its moments and
+    its step count t too, as PyTorch's Adam leaves a parameter whose .grad is None: a
+    parameter held still for a while (`TrainSettings.freeze_transition`) starts with
+    t = 1 when it is released, so its first steps are the size of lr, not several times it.
     The hyper-parameters are Python floats, so float32 parameters stay float32."""
     lr, eps = _as_float("lr", lr), _as_float("eps", eps)
     beta1 = _as_float("beta1", beta1, zero_ok=True)
@@ -1155,13 +1195,14 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
     for name, beta in (("beta1", beta1), ("beta2", beta2)):
         if beta >= 1:
             raise ValueError(f"{name}: expected a float in [0, 1), got {beta!r}")
-    if set(grads) != set(params):
-        raise ValueError(f"grads: expected the keys of params, {sorted(params)}, "
-                         f"got {sorted(grads)}")
-    state["t"] += 1
-    m_scale, v_scale = 1.0 - beta1 ** state["t"], 1.0 - beta2 ** state["t"]
+    if not set(grads) <= set(params):
+        raise ValueError(f"grads: expected keys among those of params, {sorted(params)}, "
+                         f"got {sorted(set(grads) - set(params))} besides")
     for name, g in grads.items():
         m, v = state["m"][name], state["v"][name]
+        state["t"][name] += 1
+        t = state["t"][name]
+        m_scale, v_scale = 1.0 - beta1 ** t, 1.0 - beta2 ** t
         m *= beta1
         m += (1.0 - beta1) * g
         v *= beta2
@@ -1313,10 +1354,8 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     saved in the checkpoint (the command line stores its command there).
 
     Each step: a batch of windows, `loss_and_grads`, the frozen transition's gradients
-    zeroed (settings.freeze_transition), weight decay, the checks, clipping, `adam_step`.
-    Adam keeps one step count for every parameter, so when the transition is released its
-    moments start from zero under a late step's bias correction: its first updates are
-    larger than lr (about 3-6 lr over the first 50 steps, 2 lr by step 300).
+    dropped (settings.freeze_transition: Adam leaves it and its step count be), weight
+    decay, the checks, clipping, `adam_step`.
     A step whose loss or gradient is not finite, whose gradient would overflow Adam's
     second moment, or whose rollout covariance is not positive definite, is not applied:
     the run stops, `state.diverged` says at which step and in which term, and
@@ -1355,11 +1394,11 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 _, grads, terms = loss_and_grads(params, cfg, xb, ub, noise)
-                frozen = step <= settings.freeze_transition
-                for name, g in grads.items():
-                    if frozen and name.startswith("trans."):
-                        g[...] = 0.0               # the transition keeps its start: Adam's step is 0
-                    elif settings.weight_decay:
+                if step <= settings.freeze_transition:   # the transition keeps its start:
+                    grads = {name: g for name, g in grads.items()       # Adam leaves it be
+                             if not name.startswith("trans.")}
+                if settings.weight_decay:
+                    for name, g in grads.items():
                         g += settings.weight_decay * params[name]
                 grad_norm = _global_norm(grads)
             problem = _first_non_finite(terms, grads, grad_norm, cfg.dtype)
@@ -1418,7 +1457,7 @@ def _progress_line(step, steps, recent, examples_per_second, seconds_left):
 # string holding the Config, the TrainSettings, the planned steps, the step, Adam's t, the
 # generator's state, the divergence message and the caller's info.
 
-CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mse2c-checkpoint", 1
+CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mse2c-checkpoint", 2
 
 
 class CheckpointError(ValueError):
@@ -1472,6 +1511,14 @@ def _check_checkpointable(rng):
                          f"(numpy.random.default_rng), got {type(rng.bit_generator).__name__}")
 
 
+def _step_counts(counts, specs):
+    """Adam's step counts from a checkpoint's JSON: one non-negative int per parameter."""
+    if not (isinstance(counts, dict) and set(counts) == set(specs) and all(
+            isinstance(t, int) and not isinstance(t, bool) and t >= 0 for t in counts.values())):
+        raise ValueError("its Adam step counts are not one non-negative int per parameter")
+    return dict(counts)
+
+
 def load(path):
     """Read a checkpoint written by `save` -> Checkpoint. The model it holds gives
     bit-identical losses, and `train(..., state=checkpoint.state)` goes on bit for bit.
@@ -1504,7 +1551,7 @@ def load(path):
         rng = np.random.Generator(getattr(np.random, meta["rng"]["bit_generator"])())
         rng.bit_generator.state = meta["rng"]
         state = TrainState(params=groups["param"], rng=rng, step=int(meta["step"]),
-                           adam={"t": int(meta["adam_t"]), "m": groups["adam_m"],
+                           adam={"t": _step_counts(meta["adam_t"], specs), "m": groups["adam_m"],
                                  "v": groups["adam_v"]},
                            curves=curves,
                            evals={k: v.tolist() for k, v in groups.get("eval", {}).items()},
@@ -1544,8 +1591,7 @@ def predict_means(params, cfg, z, u, hold=True):
             A, B, o, _ = transition_forward(params, cfg, z)
         for j in range(u.shape[1]):
             if cfg.transition == "nonlinear":
-                z, _ = mlp_forward(params, "trans", np.concatenate([z, u[:, j]], axis=1),
-                                   len(cfg.transition_hidden) + 1)
+                z, _ = nonlinear_step_forward(params, cfg, z, u[:, j])
             else:
                 if not hold and j > 0:
                     A, B, o, _ = transition_forward(params, cfg, z)
@@ -1693,19 +1739,19 @@ def latent_step(params, cfg, z, a):
     """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
     F_z (P, Z, Z), F_a (P, Z, U). locally_linear, global: z' = A_t z + B_t a + o_t with
     F_z = A_t, F_a = B_t, A_t, B_t, o_t at z; nonlinear: z' = f(z, a) and its Jacobians,
-    one backward pass of the MLP per output."""
+    one backward pass of f per output."""
     if cfg.transition != "nonlinear":
         A, B, o, _ = transition_forward(params, cfg, z)
         return _matvec(A, z) + _matvec(B, a) + o, A, B
-    out, caches = mlp_forward(params, "trans", np.concatenate([z, a], axis=1),
-                              len(cfg.transition_hidden) + 1)
-    rows = []
+    out, cache = nonlinear_step_forward(params, cfg, z, a)
+    Fz, Fa = [], []
     for i in range(cfg.z_dim):
         unit = np.zeros_like(out)
         unit[:, i] = 1.0
-        rows.append(mlp_backward(unit, caches, "trans", {}))        # d out_i / d [z, a]
-    J = np.stack(rows, axis=1)                                          # (P, Z, Z + U)
-    return out, J[:, :, :cfg.z_dim], J[:, :, cfg.z_dim:]
+        dz, da = nonlinear_step_backward(unit, cache, cfg, {})          # d f_i / d z, d a
+        Fz.append(dz)
+        Fa.append(da)
+    return out, np.stack(Fz, axis=1), np.stack(Fa, axis=1)
 
 
 def _plan_cost(z, a, goal, settings):
@@ -2331,10 +2377,12 @@ def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
-    trained = sum(not _finished(folder) for _, folder, _ in runs)
+    unfinished = [folder for _, folder, _ in runs if not _finished(folder)]
+    for folder in unfinished:                      # its analysis, if any, is of another model
+        (folder / "analysis.json").unlink(missing_ok=True)
     _run_parallel(runs, jobs, stream)
     checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
-    return _aggregate(rows, folders), checkpoints, trained
+    return _aggregate(rows, folders), checkpoints, len(unfinished)
 
 
 def _finished(folder):
@@ -2586,8 +2634,9 @@ def _build_parser():
     m.add_argument("--stability", choices=STABILITIES, default=model_defaults.stability,
                    help="discrete (spectral radius < 1, the default), gershgorin (the paper's "
                    "formula: every eigenvalue in Re < 0) or none")
-    m.add_argument("--lambda-consistency", type=float, default=model_defaults.lambda_consistency,
-                   help=f"lambda_1, the consistency KL's weight (default {model_defaults.lambda_consistency})")
+    m.add_argument("--lambda-consistency", type=float, default=None,
+                   help=f"lambda_1, the consistency KL's weight (default "
+                        f"{LAMBDA_CONSISTENCY:g}, or {LAMBDA_CONSISTENCY_K1:g} at K = 1)")
     m.add_argument("--lambda-stability", type=float, default=model_defaults.lambda_stability,
                    help=f"lambda_2, the stability term's weight (default {model_defaults.lambda_stability})")
     m.add_argument("--transition-init", choices=TRANSITION_INITS, default=model_defaults.transition_init,

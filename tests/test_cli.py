@@ -127,8 +127,20 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     folders = sorted(p.name for p in out.iterdir() if p.is_dir())
     assert folders == sorted(f"{mse2c._slug(n)}-seed0" for n, _ in
                              mse2c.TABLE1_ROWS + mse2c.ABLATION_ROWS)
-    stamps = {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in folders}
+    # E2C's checkpoint lost: the second run trains it again, and does not reuse the
+    # analysis (control, curvature) of the model that is gone.
+    stale = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
+    stale["control"]["score"] = 123.0
+    (out / "e2c-seed0" / "analysis.json").write_text(json.dumps(stale))
+    (out / "e2c-seed0" / "checkpoint.npz").unlink()
+    kept = [f for f in folders if f != "e2c-seed0"]
+    stamps = {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in kept}
     again = cli(*args, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
-    assert {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in folders} == stamps
+    assert {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in kept} == stamps
+    assert (out / "e2c-seed0" / "checkpoint.npz").exists()
+    analysis = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
+    assert 0 <= analysis["control"]["score"] <= 1
     assert json.loads((out / "table1.json").read_text())["E2C"]["runs"] == 1
+    invocations = json.loads((out / "run.json").read_text())["invocations"]
+    assert [i["models_trained"] for i in invocations] == [len(folders), 1]

@@ -28,9 +28,9 @@ def problem(transition, T=3, N=4, seed=0):
 def one_step(params, cfg, z, a):
     """The transition's mean from one latent z (Z,) under one action a (U,)."""
     if cfg.transition == "nonlinear":
-        out, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a])[None],
-                                   len(cfg.transition_hidden) + 1)
-        return out[0]
+        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a])[None],
+                                 len(cfg.transition_hidden) + 1)
+        return z + cfg.B_init * a + g[0]                 # the skip of the identity start
     A, B, o, _ = mse2c.transition_forward(params, cfg, z[None])
     return A[0] @ z + B[0] @ a + o[0]
 

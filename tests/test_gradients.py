@@ -268,3 +268,13 @@ def test_conv2d_backward_can_skip_the_input_gradient():
     assert dx is None and full[0].shape == x.shape
     np.testing.assert_array_equal(dW, full[1])
     np.testing.assert_array_equal(db, full[2])
+
+
+@pytest.mark.parametrize("transition_init", mse2c.TRANSITION_INITS)
+@pytest.mark.parametrize("u_dim", [1, 2, 3])
+def test_nonlinear_transition_gradient_with_and_without_its_skip(transition_init, u_dim):
+    """f = z + B_init a + g (identity start, B_init I not square when U != Z) and f = g."""
+    cfg = small_config(K=3, transition="nonlinear", transition_init=transition_init,
+                       u_dim=u_dim)
+    errors, _ = model_errors(cfg)
+    assert max(errors.values()) <= MODEL_TOL, errors

@@ -190,15 +190,16 @@ def test_rank_one_A_is_identity_plus_rank_one():
     assert np.all(np.sum(D * D, axis=(1, 2)) > 0)
 
 
-def test_nonlinear_transition_steps_an_mlp_with_covariance_sigma_w():
+def test_nonlinear_transition_steps_a_residual_mlp_with_covariance_sigma_w():
     cfg = small_config(K=3, transition="nonlinear")
     params, x, u, noise = generic_problem(cfg)
     out = mse2c.forward(params, cfg, x, u, noise)
     assert out["A"] is None and out["B"] is None and out["o"] is None
     previous = out["z"]
     for j in range(cfg.K):
-        f, _ = mse2c.mlp_forward(params, "trans", np.concatenate([previous, u[:, j]], 1),
+        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([previous, u[:, j]], 1),
                                  len(cfg.transition_hidden) + 1)
+        f = previous + cfg.B_init * u[:, j] + g          # the skip of the identity start
         np.testing.assert_allclose(out["mu_hat"][:, j], f, rtol=1e-13)
         np.testing.assert_allclose(out["z_hat"][:, j], f + cfg.sigma_w * noise["w"][:, j],
                                    rtol=1e-13)

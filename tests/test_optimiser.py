@@ -28,7 +28,7 @@ def test_adam_equals_algorithm_1_step_by_step():
     state = mse2c.adam_init(params)
     for g in grads:
         mse2c.adam_step(params, g, state, lr=0.01, beta1=0.8, beta2=0.95, eps=1e-3)
-    assert state["t"] == 4
+    assert state["t"] == {"a": 4, "b": 4}
     for k in params:
         np.testing.assert_allclose(params[k], expected[k], rtol=1e-12, atol=1e-15)
 
@@ -84,5 +84,23 @@ def test_bad_hyper_parameters_raise_value_error_naming_them(kwargs, message):
 
 def test_gradients_with_other_keys_raise_value_error():
     params = {"w": np.zeros(2)}
-    with pytest.raises(ValueError, match=r"^grads: expected the keys of params"):
+    with pytest.raises(ValueError, match=r"^grads: expected keys among those of params, "
+                                         r"\['w'\], got \['v'\] besides$"):
         mse2c.adam_step(params, {"v": np.ones(2)}, mse2c.adam_init(params))
+
+
+def test_a_parameter_without_a_gradient_is_left_and_starts_at_t_1_when_it_gets_one():
+    """Held still for 5 steps, then stepped: its first step is lr against its gradient,
+    as at the start of a run (no kick from a late step's bias correction)."""
+    rng = np.random.default_rng(2)
+    params = {"a": rng.standard_normal(6), "b": rng.standard_normal(6)}
+    state = mse2c.adam_init(params)
+    held = params["b"].copy()
+    for _ in range(5):
+        mse2c.adam_step(params, {"a": rng.standard_normal(6)}, state, lr=0.1, eps=1e-12)
+    assert np.array_equal(params["b"], held) and not np.any(state["m"]["b"])
+    assert state["t"] == {"a": 5, "b": 0}
+    g = rng.choice([-1.0, 1.0], 6) * rng.uniform(0.5, 2.0, 6)
+    mse2c.adam_step(params, {"a": rng.standard_normal(6), "b": g}, state, lr=0.1, eps=1e-12)
+    np.testing.assert_allclose(params["b"] - held, -0.1 * np.sign(g), rtol=1e-10)
+    assert state["t"] == {"a": 6, "b": 1}

@@ -1,5 +1,6 @@
 """Training: the loop lowers the loss, divergence is caught, checkpoints are exact."""
 
+import json
 import re
 from types import SimpleNamespace
 
@@ -109,7 +110,8 @@ def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path)
         assert np.array_equal(resumed.params[name], straight.params[name])
         assert np.array_equal(resumed.adam["m"][name], straight.adam["m"][name])
         assert np.array_equal(resumed.adam["v"][name], straight.adam["v"][name])
-    assert resumed.adam["t"] == straight.adam["t"] == 20
+    assert resumed.adam["t"] == straight.adam["t"]
+    assert straight.adam["t"] == {k: 11 if k.startswith("trans.") else 20 for k in straight.params}
     assert resumed.rng.bit_generator.state == straight.rng.bit_generator.state
     assert resumed.curves == straight.curves and resumed.evals == straight.evals
 
@@ -172,6 +174,20 @@ def _meta_with(path, **changes):
     _rewrite(path, meta=np.array(meta))
 
 
+def _meta_set(path, **values):
+    """The checkpoint's meta with some fields set to other (well-formed) JSON values."""
+    with np.load(path, allow_pickle=False) as f:
+        meta = json.loads(str(f["meta"]))
+    meta.update(values)
+    _rewrite(path, meta=np.array(json.dumps(meta)))
+
+
+def _every_step_count(path, value):
+    with np.load(path, allow_pickle=False) as f:
+        counts = json.loads(str(f["meta"]))["adam_t"]
+    _meta_set(path, adam_t={name: value for name in counts})
+
+
 def _flag_the_first_member_encrypted(path):
     data = bytearray(path.read_bytes())
     data[data.index(b"PK\x01\x02") + 8] |= 0x01   # the central directory's flag bits
@@ -193,7 +209,10 @@ DAMAGES = {
     "wrong dtype": lambda p: _rewrite(p, **{"adam_m__enc.0.W": np.zeros((16, 5))}),
     "short curve": lambda p: _rewrite(p, **{"curve__total": np.zeros(1)}),
     "an encrypted member": _flag_the_first_member_encrypted,
-    "infinite step count": lambda p: _meta_with(p, adam_t="Infinity"),
+    "infinite step counts": lambda p: _every_step_count(p, float("inf")),
+    "negative step counts": lambda p: _every_step_count(p, -1),
+    "one step count for all": lambda p: _meta_set(p, adam_t=3),
+    "step counts missing": lambda p: _meta_set(p, adam_t={"enc.0.W": 3}),
     "a step that is a string": lambda p: _meta_with(p, step='"three"'),
 }
 
@@ -244,7 +263,7 @@ def test_growing_rollout_covariance_stops_the_run_and_keeps_the_last_good_parame
     step = out.step + 1
     assert out.diverged == (f"step {step}: consistency: a rollout covariance Sigma_hat is not "
                             "positive definite (A_t or the encoder's variance has run away)")
-    assert step < 50 and out.adam["t"] == out.step and len(out.curves["total"]) == out.step
+    assert step < 50 and set(out.adam["t"].values()) == {out.step} and len(out.curves["total"]) == out.step
     assert all(np.array_equal(out.params[k], seen[out.step][k]) for k in out.params)
 
 
@@ -261,7 +280,8 @@ def test_non_finite_loss_stops_the_run_naming_the_term_and_keeps_the_parameters(
 
     state = run(cfg, 20, callback=break_after_6)
     assert state.diverged.startswith("step 7: the reconstruction term is")
-    assert state.step == 6 and len(state.curves["total"]) == 6 and state.adam["t"] == 6
+    assert state.step == 6 and len(state.curves["total"]) == 6
+    assert set(state.adam["t"].values()) == {6}
     assert all(np.array_equal(state.params[k], seen[6][k]) for k in state.params
                if k != "dec.1.W")
     assert np.all(state.params["dec.1.W"] == np.float32(3e38))   # as step 7 received it

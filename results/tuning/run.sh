@@ -17,6 +17,6 @@ small-init --K 5 --transition-init small
 previous-recipe --K 5 --transition-init small --lambda-consistency 0.25 --stability gershgorin --freeze-transition 0
 clip-5000 --K 5 --clip-norm 5000
 reference --K 5 --reference
-e2c-defaults --K 1 --stability none
+e2c-lambda-8 --K 1 --stability none --lambda-consistency 8
 e2c-previous-recipe --K 1 --stability none --transition-init small --lambda-consistency 0.25 --freeze-transition 0
 RUNS

@@ -241,3 +241,29 @@ def test_import_has_no_side_effects():
     result = subprocess.run([sys.executable, "-c", "import mse2c"], capture_output=True,
                             text=True, check=True)
     assert result.stdout == "" and result.stderr == ""
+
+
+def test_lambda_1_defaults_to_8_and_to_40_at_K_1():
+    assert mse2c.Config(K=1).lambda_consistency == mse2c.LAMBDA_CONSISTENCY_K1 == 40.0
+    assert mse2c.Config(K=2).lambda_consistency == mse2c.LAMBDA_CONSISTENCY == 8.0
+    assert mse2c.Config(K=1, lambda_consistency=0.25).lambda_consistency == 0.25
+    assert mse2c.default_weights(mse2c.Config(K=1))["consistency"] == 40.0
+
+
+def test_nonlinear_transition_starts_near_z_plus_B_init_a_or_is_a_plain_mlp():
+    """identity: f = z + B_init a + g, g smaller than a step at the start (about half of
+    its RMS); small: f = g, E2C's MLP, far from z + B_init a."""
+    rng = np.random.default_rng(0)
+    z, a = rng.standard_normal((500, 2)), rng.uniform(-3, 3, (500, 2))
+    rms = lambda v: float(np.sqrt(np.mean(v * v)))
+    for init in mse2c.TRANSITION_INITS:
+        cfg = mse2c.Config(K=1, transition="nonlinear", transition_init=init, dtype="float64")
+        params = mse2c.init_params(cfg, rng)
+        f = mse2c.predict_means(params, cfg, z, a[:, None])[:, 0]
+        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a], 1), 3)
+        if init == "identity":
+            np.testing.assert_allclose(f, z + cfg.B_init * a + g, rtol=1e-12)
+            assert rms(g) < 0.8 * rms(cfg.B_init * a)
+        else:
+            np.testing.assert_array_equal(f, g)
+            assert rms(f - (z + cfg.B_init * a)) > 2 * rms(cfg.B_init * a)

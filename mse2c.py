@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -114,11 +115,14 @@ class Config:
     deconv_channels: tuple = (32, 16, 8)    # deconv decoder: the first map's channels, then
                                             # each transposed conv's input; the last outputs 1
     transition_init: str = "identity"       # "identity": start at z' = z + B_init a; "small":
-                                            # A, B, o near 0 (E2C's heads). See _init_means
-    B_init: float = 0.15                    # latent move per unit action at the start
+                                            # A, B, o near 0 (E2C's heads). See _init_means;
+                                            # for nonlinear, "identity" is a fixed skip of f
+    B_init: float = 0.15                    # latent move per unit action at the start (and
+                                            # in nonlinear's skip, for good)
     sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
     lambda_consistency: float | None = None  # lambda_1; None: 8, or 40 at K = 1 (see
-                                            # LAMBDA_CONSISTENCY; E2C's code: 0.25)
+                                            # LAMBDA_CONSISTENCY; E2C's code: 0.25). Resolved
+                                            # once: dataclasses.replace(cfg, K=1) keeps it
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"
@@ -833,32 +837,38 @@ def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
     return dA, dB, do, dmean, dvar, dsample
 
 
+def _skip_B(cfg, dtype):
+    """B_init I (Z, U), the nonlinear transition's fixed skip from a, as `_init_means`'s
+    B: it pads a with zeros, or drops its last entries, when U != Z."""
+    return cfg.B_init * np.eye(cfg.z_dim, cfg.u_dim, dtype=dtype)
+
+
 def nonlinear_step_forward(params, cfg, z, a):
     """Non-linear E2C's mean f(z, a): z (N, Z), a (N, U) -> (f (N, Z), cache).
 
-    transition_init="identity": f = z + B_init a + g([z, a]), a fixed skip and an MLP g
+    transition_init="identity": f = z + B_init I a + g([z, a]), a fixed skip and an MLP g
     with a small last layer, so that f starts near where the linear transitions do (the
     skip changes where f starts, not what f can be); "small": f = g, E2C's."""
     g, cache = mlp_forward(params, "trans", np.concatenate([z, a], axis=1),
                            len(cfg.transition_hidden) + 1)
     if cfg.transition_init == "small":
         return g, cache
-    return z + cfg.B_init * a @ np.eye(cfg.u_dim, cfg.z_dim, dtype=z.dtype) + g, cache
+    return z + a @ _skip_B(cfg, z.dtype).T + g, cache
 
 
 def nonlinear_step_backward(df, cache, cfg, grads):
     """Reverse of `nonlinear_step_forward`: df (N, Z) -> (dz (N, Z), da (N, U)); writes
     g's gradients into grads."""
     dinput = mlp_backward(df, cache, "trans", grads)
-    dz, da = dinput[:, :cfg.z_dim], dinput[:, cfg.z_dim:]
+    dz, da = dinput[:, :cfg.z_dim], dinput[:, cfg.z_dim:]     # undoes the concatenation
     if cfg.transition_init == "small":
         return dz, da
-    return dz + df, da + cfg.B_init * df @ np.eye(cfg.z_dim, cfg.u_dim, dtype=df.dtype)
+    return dz + df, da + df @ _skip_B(cfg, df.dtype)             # undoes z + a B^T
 
 
 def nonlinear_rollout_forward(params, cfg, z, u, w):
-    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, f an MLP
-    (`nonlinear_step_forward`).
+    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, with
+    f = z + B_init I a + g or f = g, g an MLP (`nonlinear_step_forward`).
 
     Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W): the exact law of each sample given the
     one before it. Shapes as in `linear_rollout_forward`."""
@@ -1198,6 +1208,9 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
     if not set(grads) <= set(params):
         raise ValueError(f"grads: expected keys among those of params, {sorted(params)}, "
                          f"got {sorted(set(grads) - set(params))} besides")
+    if not (isinstance(state.get("t"), dict) and set(params) <= set(state["t"])):
+        raise ValueError("state: expected adam_init(params)'s dict, with a step count t per "
+                         f"parameter, got t = {state.get('t')!r:.60}")
     for name, g in grads.items():
         m, v = state["m"][name], state["v"][name]
         state["t"][name] += 1
@@ -1454,8 +1467,9 @@ def _progress_line(step, steps, recent, examples_per_second, seconds_left):
 #
 # A checkpoint is one .npz of plain arrays, read with allow_pickle=False: "param/<name>",
 # "adam_m/<name>", "adam_v/<name>", "curve/<name>", "eval/<name>", and "meta", a JSON
-# string holding the Config, the TrainSettings, the planned steps, the step, Adam's t, the
-# generator's state, the divergence message and the caller's info.
+# string holding the Config, the TrainSettings, the planned steps, the step, Adam's step
+# count per parameter ("adam_t"), the generator's state, the divergence message and the
+# caller's info.
 
 CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mse2c-checkpoint", 2
 
@@ -1511,11 +1525,17 @@ def _check_checkpointable(rng):
                          f"(numpy.random.default_rng), got {type(rng.bit_generator).__name__}")
 
 
-def _step_counts(counts, specs):
-    """Adam's step counts from a checkpoint's JSON: one non-negative int per parameter."""
-    if not (isinstance(counts, dict) and set(counts) == set(specs) and all(
-            isinstance(t, int) and not isinstance(t, bool) and t >= 0 for t in counts.values())):
-        raise ValueError("its Adam step counts are not one non-negative int per parameter")
+def _step_counts(counts, specs, step):
+    """Adam's step counts from a checkpoint's JSON: an int in [0, step] per parameter."""
+    if not isinstance(counts, dict) or set(counts) != set(specs):
+        raise ValueError("its adam_t: expected a step count for each parameter of the model, "
+                         f"got {type(counts).__name__} "
+                         + (f"with keys missing {sorted(set(specs) - set(counts))[:3]} and "
+                            f"extra {sorted(set(counts) - set(specs))[:3]}"
+                            if isinstance(counts, dict) else ""))
+    for name, t in counts.items():
+        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= step:
+            raise ValueError(f"its adam_t[{name!r}]: expected an int in [0, {step}], got {t!r}")
     return dict(counts)
 
 
@@ -1528,9 +1548,12 @@ def load(path):
         with np.load(path, allow_pickle=False) as f:
             arrays = {name: f[name] for name in f.files}
         meta = json.loads(str(arrays.pop("meta")))
-        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"format {meta.get('format')!r} version {meta.get('version')!r}, "
-                             f"expected {CHECKPOINT_FORMAT!r} version {CHECKPOINT_VERSION}")
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+        if meta.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"written by an older mse2c (checkpoint version "
+                             f"{meta.get('version')!r}; this one reads version "
+                             f"{CHECKPOINT_VERSION}): delete it to train the model again")
         cfg = Config(**meta["config"])
         settings = TrainSettings(**meta["settings"])
         groups = {}
@@ -1551,7 +1574,7 @@ def load(path):
         rng = np.random.Generator(getattr(np.random, meta["rng"]["bit_generator"])())
         rng.bit_generator.state = meta["rng"]
         state = TrainState(params=groups["param"], rng=rng, step=int(meta["step"]),
-                           adam={"t": _step_counts(meta["adam_t"], specs), "m": groups["adam_m"],
+                           adam={"t": _step_counts(meta["adam_t"], specs, int(meta["step"])), "m": groups["adam_m"],
                                  "v": groups["adam_v"]},
                            curves=curves,
                            evals={k: v.tolist() for k, v in groups.get("eval", {}).items()},
@@ -1709,7 +1732,7 @@ def map_quality(pos, mu):
 #
 # execute the first action, and plan again from the next image. The linearisation is the
 # model's own: A_t, B_t for the locally-linear and global transitions (as E2C's controller
-# uses them), the Jacobians of the MLP for the non-linear one. Actions are clamped to the
+# uses them), the Jacobians of f for the non-linear one. Actions are clamped to the
 # box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not solved as a box QP.
 
 @dataclass(frozen=True)
@@ -1933,7 +1956,7 @@ def transition_jacobians(params, cfg, z, a):
     A(z) z + B(z) a + o(z), through the network that makes A, B, o): z (P, Z), a (P, U) ->
     f (P, Z), J_z (P, Z, Z), J_a (P, Z, U)."""
     if cfg.transition != "locally_linear":
-        return latent_step(params, cfg, z, a)          # linear in z (global) or the MLP's
+        return latent_step(params, cfg, z, a)          # linear in z (global) or f's
     A, B, o, cache = transition_forward(params, cfg, z)
     f = _matvec(A, z) + _matvec(B, a) + o
     rows = []
@@ -2378,8 +2401,6 @@ def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
                    for name, overrides in rows for folder in folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
     unfinished = [folder for _, folder, _ in runs if not _finished(folder)]
-    for folder in unfinished:                      # its analysis, if any, is of another model
-        (folder / "analysis.json").unlink(missing_ok=True)
     _run_parallel(runs, jobs, stream)
     checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
     return _aggregate(rows, folders), checkpoints, len(unfinished)
@@ -2395,14 +2416,29 @@ def _finished(folder):
         ckpt.state.step >= ckpt.steps or ckpt.state.diverged is not None)
 
 
+def _fingerprint(params):
+    """A short hash of a model's parameters: whether a cached analysis is of this model."""
+    digest = hashlib.sha256()
+    for name in sorted(params):
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(params[name]).tobytes())
+    return digest.hexdigest()[:16]
+
+
 def _analysis(folder, ckpt, n_tasks=10):
     """Control (the protocol's tasks, seed 0: the same for every model) and curvature of a
-    trained model, cached in folder/analysis.json."""
-    path = Path(folder) / "analysis.json"
-    if path.exists():
-        return json.loads(path.read_text())
+    trained model, cached in folder/analysis.json with the model's fingerprint and the
+    number of tasks, and made again when either differs."""
+    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(ckpt.state.params),
+                                                 "tasks": n_tasks}
+    try:
+        cached = json.loads(path.read_text())
+        if cached.get("of") == key:
+            return cached
+    except (OSError, ValueError):
+        pass
     report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=n_tasks, seed=0)
-    result = {"control": report["model"], "oracle": report["oracle"],
+    result = {"of": key, "control": report["model"], "oracle": report["oracle"],
               "curvature": curvature(ckpt.state.params, ckpt.cfg, np.random.default_rng(0))}
     _write_json(path, result)
     return result

@@ -80,6 +80,7 @@ def test_tiny_train_then_evaluate_then_resume(tmp_path):
     assert len(metrics["jstep_held"]["mean"]) == 10
     ckpt = mse2c.load(run / "checkpoint.npz")
     assert ckpt.cfg.K == 2 and ckpt.state.step == 12 and ckpt.info["seed"] == 1
+    assert ckpt.cfg.lambda_consistency == 8.0
 
     evaluated = cli("evaluate", str(run / "checkpoint.npz"), "--json", "--data-dir", str(data))
     assert evaluated.returncode == 0, evaluated.stderr
@@ -127,10 +128,10 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     folders = sorted(p.name for p in out.iterdir() if p.is_dir())
     assert folders == sorted(f"{mse2c._slug(n)}-seed0" for n, _ in
                              mse2c.TABLE1_ROWS + mse2c.ABLATION_ROWS)
-    # E2C's checkpoint lost: the second run trains it again, and does not reuse the
-    # analysis (control, curvature) of the model that is gone.
+    # E2C's checkpoint lost: the second run trains it again. Its cached analysis (control,
+    # curvature) claims another model: it is made again, not reused.
     stale = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
-    stale["control"]["score"] = 123.0
+    stale["control"]["score"], stale["of"]["model"] = 123.0, "0" * 16
     (out / "e2c-seed0" / "analysis.json").write_text(json.dumps(stale))
     (out / "e2c-seed0" / "checkpoint.npz").unlink()
     kept = [f for f in folders if f != "e2c-seed0"]
@@ -141,6 +142,9 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     assert (out / "e2c-seed0" / "checkpoint.npz").exists()
     analysis = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
     assert 0 <= analysis["control"]["score"] <= 1
+    retrained = mse2c.load(out / "e2c-seed0" / "checkpoint.npz")
+    assert retrained.cfg.K == 1 and retrained.cfg.lambda_consistency == 40.0   # by default
+    assert analysis["of"] == {"model": mse2c._fingerprint(retrained.state.params), "tasks": 1}
     assert json.loads((out / "table1.json").read_text())["E2C"]["runs"] == 1
     invocations = json.loads((out / "run.json").read_text())["invocations"]
     assert [i["models_trained"] for i in invocations] == [len(folders), 1]

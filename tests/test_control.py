@@ -84,23 +84,35 @@ def test_latent_step_gives_the_models_linearisation():
         rng = np.random.default_rng(1)
         z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, 2))
         f, Fz, Fa = mse2c.latent_step(params, cfg, z, a)
-        if transition == "nonlinear":              # the MLP's Jacobians, by differences
-            h = 1e-6
-            for i in range(2):
-                e = np.zeros(2)
-                e[i] = h
-                numeric_z = (mse2c.latent_step(params, cfg, z + e, a)[0]
-                             - mse2c.latent_step(params, cfg, z - e, a)[0]) / (2 * h)
-                numeric_a = (mse2c.latent_step(params, cfg, z, a + e)[0]
-                             - mse2c.latent_step(params, cfg, z, a - e)[0]) / (2 * h)
-                np.testing.assert_allclose(Fz[:, :, i], numeric_z, rtol=1e-6, atol=1e-8)
-                np.testing.assert_allclose(Fa[:, :, i], numeric_a, rtol=1e-6, atol=1e-8)
-        else:                                       # A_t and B_t, as E2C's controller
-            A, B, o, _ = mse2c.transition_forward(params, cfg, z)
-            np.testing.assert_array_equal(Fz, A)
-            np.testing.assert_array_equal(Fa, B)
-            np.testing.assert_allclose(f, np.einsum("nij,nj->ni", A, z)
-                                       + np.einsum("nij,nj->ni", B, a) + o, rtol=1e-12)
+        if transition == "nonlinear":
+            continue                                # below, for every U and start
+        A, B, o, _ = mse2c.transition_forward(params, cfg, z)     # as E2C's controller
+        np.testing.assert_array_equal(Fz, A)
+        np.testing.assert_array_equal(Fa, B)
+        np.testing.assert_allclose(f, np.einsum("nij,nj->ni", A, z)
+                                   + np.einsum("nij,nj->ni", B, a) + o, rtol=1e-12)
+
+
+@pytest.mark.parametrize("transition_init", mse2c.TRANSITION_INITS)
+@pytest.mark.parametrize("u_dim", [1, 2, 3])
+def test_latent_step_gives_the_nonlinear_transitions_jacobians(u_dim, transition_init):
+    """f's Jacobians by its backward pass, against centred differences; U != Z exercises
+    the skip B_init I (Z, U) in both directions."""
+    cfg = small_config(K=1, transition="nonlinear", u_dim=u_dim,
+                       transition_init=transition_init)
+    params, _, _, _ = generic_problem(cfg)
+    rng = np.random.default_rng(1)
+    z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, u_dim))
+    f, Fz, Fa = mse2c.latent_step(params, cfg, z, a)
+    assert Fz.shape == (4, 2, 2) and Fa.shape == (4, 2, u_dim)
+    h = 1e-6
+    for x, F, move in ((z, Fz, lambda e: (z + e, a)), (a, Fa, lambda e: (z, a + e))):
+        for i in range(x.shape[1]):
+            e = np.zeros(x.shape[1])
+            e[i] = h
+            numeric = (mse2c.latent_step(params, cfg, *move(e))[0]
+                       - mse2c.latent_step(params, cfg, *move(-e))[0]) / (2 * h)
+            np.testing.assert_allclose(F[:, :, i], numeric, rtol=1e-6, atol=1e-8)
 
 
 def test_transition_jacobians_are_exact_for_the_locally_linear_map():

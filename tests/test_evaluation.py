@@ -30,6 +30,7 @@ def one_step(params, cfg, z, a):
     if cfg.transition == "nonlinear":
         g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a])[None],
                                  len(cfg.transition_hidden) + 1)
+        assert cfg.transition_init == "identity" and cfg.u_dim == cfg.z_dim
         return z + cfg.B_init * a + g[0]                 # the skip of the identity start
     A, B, o, _ = mse2c.transition_forward(params, cfg, z[None])
     return A[0] @ z + B[0] @ a + o[0]

@@ -199,6 +199,7 @@ def test_nonlinear_transition_steps_a_residual_mlp_with_covariance_sigma_w():
     for j in range(cfg.K):
         g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([previous, u[:, j]], 1),
                                  len(cfg.transition_hidden) + 1)
+        assert cfg.transition_init == "identity" and cfg.u_dim == cfg.z_dim
         f = previous + cfg.B_init * u[:, j] + g          # the skip of the identity start
         np.testing.assert_allclose(out["mu_hat"][:, j], f, rtol=1e-13)
         np.testing.assert_allclose(out["z_hat"][:, j], f + cfg.sigma_w * noise["w"][:, j],
@@ -260,7 +261,8 @@ def test_nonlinear_transition_starts_near_z_plus_B_init_a_or_is_a_plain_mlp():
         cfg = mse2c.Config(K=1, transition="nonlinear", transition_init=init, dtype="float64")
         params = mse2c.init_params(cfg, rng)
         f = mse2c.predict_means(params, cfg, z, a[:, None])[:, 0]
-        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a], 1), 3)
+        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a], 1),
+                                 len(cfg.transition_hidden) + 1)
         if init == "identity":
             np.testing.assert_allclose(f, z + cfg.B_init * a + g, rtol=1e-12)
             assert rms(g) < 0.8 * rms(cfg.B_init * a)

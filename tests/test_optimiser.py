@@ -104,3 +104,11 @@ def test_a_parameter_without_a_gradient_is_left_and_starts_at_t_1_when_it_gets_o
     mse2c.adam_step(params, {"a": rng.standard_normal(6), "b": g}, state, lr=0.1, eps=1e-12)
     np.testing.assert_allclose(params["b"] - held, -0.1 * np.sign(g), rtol=1e-10)
     assert state["t"] == {"a": 6, "b": 1}
+
+
+def test_a_state_without_a_count_per_parameter_raises_value_error():
+    params = {"w": np.zeros(2)}
+    state = mse2c.adam_init(params)
+    state["t"] = 0                                       # the old single count
+    with pytest.raises(ValueError, match=r"^state: expected adam_init\(params\)'s dict"):
+        mse2c.adam_step(params, {"w": np.ones(2)}, state)

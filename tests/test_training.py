@@ -213,6 +213,8 @@ DAMAGES = {
     "negative step counts": lambda p: _every_step_count(p, -1),
     "one step count for all": lambda p: _meta_set(p, adam_t=3),
     "step counts missing": lambda p: _meta_set(p, adam_t={"enc.0.W": 3}),
+    "step counts past the step": lambda p: _every_step_count(p, 10 ** 6),
+    "an older version": lambda p: _meta_set(p, version=1),
     "a step that is a string": lambda p: _meta_with(p, step='"three"'),
 }
 
@@ -477,3 +479,17 @@ def test_windows_are_k_plus_1_consecutive_frames_of_one_trajectory():
     np.testing.assert_array_equal(ub[..., 0], xb[:, :3, 0] + 0.5)  # a_t belongs to s_t
     starts = xb[:, 0, 0] % 7
     assert set(starts.astype(int)) == {0, 1, 2, 3}             # every offset that fits
+
+
+def test_a_checkpoint_of_an_older_version_says_so_and_what_to_do(checkpoint_file):
+    _meta_set(checkpoint_file, version=1)
+    with pytest.raises(mse2c.CheckpointError, match=r"written by an older mse2c \(checkpoint "
+                       r"version 1; this one reads version 2\): delete it to train the model"):
+        mse2c.load(checkpoint_file)
+
+
+def test_step_counts_are_checked_against_the_step_naming_the_parameter(checkpoint_file):
+    _every_step_count(checkpoint_file, 4)                # the checkpoint is at step 3
+    with pytest.raises(mse2c.CheckpointError, match=r"its adam_t\['[a-z.0-9A-Z]+'\]: "
+                                                    r"expected an int in \[0, 3\], got 4"):
+        mse2c.load(checkpoint_file)

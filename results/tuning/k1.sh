@@ -3,7 +3,10 @@
 # "The defaults, and how they were chosen"): K = 1 runs of 5000 steps on the Planar data
 # set (seed 0), two at a time with one BLAS thread each, about 10 minutes on 2 cores;
 # metrics in results/tuning/<name>/metrics.json. The E2C run at lambda_1 = 8 is
-# e2c-lambda-8 in run.sh. Made with Adam's single step count (before adam.sh). Run from anywhere: ./results/tuning/k1.sh
+# e2c-lambda-8 in run.sh. Made with Adam's single step count: to get the committed
+# numbers, run it at commit 4a6d10e with the nonlinear skip of commit 0b1e537, i.e. at
+# commit 0b1e537 with adam_step and train's freeze as they were at 4a6d10e.
+# Run from anywhere: ./results/tuning/k1.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OPENBLAS_NUM_THREADS=1

@@ -2481,17 +2481,20 @@ def _write_figures(out, table, checkpoints, data):
     _figure_predictions(models, data.test, out / "predictions.png")
 
 
-def _run_record(out, argv, started, trained, **settings):
+def _run_record(out, argv, started, trained, models, **settings):
     """out/run.json: the command, its settings, the machine, and every invocation of it
-    (a stopped run resumed by the same command adds one), with the wall time summed."""
+    (a stopped run resumed by the same command adds one), with the wall time summed. An
+    invocation that trained all `models` starts the record again: the models of the
+    earlier ones are gone."""
     path, command = out / "run.json", " ".join(["python mse2c.py"] + list(argv))
     data_n = settings.pop("data_n")
     try:
         previous = json.loads(path.read_text())
     except (OSError, ValueError):
         previous = {}
-    invocations = previous.get("invocations", []) if previous.get("command") == command else []
-    if previous.get("command") == command and not invocations and "wall_seconds" in previous:
+    same = previous.get("command") == command and trained < models
+    invocations = previous.get("invocations", []) if same else []
+    if same and not invocations and "wall_seconds" in previous:
         invocations = [{"date": previous.get("date"), "models_trained": None,   # a record
                         "wall_seconds": previous["wall_seconds"]}]               # of one run
     invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
@@ -2550,8 +2553,9 @@ def command_table1(args, argv):
                  "\n## Every model\n", _markdown_runs(table)]
     _write_figures(out, table, checkpoints, data)
     _figure_control(checkpoints, out / "control.png", tasks=min(3, args.control_tasks))
-    record = _run_record(out, argv, started, trained, seeds=seeds, steps=args.steps,
-                         jobs=args.jobs, train_args=args.train_args, data_n=args.data_n)
+    record = _run_record(out, argv, started, trained, len(rows) * len(seeds), seeds=seeds,
+                         steps=args.steps, jobs=args.jobs, train_args=args.train_args,
+                         data_n=args.data_n)
     _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
 
 
@@ -2566,7 +2570,7 @@ def command_main(args, argv):
     args.train_args = []
     table, checkpoints, trained = _compare(rows, [args.seed], args.steps, out, 1, args)
     _write_figures(out, table, checkpoints, data)
-    record = _run_record(out, argv, started, trained, seeds=[args.seed],
+    record = _run_record(out, argv, started, trained, len(rows), seeds=[args.seed],
                          steps=args.steps, jobs=1, train_args=[], data_n=args.data_n)
     _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
             [_markdown_table(table)], table, checkpoints, data, record)

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -148,3 +149,20 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     assert json.loads((out / "table1.json").read_text())["E2C"]["runs"] == 1
     invocations = json.loads((out / "run.json").read_text())["invocations"]
     assert [i["models_trained"] for i in invocations] == [len(folders), 1]
+
+
+def test_run_record_adds_up_resumed_invocations_and_restarts_when_all_models_are_new(tmp_path):
+    """A resumed run (some models loaded) adds an invocation; one that trained every model
+    made the models of the earlier ones obsolete, so the record starts again."""
+    def record(trained, seconds):
+        return mse2c._run_record(tmp_path, ["table1"], time.perf_counter() - seconds, trained,
+                                 2, seeds=[0], steps=5, jobs=1, train_args=[], data_n=40)
+
+    assert [i["models_trained"] for i in record(2, 100)["invocations"]] == [2]
+    resumed = record(1, 50)
+    assert [i["models_trained"] for i in resumed["invocations"]] == [2, 1]
+    assert resumed["wall_seconds"] == pytest.approx(150, abs=1)
+    again = record(2, 80)
+    assert [i["models_trained"] for i in again["invocations"]] == [2]
+    assert again["wall_seconds"] == pytest.approx(80, abs=1)
+    assert json.loads((tmp_path / "run.json").read_text()) == again

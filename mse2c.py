@@ -1574,8 +1574,8 @@ def load(path):
         rng = np.random.Generator(getattr(np.random, meta["rng"]["bit_generator"])())
         rng.bit_generator.state = meta["rng"]
         state = TrainState(params=groups["param"], rng=rng, step=int(meta["step"]),
-                           adam={"t": _step_counts(meta["adam_t"], specs, int(meta["step"])), "m": groups["adam_m"],
-                                 "v": groups["adam_v"]},
+                           adam={"t": _step_counts(meta["adam_t"], specs, int(meta["step"])),
+                                 "m": groups["adam_m"], "v": groups["adam_v"]},
                            curves=curves,
                            evals={k: v.tolist() for k, v in groups.get("eval", {}).items()},
                            diverged=meta["diverged"])
@@ -2400,10 +2400,10 @@ def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
-    unfinished = [folder for _, folder, _ in runs if not _finished(folder)]
+    trained = sum(not _finished(folder) for _, folder, _ in runs)
     _run_parallel(runs, jobs, stream)
     checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
-    return _aggregate(rows, folders), checkpoints, len(unfinished)
+    return _aggregate(rows, folders), checkpoints, trained
 
 
 def _finished(folder):

@@ -1728,12 +1728,15 @@ def map_quality(pos, mu):
 # Todorov, 2004) with the model's transition: encode the goal image once; at every
 # environment step encode the current image, plan `horizon` actions against
 #
-#     J = sum_{t=1..T} (z_t - z_goal)^T Q (z_t - z_goal) + sum_{t=0..T-1} a_t^T R a_t,
+#     J = sum_{t=1..T} (z_t - r_t)^T Q (z_t - r_t) + sum_{t=0..T-1} a_t^T R a_t,
 #
-# execute the first action, and plan again from the next image. The linearisation is the
-# model's own: A_t, B_t for the locally-linear and global transitions (as E2C's controller
-# uses them), the Jacobians of f for the non-linear one. Actions are clamped to the
-# box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not solved as a box QP.
+# execute the first action, and plan again from the next image. The reference r_t is the
+# encoded goal at every t (plain iLQR, the protocol's planner), or, with a roadmap, the next
+# T nodes of the shortest route through the moves the data showed, then the goal (see
+# `Roadmap`). The linearisation is the model's own: A_t, B_t for the locally-linear and
+# global transitions (as E2C's controller uses them), the Jacobians of f for the non-linear
+# one. Actions are clamped to the box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not
+# solved as a box QP.
 
 @dataclass(frozen=True)
 class ControlSettings:
@@ -1758,6 +1761,13 @@ class ControlSettings:
             object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
 
 
+# The roadmap planner tracks a route of observed moves, each one whole action. A larger R
+# shortens them, and near a wall the shortened move can be blocked where the full one is
+# not: with the exact model, the agent stuck at a corner at R = 1, and on one data set of
+# the test at R = 0.1; at 0.01 the moves come out whole.
+ROADMAP_SETTINGS = ControlSettings(R=0.01)
+
+
 def latent_step(params, cfg, z, a):
     """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
     F_z (P, Z, Z), F_a (P, Z, U). locally_linear, global: z' = A_t z + B_t a + o_t with
@@ -1778,7 +1788,8 @@ def latent_step(params, cfg, z, a):
 
 
 def _plan_cost(z, a, goal, settings):
-    """J of each plan: z (P, T+1, Z) from z_0, a (P, T, U) -> (P,)."""
+    """J of each plan: z (P, T+1, Z) from z_0, a (P, T, U), goal (Z,) or the reference
+    path r_1..r_T (T, Z) -> (P,)."""
     d = z[:, 1:] - goal
     return settings.Q * np.sum(d * d, axis=(1, 2)) + settings.R * np.sum(a * a, axis=(1, 2))
 
@@ -1803,12 +1814,14 @@ def _rollout(step, z0, a, bound, k=None, K=None, z_ref=None, alpha=1.0):
 def ilqr_backward(z, a, Fz, Fa, goal, settings):
     """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
     plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
-    (P, T, Z, U); Q_uu is damped by 1e-6 I. -> the feed-forward gains k (P, T, U) and the
-    feedback gains K (P, T, U, Z) (this K is a gain, not the horizon)."""
+    (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I.
+    -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
+    a gain, not the horizon)."""
     P, T, U = a.shape
     Z = z.shape[-1]
+    r = np.broadcast_to(goal, (T, Z))                                   # r_1..r_T
     eye_z, eye_u = np.eye(Z), np.eye(U)
-    Vx = 2 * settings.Q * (z[:, T] - goal)                               # (P, Z)
+    Vx = 2 * settings.Q * (z[:, T] - r[T - 1])                          # (P, Z)
     Vxx = np.broadcast_to(2 * settings.Q * eye_z, (P, Z, Z))
     k, K = np.zeros((P, T, U)), np.zeros((P, T, U, Z))
     for t in reversed(range(T)):
@@ -1824,7 +1837,7 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
         Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + QuxT @ K[:, t]
         Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
         if t > 0:                                                       # the cost of z_t
-            Vx = Vx + 2 * settings.Q * (z[:, t] - goal)
+            Vx = Vx + 2 * settings.Q * (z[:, t] - r[t - 1])
             Vxx = Vxx + 2 * settings.Q * eye_z
     return k, K
 
@@ -1833,7 +1846,8 @@ LINE_SEARCH = (1.0, 0.5, 0.25, 0.125)
 
 
 def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND):
-    """iLQR from z0 (Z,) towards goal (Z,), from each initial plan (P, T, U) at once.
+    """iLQR from z0 (Z,) towards goal (Z,), or along a reference path (T, Z), from each
+    initial plan (P, T, U) at once.
 
     step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: the
     backward pass (`ilqr_backward`), then forward passes with the step sizes LINE_SEARCH,
@@ -1873,6 +1887,74 @@ def _initial_plans(previous, settings, rng, bound=planar.ACTION_BOUND):
     return np.concatenate([shifted[None], np.zeros((1, T, U)), np.stack(corners), random])
 
 
+# --- the roadmap ---------------------------------------------------------------
+#
+# A quadratic cost pulls the plan straight at the goal, and in a latent space that copies
+# the world a straight line runs into the walls: the model has never seen a blocked move
+# (the data hold valid moves only), so no cost it defines knows where the walls are. The
+# data do know which moves exist. The roadmap places them in the latent space: one node per
+# distinct training image at its encoded mean, one edge per transition the data showed
+# (as in semi-parametric topological memory, Savinov et al. 2018). The route is then the
+# fewest observed moves to the goal's node, and iLQR tracks its next T nodes with the
+# learned transition. The route comes from the data, not from the model: what the model
+# adds is the space the nodes sit in (where the agent and the goal are) and the actions
+# that make each move.
+
+@dataclass(frozen=True)
+class Roadmap:
+    """The moves of the training data in a latent space.
+
+    nodes (M, Z): the encoded means of the M distinct training images.
+    moves (M, M) bool: True where the data go from image i to image j in one step (i != j).
+    """
+
+    nodes: np.ndarray
+    moves: np.ndarray
+
+
+def latent_roadmap(params, cfg, x):
+    """The roadmap of the training trajectories x (N, T+1, D) in the model's latent space:
+    images are told apart by their bytes, so a position seen twice is one node."""
+    N, T1, D = x.shape
+    frames = np.ascontiguousarray(x.reshape(N * T1, D))
+    keys = frames.view(np.dtype((np.void, D * frames.itemsize)))[:, 0]   # one per image
+    _, first, index = np.unique(keys, return_index=True, return_inverse=True)
+    index = index.reshape(N, T1)
+    moves = np.zeros((len(first), len(first)), bool)
+    moves[index[:, :-1].ravel(), index[:, 1:].ravel()] = True
+    np.fill_diagonal(moves, False)                        # a move that stays leads nowhere
+    return Roadmap(encode(params, cfg, frames[first])[0].astype(np.float64), moves)
+
+
+def _nearest(roadmap, z):
+    """The node nearest to z (Z,) in the latent space."""
+    return int(np.argmin(np.sum((roadmap.nodes - z) ** 2, axis=1)))
+
+
+def moves_to(roadmap, goal):
+    """The fewest observed moves from every node to node `goal`, by breadth-first search
+    backwards from it. -> (M,) float, inf where no route leads there."""
+    hops = np.full(len(roadmap.nodes), np.inf)
+    frontier = np.zeros(len(hops), bool)
+    frontier[goal], hops[goal], n = True, 0.0, 0
+    while frontier.any():
+        n += 1
+        frontier = roadmap.moves[:, frontier].any(axis=1) & np.isinf(hops)
+        hops[frontier] = n
+    return hops
+
+
+def route(roadmap, hops, node, T):
+    """Up to T nodes after `node` down the hop counts `hops` (from `moves_to`): fewer when
+    the goal comes sooner, none when no route leads there. -> list of node indices."""
+    path = []
+    while len(path) < T and 0 < hops[node] < np.inf:
+        successors = np.flatnonzero(roadmap.moves[node])
+        node = int(successors[np.argmin(hops[successors])])
+        path.append(node)
+    return path
+
+
 def control_tasks(n, rng):
     """n tasks of the protocol: start uniform in [3, 7]^2, goal one of (37, 37), (37, 3),
     (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
@@ -1889,10 +1971,12 @@ def _score(path, goal, settings):
             "ends_in_goal": bool(distance[-1] <= settings.goal_radius)}
 
 
-def control_episode(params, cfg, start, goal, rng, settings=None):
-    """One task: receding-horizon iLQR from the image of `start` to the image of `goal`.
-    -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent" (steps+1,
-    Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent path."""
+def control_episode(params, cfg, start, goal, rng, settings=None, roadmap=None):
+    """One task: receding-horizon iLQR from the image of `start` to the image of `goal`;
+    with a `Roadmap`, along its route (the reference r_t: the route's next nodes, then the
+    goal). -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent"
+    (steps+1, Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent
+    path."""
     settings = ControlSettings() if settings is None else settings
 
     def encoded(p):                                    # the mean of the image at p, (Z,)
@@ -1902,11 +1986,18 @@ def control_episode(params, cfg, start, goal, rng, settings=None):
         return latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))
 
     z_goal = encoded(goal).astype(np.float64)
-    plan, pos, path, latent, first = np.zeros((settings.horizon, cfg.u_dim)), start, [start], [], None
+    if roadmap is not None:
+        hops = moves_to(roadmap, _nearest(roadmap, z_goal))
+    T = settings.horizon
+    plan, pos, path, latent, first = np.zeros((T, cfg.u_dim)), start, [start], [], None
     for _ in range(settings.steps):
         z = encoded(pos).astype(np.float64)
+        reference = z_goal
+        if roadmap is not None:
+            ahead = roadmap.nodes[route(roadmap, hops, _nearest(roadmap, z), T)]
+            reference = np.concatenate([ahead, np.repeat(z_goal[None], T - len(ahead), axis=0)])
         with np.errstate(over="ignore", invalid="ignore"):
-            plan, planned, cost = ilqr(step, z, z_goal, _initial_plans(plan, settings, rng),
+            plan, planned, cost = ilqr(step, z, reference, _initial_plans(plan, settings, rng),
                                        settings)
         if not np.isfinite(cost):                      # every plan ran away: stand still
             plan = np.zeros_like(plan)
@@ -1931,15 +2022,18 @@ def oracle_episode(start, goal, settings=None):
     return {**_score(path, goal, settings), "path": path}
 
 
-def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0):
+def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0, roadmap=None):
     """The protocol for one model: n_tasks tasks drawn from `seed` (the same for every
-    model), iLQR against the oracle on each. -> {"model": {"score", "final_distance",
-    "ends_in_goal"}: mean over tasks, "oracle": the same, "episodes": the first `keep`
-    episodes with their paths}."""
-    settings = ControlSettings() if settings is None else settings
+    model), iLQR (with a `Roadmap`, along its routes) against the oracle on each. Settings
+    default to ControlSettings(), with a roadmap to ROADMAP_SETTINGS. -> {"model": {"score",
+    "final_distance", "ends_in_goal"}: mean over tasks, "oracle": the same, "episodes": the
+    first `keep` episodes with their paths}."""
+    if settings is None:
+        settings = ControlSettings() if roadmap is None else ROADMAP_SETTINGS
     starts, goals = control_tasks(n_tasks, np.random.default_rng(seed))
     rng = np.random.default_rng(seed + 1)
-    model = [control_episode(params, cfg, s, g, rng, settings) for s, g in zip(starts, goals)]
+    model = [control_episode(params, cfg, s, g, rng, settings, roadmap)
+             for s, g in zip(starts, goals)]
     oracle = [oracle_episode(s, g, settings) for s, g in zip(starts, goals)]
     def mean(episodes):
         return {key: float(np.mean([e[key] for e in episodes]))
@@ -1947,6 +2041,24 @@ def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0):
 
     return {"model": mean(model), "oracle": mean(oracle), "episodes": model[:keep],
             "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
+
+
+def exact_planar_model():
+    """A Global E2C set by hand to be exact on Planar: what a perfect model gives a planner.
+
+    The encoder reads the agent's centroid off the image (a linear map once the obstacles
+    are subtracted; the ReLU passes it, as x, y > 0): mu = 0.15 (x, y), variance e^-8. The
+    transition z' = z + 0.15 a is then true for every unblocked move of an integer action.
+    -> params, cfg (float64)."""
+    cfg = Config(K=1, transition="global", encoder_hidden=(2,), dtype="float64")
+    params = init_params(cfg, np.random.default_rng(0))    # the decoder stays random
+    ys, xs = np.divmod(np.arange(planar.PIXELS), planar.IMAGE_SIZE)
+    W = np.stack([xs, ys], axis=1) / 9.0                   # the agent's 9 pixels -> (x, y)
+    params["enc.0.W"] = W
+    params["enc.0.b"] = -(planar._obstacle_image().reshape(-1) @ W)
+    params["enc.1.W"] = np.array([[cfg.B_init, 0, 0, 0], [0, cfg.B_init, 0, 0]])
+    params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
+    return params, cfg
 
 
 # --- curvature ---------------------------------------------------------------------
@@ -2130,23 +2242,29 @@ def command_evaluate(args):
 
 
 def command_control(args):
-    """Run the control protocol on a checkpoint, beside the oracle on the same tasks."""
+    """Run the control protocol on a checkpoint with both planners (iLQR, and iLQR along the
+    roadmap of its training data), beside the oracle on the same tasks."""
     ckpt = load(args.checkpoint)
-    report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=args.tasks, seed=args.seed)
-    report["curvature"] = curvature(ckpt.state.params, ckpt.cfg, np.random.default_rng(args.seed))
+    params, cfg = ckpt.state.params, ckpt.cfg
+    data = load_planar(ckpt.info["data_n"], ckpt.info["data_seed"], args.data_dir)
+    report = control_report(params, cfg, n_tasks=args.tasks, seed=args.seed)
+    roadmap = latent_roadmap(params, cfg, data.train.x)
+    report["roadmap"] = control_report(params, cfg, n_tasks=args.tasks, seed=args.seed,
+                                       roadmap=roadmap)["model"]
+    report["curvature"] = curvature(params, cfg, np.random.default_rng(args.seed))
     del report["episodes"]
     if args.json:
         print(json.dumps(report, indent=1))
     else:
-        for who in ("model", "oracle"):
+        for who, name in (("model", "iLQR"), ("roadmap", "roadmap + iLQR"), ("oracle", "oracle")):
             r = report[who]
-            print(f"{who:>6}: score {r['score']:.3f}, final distance {r['final_distance']:.2f}, "
+            print(f"{name:>14}: score {r['score']:.3f}, final distance {r['final_distance']:.2f}, "
                   f"ends in the goal {r['ends_in_goal']:.2f}  ({args.tasks} tasks)")
         c = report["curvature"]
         print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
               + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
     if args.figure:
-        _figure_control({"model": [ckpt]}, Path(args.figure), methods=("model",))
+        _figure_control({"model": [ckpt]}, Path(args.figure), data, methods=("model",))
     return report
 
 
@@ -2326,32 +2444,38 @@ def _figure_jstep(table, path):
     plt.close(fig)
 
 
-def _figure_control(checkpoints, path, methods=("E2C", "ms-E2C(5)"), tasks=3):
-    """For a few methods (seed 0): the agent's path on the world for a few tasks, and on
-    the latent map the path of its encodings and the first plan."""
+def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks=3):
+    """For a few methods (seed 0), with each planner: the agent's path on the world for a
+    few tasks, and on the latent map the path of its encodings and the first plan."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     methods = [m for m in methods if m in checkpoints]
-    fig, axes = plt.subplots(2, len(methods), figsize=(4.5 * len(methods), 8.5), squeeze=False)
-    for col, name in enumerate(methods):
+    fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
+                             squeeze=False)
+    for m, name in enumerate(methods):
         ckpt = checkpoints[name][0]
-        report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=tasks, seed=0, keep=tasks)
-        world, latent = axes[0, col], axes[1, col]
-        planar.plot_world(world)
-        pos, mu = latent_map(ckpt.state.params, ckpt.cfg)
-        latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
-        for k, (episode, goal) in enumerate(zip(report["episodes"], report["tasks"]["goals"])):
-            colour = f"C{k}"
-            world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
-                       color=colour, lw=1.5)
-            world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
-            latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2, color=colour)
-            latent.plot(episode["plan"][:, 0], episode["plan"][:, 1], ":", color=colour, lw=2)
-        world.set_title(f"{name}: the agent's paths (score {report['model']['score']:.2f} "
-                        f"on these {tasks})", fontsize=8)
-        latent.set_title("the encoded path (solid) and the first plan (dotted)", fontsize=8)
-        latent.set_aspect("equal", adjustable="datalim")
+        params, cfg = ckpt.state.params, ckpt.cfg
+        pos, mu = latent_map(params, cfg)
+        for p, roadmap in enumerate((None, latent_roadmap(params, cfg, data.train.x))):
+            report = control_report(params, cfg, n_tasks=tasks, seed=0, keep=tasks,
+                                    roadmap=roadmap)
+            world, latent = axes[0, 2 * m + p], axes[1, 2 * m + p]
+            planar.plot_world(world)
+            latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
+            for k, (episode, goal) in enumerate(zip(report["episodes"], report["tasks"]["goals"])):
+                colour = f"C{k}"
+                world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
+                           color=colour, lw=1.5)
+                world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
+                latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2,
+                            color=colour)
+                latent.plot(episode["plan"][:, 0], episode["plan"][:, 1], ":", color=colour, lw=2)
+            planner = "iLQR" if roadmap is None else "roadmap + iLQR"
+            world.set_title(f"{name}, {planner}: the agent's paths\n(score "
+                            f"{report['model']['score']:.2f} on these {tasks})", fontsize=8)
+            latent.set_title("the encoded path (solid) and the first plan (dotted)", fontsize=8)
+            latent.set_aspect("equal", adjustable="datalim")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -2425,29 +2549,42 @@ def _fingerprint(params):
     return digest.hexdigest()[:16]
 
 
-def _analysis(folder, ckpt, n_tasks=10):
-    """Control (the protocol's tasks, seed 0: the same for every model) and curvature of a
-    trained model, cached in folder/analysis.json with the model's fingerprint and the
-    number of tasks, and made again when either differs."""
-    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(ckpt.state.params),
-                                                 "tasks": n_tasks}
+def _analysis(folder, ckpt, data, n_tasks=10):
+    """Control with both planners (the protocol's tasks, seed 0: the same for every model)
+    and curvature of a trained model, cached in folder/analysis.json with the model's
+    fingerprint and the number of tasks, and made again when either differs or a part is
+    missing (an analysis made before the roadmap has no "roadmap")."""
+    params, cfg = ckpt.state.params, ckpt.cfg
+    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": n_tasks}
     try:
         cached = json.loads(path.read_text())
-        if cached.get("of") == key:
+        if cached.get("of") == key and {"control", "roadmap", "oracle", "curvature"} <= set(cached):
             return cached
     except (OSError, ValueError):
         pass
-    report = control_report(ckpt.state.params, ckpt.cfg, n_tasks=n_tasks, seed=0)
-    result = {"of": key, "control": report["model"], "oracle": report["oracle"],
-              "curvature": curvature(ckpt.state.params, ckpt.cfg, np.random.default_rng(0))}
+    result = _control_analysis(params, cfg, data, n_tasks)
+    result = {"of": key, **result, "curvature": curvature(params, cfg, np.random.default_rng(0))}
     _write_json(path, result)
     return result
 
 
-def _markdown_control(rows, analyses):
-    """Control score and curvature per method, mean ± std across its models."""
-    lines = ["| method | control score | final distance | ends in goal | Taylor error | A_t spread |",
-             "|---|---|---|---|---|---|"]
+def _control_analysis(params, cfg, data, n_tasks):
+    """Both planners on the protocol's tasks: {"control": iLQR's numbers, "roadmap": iLQR
+    along the roadmap of data.train, "oracle"}."""
+    report = control_report(params, cfg, n_tasks=n_tasks, seed=0)
+    roadmap = latent_roadmap(params, cfg, data.train.x)
+    return {"control": report["model"], "oracle": report["oracle"],
+            "roadmap": control_report(params, cfg, n_tasks=n_tasks, seed=0,
+                                      roadmap=roadmap)["model"]}
+
+
+def _markdown_control(rows, analyses, exact):
+    """Control with both planners and curvature per method, mean ± std across its models,
+    then the exact model made by hand (`exact`, one analysis), the oracle and the papers."""
+    numbers = ("score", "final_distance", "ends_in_goal")
+    lines = ["| method | iLQR: score | final distance | ends in goal | roadmap + iLQR: score | "
+             "final distance | ends in goal | Taylor error | A_t spread |",
+             "|---|---|---|---|---|---|---|---|---|"]
     def stat(values):
         if any(v is None for v in values):                       # no A_t: nonlinear
             return "-"
@@ -2456,13 +2593,16 @@ def _markdown_control(rows, analyses):
     for name, _ in rows:
         a = analyses[name]
         lines.append(f"| {name} | " + " | ".join(
-            [stat([x["control"][k] for x in a]) for k in ("score", "final_distance", "ends_in_goal")]
+            [stat([x[planner][k] for x in a]) for planner in ("control", "roadmap") for k in numbers]
             + [stat([x["curvature"][k] for x in a]) for k in ("taylor_error", "A_spread")]) + " |")
-    oracle = next(iter(analyses.values()))[0]["oracle"]
-    lines.append(f"| oracle (shortest path on the true grid) | {oracle['score']:.3f} | "
-                 f"{oracle['final_distance']:.3f} | {oracle['ends_in_goal']:.3f} | - | - |")
-    lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - |",
-              "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - |"]
+    lines.append("| exact model, made by hand (`exact_planar_model`) | " + " | ".join(
+        f"{exact[planner][k]:.3f}" for planner in ("control", "roadmap") for k in numbers)
+        + " | 0 | 0 |")
+    oracle = exact["oracle"]
+    lines.append("| oracle (shortest path on the true grid) | " + " | ".join(
+        f"{oracle[k]:.3f}" for k in numbers) + " | - | - | - | - | - |")
+    lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - | - | - | - |",
+              "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - | - | - | - |"]
     return "\n".join(lines) + "\n"
 
 
@@ -2540,19 +2680,21 @@ def command_table1(args, argv):
         sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
                      _markdown_table({name: table[name] for name in ablation}, paper=False)]
     folders = {name: [out / f"{_slug(name)}-seed{seed}" for seed in seeds] for name, _ in rows}
-    analyses = {name: [_analysis(f, c, args.control_tasks)
+    analyses = {name: [_analysis(f, c, data, args.control_tasks)
                        for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
+    exact = _control_analysis(*exact_planar_model(), data, args.control_tasks)
     sections += ["\n## Control in the latent space, and curvature\n",
-                 _markdown_control(rows, analyses),
+                 _markdown_control(rows, analyses, exact),
                  f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
-                 "(start in [3, 7]^2, "
-                 "goal (37, 37), (37, 3) or (3, 37), 40 steps); score = share of steps within "
-                 "2 pixels of the goal. Taylor error: the one-step mean map's relative "
-                 "second-order error; A_t spread: A_t's relative spread over the valid "
-                 "states (README, \"Control\").\n",
+                 "(start in [3, 7]^2, goal (37, 37), (37, 3) or (3, 37), 40 steps); score = "
+                 "share of steps within 2 pixels of the goal. iLQR: the cost pulls towards the "
+                 "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the "
+                 "shortest route through the training data's moves, then the goal (R = 0.01). "
+                 "Taylor error: the one-step mean map's relative second-order error; A_t "
+                 "spread: A_t's relative spread over the valid states (README, \"Control\").\n",
                  "\n## Every model\n", _markdown_runs(table)]
     _write_figures(out, table, checkpoints, data)
-    _figure_control(checkpoints, out / "control.png", tasks=min(3, args.control_tasks))
+    _figure_control(checkpoints, out / "control.png", data, tasks=min(3, args.control_tasks))
     record = _run_record(out, argv, started, trained, len(rows) * len(seeds), seeds=seeds,
                          steps=args.steps, jobs=args.jobs, train_args=args.train_args,
                          data_n=args.data_n)
@@ -2724,13 +2866,16 @@ def _build_parser():
     c = sub.add_parser("control", help="control with a checkpoint's latent model",
                        description="Receding-horizon iLQR in the latent space of a checkpoint "
                        "on the control protocol (start in [3, 7]^2, goal (37, 37), (37, 3) or "
-                       "(3, 37), 40 steps), beside the oracle on the same tasks, and the "
-                       "model's curvature.")
+                       "(3, 37), 40 steps), with two planners: iLQR towards the goal, and iLQR "
+                       "along the roadmap of the training data's moves (the data the model was "
+                       "trained on, from the cache). Beside them the oracle on the same tasks, "
+                       "and the model's curvature.")
     c.add_argument("checkpoint", help="a checkpoint.npz written by train")
     c.add_argument("--tasks", type=_positive_int, default=10, help="tasks (default 10)")
     c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
     c.add_argument("--figure", help="also draw the paths of the first 3 tasks into this PNG")
     c.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    _add_data_options(c)
 
     r = sub.add_parser("table1", help="reproduce Table 1 and the stability ablation",
                        description="Train every row of the paper's Table 1 (and ms-E2C(7) "

@@ -92,11 +92,13 @@ def test_tiny_train_then_evaluate_then_resume(tmp_path):
 
     figure = tmp_path / "control.png"
     controlled = cli("control", str(run / "checkpoint.npz"), "--tasks", "1", "--json",
-                     "--figure", str(figure))
+                     "--figure", str(figure), "--data-dir", str(data))
     assert controlled.returncode == 0, controlled.stderr
     report = json.loads(controlled.stdout)
-    assert set(report) == {"model", "oracle", "tasks", "curvature"}
-    assert 0 <= report["model"]["score"] <= 1 and report["oracle"]["ends_in_goal"] == 1.0
+    assert set(report) == {"model", "roadmap", "oracle", "tasks", "curvature"}
+    for planner in ("model", "roadmap"):
+        assert 0 <= report[planner]["score"] <= 1
+    assert report["oracle"]["ends_in_goal"] == 1.0
     assert figure.stat().st_size > 10_000
 
     before = (run / "checkpoint.npz").read_bytes()
@@ -121,6 +123,7 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
         assert f"| {name} |" in table or f"| {name} (" in table
     assert "7.3 ± 1.7" in table                                   # the paper's ms-E2C(3)
     assert "| oracle (shortest path on the true grid) |" in table
+    assert "| exact model, made by hand (`exact_planar_model`) |" in table
     for figure in ("latent_maps.png", "curves.png", "jstep.png", "predictions.png", "control.png"):
         assert (out / figure).stat().st_size > 10_000
     record = json.loads((out / "run.json").read_text())
@@ -134,6 +137,10 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     stale = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
     stale["control"]["score"], stale["of"]["model"] = 123.0, "0" * 16
     (out / "e2c-seed0" / "analysis.json").write_text(json.dumps(stale))
+    # Global E2C's analysis was made before the roadmap: made again, the model kept.
+    older = json.loads((out / "global-e2c-seed0" / "analysis.json").read_text())
+    del older["roadmap"]
+    (out / "global-e2c-seed0" / "analysis.json").write_text(json.dumps(older))
     (out / "e2c-seed0" / "checkpoint.npz").unlink()
     kept = [f for f in folders if f != "e2c-seed0"]
     stamps = {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in kept}
@@ -146,6 +153,9 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     retrained = mse2c.load(out / "e2c-seed0" / "checkpoint.npz")
     assert retrained.cfg.K == 1 and retrained.cfg.lambda_consistency == 40.0   # by default
     assert analysis["of"] == {"model": mse2c._fingerprint(retrained.state.params), "tasks": 1}
+    assert 0 <= analysis["roadmap"]["score"] <= 1
+    remade = json.loads((out / "global-e2c-seed0" / "analysis.json").read_text())
+    assert remade["of"] == older["of"] and 0 <= remade["roadmap"]["score"] <= 1
     assert json.loads((out / "table1.json").read_text())["E2C"]["runs"] == 1
     invocations = json.loads((out / "run.json").read_text())["invocations"]
     assert [i["models_trained"] for i in invocations] == [len(folders), 1]

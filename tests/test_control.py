@@ -19,8 +19,10 @@ def linear_step(A, B, o):
 
 def lqr_plan(A, B, o, z0, goal, T, Q, R):
     """The exact minimiser of J over unbounded actions: z_t is affine in the stacked
-    actions, so J is a quadratic in them; solve its normal equations."""
+    actions, so J is a quadratic in them; solve its normal equations. goal: (Z,) or a
+    reference path (T, Z)."""
     Z, U = B.shape
+    r = np.broadcast_to(goal, (T, Z))
     G = np.zeros((T, Z, T * U))        # z_t = c_t + G_t a
     c = np.zeros((T, Z))
     z, Gt = z0, np.zeros((Z, T * U))
@@ -30,16 +32,20 @@ def lqr_plan(A, B, o, z0, goal, T, Q, R):
         z = A @ z + o
         G[t], c[t] = Gt, z
     H = Q * sum(G[t].T @ G[t] for t in range(T)) + R * np.eye(T * U)
-    g = Q * sum(G[t].T @ (c[t] - goal) for t in range(T))
+    g = Q * sum(G[t].T @ (c[t] - r[t]) for t in range(T))
     return np.linalg.solve(H, -g).reshape(T, U)
 
 
-def test_ilqr_solves_a_linear_latent_system_to_the_lqr_optimum():
+@pytest.mark.parametrize("reference", [False, True])
+def test_ilqr_solves_a_linear_latent_system_to_the_lqr_optimum(reference):
+    """Towards one goal, and along a reference path r_1..r_T (what the roadmap asks)."""
     rng = np.random.default_rng(0)
     A = np.array([[0.98, 0.1], [-0.05, 1.01]])
     B = np.array([[0.3, -0.1], [0.05, 0.25]])
     o = np.array([0.02, -0.01])
     z0, goal = np.array([0.5, -0.3]), np.array([-0.4, 0.6])
+    if reference:
+        goal = goal + np.cumsum(rng.uniform(-0.2, 0.2, (8, 2)), axis=0)
     settings = mse2c.ControlSettings(horizon=8, iterations=2)
     plans = rng.uniform(-1, 1, (3, 8, 2))
     plan, path, cost = mse2c.ilqr(linear_step(A, B, o), z0, goal, plans, settings, bound=1e9)
@@ -262,17 +268,10 @@ def test_a_plan_that_runs_away_never_wins():
 
 @pytest.mark.slow
 def test_control_with_a_true_latent_space_reaches_an_open_goal_within_the_bounds():
-    """A Global E2C made true by hand: the encoder reads the agent's centroid (a linear map
-    of the image), mu = 0.15 (x, y), and the transition starts at z' = z + 0.15 a, which is
-    then exact. iLQR must take it to the goal and keep it there, every move in the box."""
-    cfg = mse2c.Config(K=1, transition="global", encoder_hidden=(2,), dtype="float64")
-    params = mse2c.init_params(cfg, np.random.default_rng(0))
-    ys, xs = np.divmod(np.arange(planar.PIXELS), planar.IMAGE_SIZE)
-    W = np.stack([xs, ys], axis=1) / 9.0                   # 9 agent pixels around (x, y)
-    params["enc.0.W"] = W
-    params["enc.0.b"] = -(planar._obstacle_image().reshape(-1) @ W)  # minus the obstacles
-    params["enc.1.W"] = np.array([[0.15, 0, 0, 0], [0, 0.15, 0, 0]])
-    params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
+    """The Global E2C made true by hand (`exact_planar_model`): mu = 0.15 (x, y) and
+    z' = z + 0.15 a. iLQR must take it to the goal and keep it there, every move in the
+    box."""
+    params, cfg = mse2c.exact_planar_model()
     pos, mu = mse2c.latent_map(params, cfg)
     np.testing.assert_allclose(mu, 0.15 * pos, atol=1e-9)
     episode = mse2c.control_episode(params, cfg, np.array([5, 5]), np.array([12, 10]),
@@ -296,3 +295,69 @@ def test_curvature_is_zero_for_a_global_model_and_positive_for_a_curved_one():
     nonlinear = mse2c.Config(K=1, transition="nonlinear")
     result = mse2c.curvature(mse2c.init_params(nonlinear, rng), nonlinear, np.random.default_rng(1))
     assert result["taylor_error"] > 1e-6 and result["A_spread"] is None
+
+
+# --- the roadmap ---------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def walks():
+    """Random walks as many as the training split's, of its kind: x (3000, 11, D), u, pos;
+    they visit every valid position."""
+    return planar.sample_trajectories(3000, 10, np.random.default_rng(0))
+
+
+def test_roadmap_has_a_node_per_distinct_image_and_an_edge_per_observed_move(walks):
+    """With the exact model a node's latent mean is 0.15 times its position, so the
+    roadmap can be read back as positions: one node per distinct position visited, one
+    edge per move the walks made (staying put is none)."""
+    x, _, pos = walks
+    roadmap = mse2c.latent_roadmap(*mse2c.exact_planar_model(), x)
+    where = np.round(roadmap.nodes / 0.15).astype(int)
+    np.testing.assert_allclose(roadmap.nodes, 0.15 * where, atol=1e-9)
+    distinct = np.unique(pos.reshape(-1, 2), axis=0)
+    assert len(roadmap.nodes) == len(distinct) == 1010
+    np.testing.assert_array_equal(np.unique(where, axis=0), distinct)
+    observed = {(tuple(p), tuple(q)) for p, q in zip(pos[:, :-1].reshape(-1, 2),
+                                                     pos[:, 1:].reshape(-1, 2))
+                if tuple(p) != tuple(q)}
+    i, j = np.nonzero(roadmap.moves)
+    assert {(tuple(where[a]), tuple(where[b])) for a, b in zip(i, j)} == observed
+
+
+def test_moves_to_counts_the_fewest_observed_moves_and_route_follows_them(walks):
+    """Hop counts against Bellman-Ford relaxation over the edge list; a route goes down
+    them one observed move at a time and ends on the goal."""
+    roadmap = mse2c.latent_roadmap(*mse2c.exact_planar_model(), walks[0])
+    goal = 0
+    hops = mse2c.moves_to(roadmap, goal)
+    d = np.full(len(hops), np.inf)
+    d[goal] = 0
+    i, j = np.nonzero(roadmap.moves)
+    while True:
+        before = d.copy()
+        np.minimum.at(d, i, before[j] + 1)
+        if np.array_equal(before, d):
+            break
+    np.testing.assert_array_equal(hops, d)
+    start = int(np.argmax(np.where(np.isfinite(hops), hops, -1)))      # the farthest node
+    path = mse2c.route(roadmap, hops, start, 100)
+    assert len(path) == hops[start] > 5 and path[-1] == goal
+    steps = [start] + path
+    assert all(roadmap.moves[a, b] for a, b in zip(steps, steps[1:]))
+    assert mse2c.route(roadmap, hops, start, 3) == path[:3]
+    assert mse2c.route(roadmap, hops, goal, 3) == []
+
+
+@pytest.mark.slow
+def test_the_roadmap_takes_the_exact_model_round_the_wall_where_ilqr_stops(walks):
+    """From the top-left room to (37, 3) the straight line meets the wall x = 16..24; with
+    a perfect model iLQR stops there, the roadmap's route goes through the centre."""
+    params, cfg = mse2c.exact_planar_model()
+    roadmap = mse2c.latent_roadmap(params, cfg, walks[0])
+    start, goal = np.array([7, 6]), np.array([37, 3])
+    plain = mse2c.control_episode(params, cfg, start, goal, np.random.default_rng(0))
+    assert plain["final_distance"] > 10 and plain["score"] == 0.0
+    routed = mse2c.control_episode(params, cfg, start, goal, np.random.default_rng(0),
+                                   mse2c.ROADMAP_SETTINGS, roadmap)
+    assert routed["ends_in_goal"] and np.abs(np.diff(routed["path"], axis=0)).max() <= 3
+    assert routed["score"] >= 0.9 * mse2c.oracle_episode(start, goal)["score"]

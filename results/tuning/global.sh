@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Why Global E2C's map tears in some seeds (README, "Table 1"): Global E2C runs of 5000
+# steps on the Planar data set (seed 0) with the Table 1 settings (K = 1, lambda_1 = 40, no
+# stability term), one at a time with one BLAS thread; metrics in
+# results/tuning/<name>/metrics.json. global-lambda-40 (k1.sh) is seed 0 of the same.
+# Made at commit b96e75e, into /work/runs/<name> (the output folder changes no number).
+# Run from anywhere: ./results/tuning/global.sh
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+export OPENBLAS_NUM_THREADS=1
+xargs -L 1 sh -c 'name=$0; python mse2c.py train --steps 5000 --quiet \
+    --out results/tuning/$name --K 1 --stability none --transition global "$@" > /dev/null \
+    && echo "$name done"' <<'RUNS'
+global-seed3 --seed 3
+global-seed4 --seed 4
+global-no-freeze --freeze-transition 0
+RUNS

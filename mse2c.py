@@ -87,6 +87,10 @@ LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stabil
 # terms, which hold its pieces in place; at K = 1 and lambda_1 = 8 the prior wins and the
 # world's quarters come apart. 40 is ms-E2C(5)'s K lambda_1 (README, "The defaults").
 LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
+# Global E2C's row of Table 1 sets lambda_1 = 100: at 40 its map tore (its two lower quarters
+# changed places) for 3 seeds of 5, a local minimum that the fixed transition z + 0.15 a
+# of the freeze cannot pull it out of; at 100 seeds 0, 1 and 3 came out right (README).
+LAMBDA_CONSISTENCY_GLOBAL = 100.0
 
 # Every convolution here halves (or, transposed, doubles) the side: kernel 4, stride 2,
 # padding 1, as in DCGAN-style decoders.
@@ -2128,7 +2132,8 @@ DATA_N, DATA_T, DATA_SEED = 4000, 10, 0     # one Planar data set serves every m
 MAIN_STEPS = 8000                           # per model in the main job
 TABLE1_ROWS = (                             # name, Config overrides; the paper's Table 1
     ("Non-linear E2C", dict(K=1, transition="nonlinear", stability="none")),
-    ("Global E2C", dict(K=1, transition="global", stability="none")),
+    ("Global E2C", dict(K=1, transition="global", stability="none",
+                        lambda_consistency=LAMBDA_CONSISTENCY_GLOBAL)),
     ("E2C", dict(K=1, stability="none")),
     ("ms-E2C(3)", dict(K=3)),               # stability "discrete", the Config default
     ("ms-E2C(5)", dict(K=5)),

@@ -152,6 +152,7 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     assert 0 <= analysis["control"]["score"] <= 1
     retrained = mse2c.load(out / "e2c-seed0" / "checkpoint.npz")
     assert retrained.cfg.K == 1 and retrained.cfg.lambda_consistency == 40.0   # by default
+    assert mse2c.load(out / "global-e2c-seed0" / "checkpoint.npz").cfg.lambda_consistency == 100.0
     assert analysis["of"] == {"model": mse2c._fingerprint(retrained.state.params), "tasks": 1}
     assert 0 <= analysis["roadmap"]["score"] <= 1
     remade = json.loads((out / "global-e2c-seed0" / "analysis.json").read_text())

@@ -14,4 +14,8 @@ xargs -L 1 sh -c 'name=$0; python mse2c.py train --steps 5000 --quiet \
 global-seed3 --seed 3
 global-seed4 --seed 4
 global-no-freeze --freeze-transition 0
+global-B-0.05 --B-init 0.05
+global-lambda-100 --lambda-consistency 100
+global-lambda-100-seed1 --lambda-consistency 100 --seed 1
+global-lambda-100-seed3 --lambda-consistency 100 --seed 3
 RUNS

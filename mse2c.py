@@ -1950,11 +1950,16 @@ def moves_to(roadmap, goal):
 
 def route(roadmap, hops, node, T):
     """Up to T nodes after `node` down the hop counts `hops` (from `moves_to`): fewer when
-    the goal comes sooner, none when no route leads there. -> list of node indices."""
+    the goal comes sooner, none when no route leads there. Of the successors one move
+    nearer the goal, the nearest in the latent space: a move at the edge of the action box
+    asks iLQR for a clamped action, and one that comes out short can be blocked by a wall.
+    -> list of node indices."""
     path = []
     while len(path) < T and 0 < hops[node] < np.inf:
         successors = np.flatnonzero(roadmap.moves[node])
-        node = int(successors[np.argmin(hops[successors])])
+        nearer = successors[hops[successors] == hops[successors].min()]
+        step = np.sum((roadmap.nodes[nearer] - roadmap.nodes[node]) ** 2, axis=1)
+        node = int(nearer[np.argmin(step)])
         path.append(node)
     return path
 

@@ -344,6 +344,10 @@ def test_moves_to_counts_the_fewest_observed_moves_and_route_follows_them(walks)
     assert len(path) == hops[start] > 5 and path[-1] == goal
     steps = [start] + path
     assert all(roadmap.moves[a, b] for a, b in zip(steps, steps[1:]))
+    for a, b in zip(steps, steps[1:]):          # of the equal next moves, the shortest
+        equal = np.flatnonzero(roadmap.moves[a] & (hops == hops[b]))
+        lengths = np.linalg.norm(roadmap.nodes[equal] - roadmap.nodes[a], axis=1)
+        assert np.linalg.norm(roadmap.nodes[b] - roadmap.nodes[a]) == lengths.min()
     assert mse2c.route(roadmap, hops, start, 3) == path[:3]
     assert mse2c.route(roadmap, hops, goal, 3) == []
 

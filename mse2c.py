@@ -2256,7 +2256,8 @@ def command_control(args):
     roadmap of its training data), beside the oracle on the same tasks."""
     ckpt = load(args.checkpoint)
     params, cfg = ckpt.state.params, ckpt.cfg
-    data = load_planar(ckpt.info["data_n"], ckpt.info["data_seed"], args.data_dir)
+    data = load_planar(ckpt.info.get("data_n", DATA_N), ckpt.info.get("data_seed", DATA_SEED),
+                       args.data_dir)                  # its own data; a saved model: ours
     report = control_report(params, cfg, n_tasks=args.tasks, seed=args.seed)
     roadmap = latent_roadmap(params, cfg, data.train.x)
     report["roadmap"] = control_report(params, cfg, n_tasks=args.tasks, seed=args.seed,

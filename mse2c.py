@@ -2064,7 +2064,7 @@ def exact_planar_model():
     ys, xs = np.divmod(np.arange(planar.PIXELS), planar.IMAGE_SIZE)
     W = np.stack([xs, ys], axis=1) / 9.0                   # the agent's 9 pixels -> (x, y)
     params["enc.0.W"] = W
-    params["enc.0.b"] = -(planar._obstacle_image().reshape(-1) @ W)
+    params["enc.0.b"] = -(planar.obstacle_image().reshape(-1) @ W)
     params["enc.1.W"] = np.array([[cfg.B_init, 0, 0, 0], [0, cfg.B_init, 0, 0]])
     params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
     return params, cfg
@@ -2258,12 +2258,10 @@ def command_control(args):
     params, cfg = ckpt.state.params, ckpt.cfg
     data = load_planar(ckpt.info.get("data_n", DATA_N), ckpt.info.get("data_seed", DATA_SEED),
                        args.data_dir)                  # its own data; a saved model: ours
-    report = control_report(params, cfg, n_tasks=args.tasks, seed=args.seed)
-    roadmap = latent_roadmap(params, cfg, data.train.x)
-    report["roadmap"] = control_report(params, cfg, n_tasks=args.tasks, seed=args.seed,
-                                       roadmap=roadmap)["model"]
-    report["curvature"] = curvature(params, cfg, np.random.default_rng(args.seed))
-    del report["episodes"]
+    analysis = _control_analysis(params, cfg, data, args.tasks, seed=args.seed)
+    report = {"model": analysis["control"], "roadmap": analysis["roadmap"],
+              "oracle": analysis["oracle"], "tasks": analysis["tasks"],
+              "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
     if args.json:
         print(json.dumps(report, indent=1))
     else:
@@ -2573,19 +2571,20 @@ def _analysis(folder, ckpt, data, n_tasks=10):
             return cached
     except (OSError, ValueError):
         pass
-    result = _control_analysis(params, cfg, data, n_tasks)
-    result = {"of": key, **result, "curvature": curvature(params, cfg, np.random.default_rng(0))}
+    control = _control_analysis(params, cfg, data, n_tasks)   # its tasks are every model's
+    result = {"of": key, **{part: control[part] for part in ("control", "roadmap", "oracle")},
+              "curvature": curvature(params, cfg, np.random.default_rng(0))}
     _write_json(path, result)
     return result
 
 
-def _control_analysis(params, cfg, data, n_tasks):
-    """Both planners on the protocol's tasks: {"control": iLQR's numbers, "roadmap": iLQR
-    along the roadmap of data.train, "oracle"}."""
-    report = control_report(params, cfg, n_tasks=n_tasks, seed=0)
+def _control_analysis(params, cfg, data, n_tasks, seed=0):
+    """Both planners on the protocol's tasks drawn from `seed`: {"control": iLQR's numbers,
+    "roadmap": iLQR along the roadmap of data.train, "oracle", "tasks"}."""
+    report = control_report(params, cfg, n_tasks=n_tasks, seed=seed)
     roadmap = latent_roadmap(params, cfg, data.train.x)
-    return {"control": report["model"], "oracle": report["oracle"],
-            "roadmap": control_report(params, cfg, n_tasks=n_tasks, seed=0,
+    return {"control": report["model"], "oracle": report["oracle"], "tasks": report["tasks"],
+            "roadmap": control_report(params, cfg, n_tasks=n_tasks, seed=seed,
                                       roadmap=roadmap)["model"]}
 
 

@@ -165,8 +165,9 @@ def _agent_offsets():
 
 
 @functools.cache
-def _obstacle_image():
-    """(S, S) bool, indexed [y, x]: the obstacle pixels."""
+def obstacle_image():
+    """(S, S) bool, indexed [y, x], read-only: the obstacle pixels, the part of every
+    image that does not move."""
     centre = np.arange(IMAGE_SIZE) + 0.5                         # pixel centres along an axis
     cx, cy = np.asarray(OBSTACLE_CENTRES).T[:, :, None, None]    # (6, 1, 1) each
     d2 = (centre[None, None, :] - cx) ** 2 + (centre[None, :, None] - cy) ** 2  # (6, S, S)
@@ -179,7 +180,7 @@ def _obstacle_image():
 def _valid_mask():
     """(S, S) bool, indexed [y, x]: True where the agent centred on pixel (y, x) is valid."""
     # A white pixel on `touched` would be an obstacle pixel or one of its 8 neighbours.
-    touched = sliding_window_view(np.pad(_obstacle_image(), 1), (3, 3)).any(axis=(-2, -1))
+    touched = sliding_window_view(np.pad(obstacle_image(), 1), (3, 3)).any(axis=(-2, -1))
     # Outside the image counts as forbidden, so agents crossing the border are invalid.
     footprint = _agent_footprint()
     k = footprint.shape[0] // 2
@@ -257,7 +258,7 @@ def render(pos, dtype=np.float64):
     flat = pos.reshape(-1, 2)                                                   # (N, 2)
     images = np.empty((len(flat), PIXELS), dtype)
     # Cast once: broadcasting a bool row into a float array converts it per element, ~10x slower.
-    images[:] = _obstacle_image().reshape(PIXELS).astype(dtype)
+    images[:] = obstacle_image().reshape(PIXELS).astype(dtype)
     offsets = _agent_offsets()                                                  # (P, 2)
     rows = flat[:, None, 1] + offsets[:, 1]                                    # (N, P)
     cols = flat[:, None, 0] + offsets[:, 0]                                    # (N, P)
@@ -611,7 +612,7 @@ def plot_world(ax=None):
 
     if ax is None:
         _, ax = plt.subplots(figsize=(5, 5))
-    ax.imshow(_obstacle_image(), cmap="gray", vmin=0, vmax=1,
+    ax.imshow(obstacle_image(), cmap="gray", vmin=0, vmax=1,
               extent=(0, IMAGE_SIZE, IMAGE_SIZE, 0))
     pos = valid_positions()
     ax.scatter(pos[:, 0] + 0.5, pos[:, 1] + 0.5, c=position_colours(pos), s=6, marker="s",

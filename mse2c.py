@@ -2644,9 +2644,6 @@ def _run_record(out, argv, started, trained, models, **settings):
         previous = {}
     same = previous.get("command") == command and trained < models
     invocations = previous.get("invocations", []) if same else []
-    if same and not invocations and "wall_seconds" in previous:
-        invocations = [{"date": previous.get("date"), "models_trained": None,   # a record
-                        "wall_seconds": previous["wall_seconds"]}]               # of one run
     invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
                         "wall_seconds": round(time.perf_counter() - started, 1)})
     record = {"command": command, **settings, "cores": os.cpu_count(),

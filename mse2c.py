@@ -2289,7 +2289,8 @@ def _run_parallel(runs, jobs, stream=sys.stdout):
     """Run `python mse2c.py train` for each (name, folder, argv) in runs, `jobs` processes
     at a time, sharing the cores' BLAS threads, each with its progress in <folder>/train.log; a run
     already complete in its folder only reloads (train --resume). Every 30 seconds, a line
-    with each running model's last progress. Raises if a run fails."""
+    with each running model's last progress (of this run: the log may hold earlier ones).
+    Raises if a run fails."""
     threads = str(max(1, (os.cpu_count() or 1) // jobs))     # the cores, shared out
     env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
                MKL_NUM_THREADS=threads)
@@ -2302,9 +2303,9 @@ def _run_parallel(runs, jobs, stream=sys.stdout):
                 log = open(Path(folder) / "train.log", "a")
                 process = subprocess.Popen([sys.executable, str(Path(__file__).resolve())] + argv,
                                            env=env, stdout=log, stderr=subprocess.STDOUT)
-                running[process] = (name, folder, log)
+                running[process] = (name, folder, log, log.tell())   # where this run's log starts
             for process in [p for p in running if p.poll() is not None]:
-                name, folder, log = running.pop(process)
+                name, folder, log, _ = running.pop(process)
                 log.close()
                 if process.returncode != 0:
                     raise RuntimeError(f"training {name} failed; see {folder}/train.log:\n"
@@ -2314,13 +2315,15 @@ def _run_parallel(runs, jobs, stream=sys.stdout):
             now = time.perf_counter()
             if running and now - last > 30:
                 last = now
-                for name, folder, _ in running.values():
-                    lines = (Path(folder) / "train.log").read_text().splitlines()
+                for name, folder, _, start in running.values():
+                    with open(Path(folder) / "train.log", "rb") as f:
+                        f.seek(start)
+                        lines = f.read().decode(errors="replace").splitlines()
                     print(f"[{now - started:6.0f} s] {name}: {lines[-1] if lines else 'starting'}",
                           file=stream, flush=True)
             time.sleep(0.2)
     finally:
-        for process, (_, _, log) in running.items():
+        for process, (_, _, log, _) in running.items():
             process.kill()
             log.close()
 

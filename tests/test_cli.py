@@ -1,5 +1,6 @@
 """The command line, run as a user runs it: subprocesses of `python mse2c.py`."""
 
+import io
 import json
 import os
 import subprocess
@@ -177,3 +178,14 @@ def test_run_record_adds_up_resumed_invocations_and_restarts_when_all_models_are
     assert [i["models_trained"] for i in again["invocations"]] == [2]
     assert again["wall_seconds"] == pytest.approx(80, abs=1)
     assert json.loads((tmp_path / "run.json").read_text()) == again
+
+
+def test_progress_shows_only_this_run_of_a_log_that_holds_an_earlier_one(tmp_path):
+    """A model folder committed with its train.log (results/main on a fresh clone) gets the
+    new run's lines appended; the progress must not show the old run's last line as news."""
+    (tmp_path / "train.log").write_text("step 8000/8000 of an earlier run\n")
+    stream = io.StringIO()
+    mse2c._run_parallel([("model", tmp_path, ["train", "--help"])], jobs=1, stream=stream)
+    shown = stream.getvalue()
+    assert "model: done" in shown and "earlier run" not in shown
+    assert "usage:" in (tmp_path / "train.log").read_text()     # the run did write to it

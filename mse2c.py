@@ -2574,7 +2574,7 @@ def _analysis(folder, ckpt, data, n_tasks=10):
             return cached
     except (OSError, ValueError):
         pass
-    control = _control_analysis(params, cfg, data, n_tasks)   # its tasks are every model's
+    control = _control_analysis(params, cfg, data, n_tasks)   # (its tasks: the same for all)
     result = {"of": key, **{part: control[part] for part in ("control", "roadmap", "oracle")},
               "curvature": curvature(params, cfg, np.random.default_rng(0))}
     _write_json(path, result)

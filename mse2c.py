@@ -13,13 +13,12 @@ autodiff. Read it top to bottom with the paper open:
     6. Optimiser                   Adam
     7. Training                    the loop, divergence, checkpoints
     8. Evaluation                  the paper's metrics, j-step losses, the latent map
-    9. Control                     iLQR in the latent space, the oracle, curvature
-   10. Command line                `python mse2c.py` (the main job), train, evaluate,
-                                   control, table1, bench
+    9. Argument checks             what every public function checks of its input
 
 What this file leaves out: BatchNorm (the public PyTorch code has it; plain ReLU MLPs train
-without it and keep every gradient easy to check), GPU support, and any automatic
-differentiation. The Planar benchmark lives in `planar.py`.
+without it and keep every gradient easy to check) and GPU support. Beside it: `planar.py`,
+the Planar world and its data; `control.py`, planning in the learned latent space; `lab/`,
+the command line and the multi-model runs (`python mse2c.py` hands over to it).
 
 Symbols, used in every shape comment:
 
@@ -49,17 +48,12 @@ N(mu^j, Sigma^j). With K = 1 and stability="none" the loss is E2C's, exactly.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
-import subprocess
-import sys
 import tempfile
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -68,7 +62,6 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 import planar
-
 
 # =============================================================================
 # 1. Config
@@ -82,18 +75,14 @@ STABILITIES = ("gershgorin", "discrete", "none")
 DTYPES = ("float32", "float64")
 TRANSITION_INITS = ("identity", "small")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
-# lambda_1 by default: 8 per step of the rollout for K > 1, and 40 for K = 1. A window has
-# one prior term, KL(Q(z_t) || N(0, I)), which pulls the map together, and K consistency
-# terms, which hold its pieces in place; at K = 1 and lambda_1 = 8 the prior wins and the
-# world's quarters come apart. 40 is ms-E2C(5)'s K lambda_1 (README, "The defaults").
+# lambda_1 by default: 8 per rollout step for K > 1; 40 (ms-E2C(5)'s K lambda_1) at K = 1,
+# where one consistency term must hold the map's pieces in place against the prior KL, which
+# pulls them together. Global E2C's row of Table 1 uses 100: at 40 its map tears for some
+# seeds (a local minimum), at 100 it does not (docs/training.md).
 LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
-# Global E2C's row of Table 1 sets lambda_1 = 100: at 40 its map tore (its two lower quarters
-# changed places) for 3 seeds of 5, a local minimum that the fixed transition z + 0.15 a
-# of the freeze cannot pull it out of; at 100 seeds 0, 1 and 3 came out right (README).
 LAMBDA_CONSISTENCY_GLOBAL = 100.0
 
-# Every convolution here halves (or, transposed, doubles) the side: kernel 4, stride 2,
-# padding 1, as in DCGAN-style decoders.
+# Every convolution halves (transposed, doubles) the side: kernel 4, stride 2, padding 1.
 CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 
 
@@ -107,8 +96,7 @@ class Config:
     A_form: str = "full"                    # locally_linear only: "full" Z x Z, or "rank1" I + v r^T
     encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
-    stability: str = "discrete"             # "discrete" (spectral radius < 1), "gershgorin"
-                                            # (the paper's formula, Re < 0), "none"
+    stability: str = "discrete"             # "discrete" (radius < 1), "gershgorin" (8), "none"
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
     x_dim: int = 1600                       # D; conv/deconv need a square image, D = side^2
@@ -116,86 +104,26 @@ class Config:
     decoder_hidden: tuple = (200, 200)      # mlp decoder only
     transition_hidden: tuple = (100, 100)   # trunk of locally_linear, body of nonlinear
     conv_channels: tuple = (16, 32, 32)     # conv encoder: channels after each stride-2 conv
-    deconv_channels: tuple = (32, 16, 8)    # deconv decoder: the first map's channels, then
-                                            # each transposed conv's input; the last outputs 1
-    transition_init: str = "identity"       # "identity": start at z' = z + B_init a; "small":
-                                            # A, B, o near 0 (E2C's heads). See _init_means;
-                                            # for nonlinear, "identity" is a fixed skip of f
-    B_init: float = 0.15                    # latent move per unit action at the start (and
-                                            # in nonlinear's skip, for good)
+    deconv_channels: tuple = (32, 16, 8)    # deconv decoder: each transposed conv's input
+                                            # channels; the last outputs 1
+    transition_init: str = "identity"       # "identity": start at z' = z + B_init a (nonlinear:
+                                            # a fixed skip); "small": A, B, o near 0, E2C's
+    B_init: float = 0.15                    # latent move per unit action at the start
     sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
-    lambda_consistency: float | None = None  # lambda_1; None: 8, or 40 at K = 1 (see
-                                            # LAMBDA_CONSISTENCY; E2C's code: 0.25). Resolved
-                                            # once: dataclasses.replace(cfg, K=1) keeps it
+    lambda_consistency: float | None = None  # lambda_1; None: 8, or 40 at K = 1 (E2C's code:
+                                            # 0.25), resolved once: replace(cfg, K=1) keeps it
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"
-    decode_chunk: int | None = None         # images per decoder pass in the loss, speed only;
-                                            # None: 64 for deconv, all at once for mlp
+    decode_chunk: int | None = None         # images per decoder pass, speed only (decoder_nll)
 
     def __post_init__(self):
-        for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS),
-                              ("encoder", ENCODERS), ("decoder", DECODERS),
-                              ("stability", STABILITIES), ("dtype", DTYPES),
-                              ("transition_init", TRANSITION_INITS)):
-            value = getattr(self, name)
-            if value not in allowed:
-                raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
-        for name in ("K", "z_dim", "u_dim", "x_dim"):
-            object.__setattr__(self, name, _as_positive_int(name, getattr(self, name)))
-        if self.decode_chunk is not None:                   # None: see decoder_nll
-            object.__setattr__(self, "decode_chunk",
-                               _as_positive_int("decode_chunk", self.decode_chunk, " or None"))
-        for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
-                     "conv_channels", "deconv_channels"):
-            value = getattr(self, name)
-            if not (isinstance(value, (tuple, list)) and all(
-                    isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
-                    for v in value)):
-                raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
-            object.__setattr__(self, name, tuple(int(v) for v in value))
-        if self.lambda_consistency is None:
-            object.__setattr__(self, "lambda_consistency",
-                               LAMBDA_CONSISTENCY_K1 if self.K == 1 else LAMBDA_CONSISTENCY)
-        for name, zero_ok in (("sigma_w", False), ("gersh_eps", False), ("B_init", True),
-                              ("lambda_consistency", True), ("lambda_stability", True)):
-            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
-        for name, needed in (("transition_hidden", self.transition != "global"),
-                             ("conv_channels", self.encoder == "conv"),
-                             ("deconv_channels", self.decoder == "deconv")):
-            if needed and not getattr(self, name):
-                raise ValueError(f"{name}: expected at least one width for "
-                                 f"transition={self.transition!r}, encoder={self.encoder!r}, "
-                                 f"decoder={self.decoder!r}, got ()")
-        if self.A_form != "full" and self.transition != "locally_linear":
-            raise ValueError(f"A_form: {self.A_form!r} applies to transition='locally_linear' "
-                             f"only, got transition={self.transition!r}")
-        if self.encoder == "conv":
-            _map_side(self.x_dim, len(self.conv_channels), "encoder='conv'")
-        if self.decoder == "deconv":
-            _map_side(self.x_dim, len(self.deconv_channels), "decoder='deconv'")
+        _check_config_fields(self)     # section 9: every field, resolving the defaults
 
 
 class DivergenceError(ArithmeticError):
-    """The model's numbers have left the domain of its maths: a rollout covariance (3)
-    that is no longer positive definite. Training catches it and records a divergence."""
-
-
-def _as_positive_int(name, value, or_else=""):
-    """value as a Python int >= 1, or a ValueError naming the field."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name}: expected a positive int{or_else}, got {value!r}")
-    return int(value)
-
-
-def _as_float(name, value, zero_ok=False):
-    """A positive (or, with zero_ok, non-negative) finite float as a Python float: a NumPy
-    float64 scalar would promote float32 arrays, a Python float does not."""
-    if not (isinstance(value, (float, np.floating)) and math.isfinite(value)
-            and (value >= 0.0 if zero_ok else value > 0.0)):
-        raise ValueError(f"{name}: expected a {'non-negative' if zero_ok else 'positive'} "
-                         f"finite float, got {value!r}")
-    return float(value)
+    """A rollout covariance (3) that is not positive definite: the numbers have left the
+    domain of the maths. Training catches it and records a divergence."""
 
 
 def _map_side(x_dim, n_halvings, who="the model"):
@@ -219,10 +147,8 @@ def linear_forward(x, W, b):
 
 
 def linear_backward(dy, cache, need_dx=True):
-    """dy (M, O) -> dx (M, I) or None, dW (I, O), db (O,).
-
-    `need_dx=False` skips the input gradient where the input is data (the first layer
-    of the encoder): it would be the largest matrix product of the step."""
+    """dy (M, O) -> dx (M, I) or None, dW (I, O), db (O,). need_dx=False skips dx where the
+    input is data (the encoder's first layer): it would be the step's largest product."""
     x, W = cache
     dx = dy @ W.T if need_dx else None          # undoes x W, in x
     dW = x.T @ dy                               # undoes x W, in W
@@ -239,11 +165,9 @@ def relu_backward(dy, cache):
     return dy * cache
 
 
-# Feature maps are stored batch last, (C, H, W, M), as cuda-convnet did. A convolution
-# is then one matrix product over im2col columns, and every strided slice that im2col
-# copies is a run of M contiguous numbers: with the batch first, NumPy would crawl
-# along rows of H_out numbers, one call overhead each. (Its adjoint, `_col2im`, goes
-# further and adds whole contiguous blocks.)
+# Feature maps are stored batch last, (C, H, W, M), as cuda-convnet did: a convolution is
+# one matrix product over im2col columns, and every strided slice im2col copies is a run of
+# M contiguous numbers, not a row of H_out numbers at one call overhead each.
 
 def _pad(x, padding):
     """x (C, H, W, M) with `padding` zeros around each map: -> (C, H + 2p, W + 2p, M).
@@ -271,23 +195,15 @@ def _span(i, stride, padding, n_windows, n):
 
 
 def _col2im(cols, stride, padding, H, W, start):
-    """The adjoint of `_im2col` of the zero-padded map: add every window back where it
-    came from, dropping what falls on the padding. One slice-add per kernel offset.
+    """The adjoint of `_im2col` of the zero-padded map: add every window back where it came
+    from, dropping what falls on the padding. cols (k, k, C, h, w, M), offsets first,
+    overwritten; start: a bias (C,) or 0 -> out (C, H, W, M), the unpadded map.
 
-    cols (k, k, C, h, w, M), offsets first, overwritten; start: what every pixel starts
-    from, a bias (C,) or 0 -> out (C, H, W, M), the unpadded map.
-
-    Offset i puts window r on pixel y = r s + i - p = s (r + di) + phase_i, with
-    (di, phase_i) = divmod(i - p, s): all of an offset's windows land in one phase of the
-    map, shifted by di windows (and by dj along the other axis). So the map is built
-    phase by phase, each phase stored like a block of windows, (C, h, w, M). In that
-    row-major order a shift by di rows and dj columns is a shift by (di w + dj) M numbers,
-    and each offset becomes one add of two contiguous runs: NumPy runs an add of many
-    short strided rows through its ufunc buffers, several times slower. The flat shift
-    wraps across a row or channel edge only for windows that land on the padding, and
-    those are zeroed first; a phase holds its whole share of the map, so every window
-    that lands inside the map stays inside its phase. A copy at the end interleaves the
-    phases (and crops them where they overhang the map)."""
+    Offset i puts window r on pixel r s + i - p = s (r + di) + phase_i, (di, phase_i) =
+    divmod(i - p, s): an offset's windows all land in one phase of the map, di windows on
+    (dj across). With the map stored phase by phase, each offset is one add of two
+    contiguous runs, (di w + dj) M numbers apart, several times faster than many short
+    strided rows. Only windows on the padding would wrap; they are zeroed first."""
     k, _, C, h, w, M = cols.shape
     s = stride
     row_windows = [_span(i, s, padding, h, H) for i in range(k)]   # those inside
@@ -316,7 +232,7 @@ def _col2im(cols, stride, padding, H, W, start):
                 flat[phase_i, phase_j, shift:] += run[:n - shift]
             else:
                 flat[phase_i, phase_j, :n + shift] += run[-shift:]
-    out = phases.transpose(2, 3, 0, 4, 1, 5).reshape(C, h_phase * s, w_phase * s, M)
+    out = phases.transpose(2, 3, 0, 4, 1, 5).reshape(C, h_phase * s, w_phase * s, M)  # interleave
     return np.ascontiguousarray(out[:, :H, :W])
 
 
@@ -341,8 +257,7 @@ def conv2d_backward(dy, cache, need_dx=True):
     C_out, C_in, k, _ = W.shape
     _, H_out, W_out, M = dy.shape
     dy_flat = dy.reshape(C_out, -1)
-    # (cols dy^T)^T, not dy cols^T: OpenBLAS runs this long, thin product up to 1.5x
-    # faster that way round. The transposed convolution's dW is taken the same way.
+    # (cols dy^T)^T, not dy cols^T: OpenBLAS runs this long, thin product up to 1.5x faster.
     dW = (cols @ dy_flat.T).T.reshape(W.shape)                       # undoes W @ cols
     dx = None
     if need_dx:
@@ -383,12 +298,10 @@ def conv_transpose2d_backward(dy, cache):
 # =============================================================================
 
 def bernoulli_nll(logits, x):
-    """(5) summed over the last axis, from logits, finite for any finite logit.
-
-    softplus(l) = max(l, 0) + log1p(exp(-|l|)) never overflows, and sigmoid(l) through
-    tanh never divides by zero. The temporaries are updated in place: this runs on every
-    pixel of every frame and is the largest elementwise cost of a step.
-    logits, x (..., D) -> nll (...), dlogits (..., D)."""
+    """(5) summed over the last axis, from logits: logits, x (..., D) -> nll (...),
+    dlogits (..., D). softplus(l) = max(l, 0) + log1p(exp(-|l|)) never overflows and
+    sigmoid(l) through tanh never divides by zero: any finite logit gives finite values.
+    Temporaries are updated in place: this is the largest elementwise cost of a step."""
     abs_logits = np.abs(logits)
     # sum max(l, 0) = (sum l + sum |l|) / 2: no array for max(l, 0).
     nll = 0.5 * (np.sum(logits, axis=-1) + np.sum(abs_logits, axis=-1)) \
@@ -560,11 +473,10 @@ def param_specs(cfg):
 def _init_means(cfg):
     """name -> the value a parameter starts around, where it is not 0.
 
-    transition_init="identity": the transition starts as z' = z + B_init a, the latent
-    state persisting and an action moving it (A_t's bias at I, B_t's at B_init I; the
-    global A and B exactly there). "small": A, B, o all start near 0, as E2C's heads do.
-    The rank-one form A = I + v r^T starts near I either way; the nonlinear transition
-    starts there by its skip (`nonlinear_step_forward`)."""
+    transition_init="identity": z' = z + B_init a, the state persisting and an action moving
+    it (A_t's bias at I, B_t's at B_init I; the global A and B exactly there); "small": A, B,
+    o near 0, as E2C's heads. A = I + v r^T starts near I either way; the nonlinear
+    transition gets there by its skip (`nonlinear_step_forward`)."""
     Z, U = cfg.z_dim, cfg.u_dim
     if cfg.transition_init == "small" or cfg.transition == "nonlinear":
         return {}
@@ -706,17 +618,12 @@ def _add_gradients(grads, more):
 
 
 def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
-    """The Bernoulli term (5) of every image and, when `grads` is given, its backward pass
-    through the decoder, one chunk of cfg.decode_chunk images at a time.
+    """The Bernoulli term (5) of every image and, given `grads`, its backward pass through
+    the decoder, cfg.decode_chunk images at a time so that a chunk's activations are still
+    in cache for its backward (None: 64 for deconv, fastest at N = 128, K = 5; all for mlp).
 
-    A chunk's activations are still in cache when its backward pass runs, and its
-    temporaries are small enough for the allocator to reuse instead of handing them back
-    to the system and faulting them in again. The default chunk is 64 images for the
-    deconv decoder (measured fastest at N = 128, K = 5) and the whole batch for the mlp
-    one, whose matrix products run fastest on all rows at once.
-
-    z (M, Z), x (M, D); dnll (M,), needed with grads: d loss / d (each image's term), the
-    weight over N -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
+    z (M, Z), x (M, D); dnll (M,), needed with grads: d loss / d (each image's term)
+    -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
     chunk = cfg.decode_chunk
     if chunk is None:
         chunk = 64 if cfg.decoder == "deconv" else z.shape[0]
@@ -849,10 +756,9 @@ def _skip_B(cfg, dtype):
 
 def nonlinear_step_forward(params, cfg, z, a):
     """Non-linear E2C's mean f(z, a): z (N, Z), a (N, U) -> (f (N, Z), cache).
-
-    transition_init="identity": f = z + B_init I a + g([z, a]), a fixed skip and an MLP g
-    with a small last layer, so that f starts near where the linear transitions do (the
-    skip changes where f starts, not what f can be); "small": f = g, E2C's."""
+    transition_init="identity": f = z + B_init I a + g([z, a]), g an MLP with a small last
+    layer: the skip puts f's start where the linear transitions start, and leaves what f
+    can be; "small": f = g, E2C's."""
     g, cache = mlp_forward(params, "trans", np.concatenate([z, a], axis=1),
                            len(cfg.transition_hidden) + 1)
     if cfg.transition_init == "small":
@@ -871,11 +777,9 @@ def nonlinear_step_backward(df, cache, cfg, grads):
 
 
 def nonlinear_rollout_forward(params, cfg, z, u, w):
-    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, with
-    f = z + B_init I a + g or f = g, g an MLP (`nonlinear_step_forward`).
-
-    Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W): the exact law of each sample given the
-    one before it. Shapes as in `linear_rollout_forward`."""
+    """Non-linear E2C: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, f from
+    `nonlinear_step_forward`; Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W), the exact law of
+    each sample given the one before it. Shapes as in `linear_rollout_forward`."""
     N, K, Z = u.shape[0], u.shape[1], cfg.z_dim
     Sigma = np.broadcast_to(cfg.sigma_w ** 2 * np.eye(Z, dtype=z.dtype), (N, K, Z, Z))
     means, samples, caches = [], [z], []
@@ -959,21 +863,7 @@ def _stability_matrices(cfg):
 
 def _weights(cfg, weights):
     """default_weights(cfg) with the caller's overrides, as Python floats."""
-    weight = default_weights(cfg)
-    if weights is None:
-        return weight
-    if not isinstance(weights, dict):
-        raise ValueError(f"weights: expected a dict of term -> float, got {type(weights).__name__}")
-    unknown = set(weights) - set(LOSS_TERMS)
-    if unknown:
-        raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
-    for name, value in weights.items():
-        if not (isinstance(value, (int, float, np.integer, np.floating))
-                and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"weights[{name!r}]: expected a non-negative finite float, "
-                             f"got {value!r}")
-        weight[name] = float(value)
-    return weight
+    return {**default_weights(cfg), **_check_weights(weights)}
 
 
 def _loss_terms(cfg, out, bce, weight):
@@ -1008,22 +898,21 @@ def loss(params, cfg, x, u, noise, weights=None):
 
 
 def loss_and_grads(params, cfg, x, u, noise, weights=None):
-    """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and
-    its gradient for every parameter.
+    """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and its
+    gradient for every parameter.
 
-    params from `init_params`; x (N, K+1, D) images in [0, 1]; u (N, K, U) actions;
-    noise from `sample_noise` (held fixed, so the loss is a deterministic function).
-    weights: optional overrides of `default_weights(cfg)`, e.g. {"prediction": 0.0}; the
-    tests use them to check each term alone.
+    params from `init_params`; x (N, K+1, D) images in [0, 1]; u (N, K, U) actions; noise
+    from `sample_noise` (held fixed: the loss is a deterministic function); weights:
+    overrides of `default_weights(cfg)`, e.g. {"prediction": 0.0} to check a term alone.
 
     L_upper = BCE(s_t | z_t) + sum_j BCE(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I));
     L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})), gradients into both sides;
-    L_stability = Gersh(A_t) + Gersh(B_t) ("discrete": the spectral-radius form); it covers
-    A_t alone when B_t is not square, and is zero for the nonlinear transition.
+    L_stability = Gersh(A_t) + Gersh(B_t) ("discrete": the spectral-radius form), A_t's
+    alone when B_t is not square, zero for the nonlinear transition.
 
-    -> loss (float), grads (dict with params' keys and shapes), terms (dict of floats:
-    "reconstruction", "prediction", "kl_prior", "upper", "consistency", "stability",
-    "total"; unweighted term values, "total" the weighted sum)."""
+    -> loss (float), grads (params' keys and shapes), terms (floats: "reconstruction",
+    "prediction", "kl_prior", "upper", "consistency", "stability", unweighted, and "total",
+    the weighted sum)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     weight = _weights(cfg, weights)
     out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise)
@@ -1064,80 +953,6 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
     return terms["total"], {name: grads[name].reshape(params[name].shape) for name in params}, terms
 
 
-# --- input checks ---------------------------------------------------------------
-
-def _check_config(cfg):
-    if not isinstance(cfg, Config):
-        raise ValueError(f"cfg: expected a mse2c.Config, got {type(cfg).__name__}")
-
-
-def _check_rng(rng):
-    if not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
-
-
-def _as_finite(name, value, shape, dtype, what="values", bounds=None):
-    """`value` as a finite array of `dtype` (within `bounds`, if given), or a ValueError
-    naming the argument."""
-    expected = "(" + ", ".join(str(s) for s in shape) + ")"
-    try:
-        arr = np.asarray(value)
-    except ValueError as error:                  # ragged nested lists
-        raise ValueError(f"{name}: expected an array of shape {expected}, got {error}") from None
-    if arr.ndim != len(shape) or any(not isinstance(s, str) and s != a
-                                     for s, a in zip(shape, arr.shape)):
-        raise ValueError(f"{name}: expected shape {expected}, got {arr.shape}")
-    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
-            or arr.dtype == bool):
-        raise ValueError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
-    if arr.size == 0:
-        raise ValueError(f"{name}: expected a non-empty array of shape {expected}, got {arr.shape}")
-    # Finite before the cast, and after it: a float64 value can overflow float32.
-    # min and max are NaN or infinite exactly when some entry is: two passes, not three.
-    cast = arr.astype(dtype, copy=False)
-    for candidate, where in ((arr, ""), (cast, f" as {dtype}")):
-        low, high = candidate.min(), candidate.max()
-        if not (np.isfinite(low) and np.isfinite(high)):
-            raise ValueError(f"{name}: expected finite values, got "
-                             f"{np.sum(~np.isfinite(candidate))} non-finite entries{where}")
-        if bounds is not None and not (bounds[0] <= low and high <= bounds[1]):
-            raise ValueError(f"{name}: expected {what} in [{bounds[0]}, {bounds[1]}], got "
-                             f"range [{low}, {high}]")
-        if cast is arr:
-            break
-    return cast
-
-
-def _check_inputs(params, cfg, x, u, noise):
-    """Validate everything a forward pass takes; returns x, u, noise cast to cfg.dtype."""
-    _check_config(cfg)
-    dtype = np.dtype(cfg.dtype)
-    specs = param_specs(cfg)
-    if not isinstance(params, dict) or set(params) != set(specs):
-        got = sorted(params) if isinstance(params, dict) else type(params).__name__
-        raise ValueError(f"params: expected the keys of init_params(cfg), {sorted(specs)}, "
-                         f"got {got}")
-    for name, (shape, _) in specs.items():
-        p = params[name]
-        if not isinstance(p, np.ndarray) or p.shape != shape or p.dtype != dtype:
-            got = (p.shape, p.dtype) if isinstance(p, np.ndarray) else type(p).__name__
-            raise ValueError(f"params[{name!r}]: expected an array of shape {shape} and dtype "
-                             f"{dtype}, got {got}")
-        if not np.all(np.isfinite(p)):
-            raise ValueError(f"params[{name!r}]: expected finite values, got "
-                             f"{np.sum(~np.isfinite(p))} non-finite entries")
-    K = cfg.K
-    x = _as_finite("x", x, ("N", K + 1, cfg.x_dim), dtype, "pixel values", bounds=(0, 1))
-    N = x.shape[0]
-    u = _as_finite("u", u, (N, K, cfg.u_dim), dtype)
-    if not isinstance(noise, dict) or set(noise) != {"eps", "w"}:
-        got = sorted(noise) if isinstance(noise, dict) else type(noise).__name__
-        raise ValueError(f"noise: expected a dict with keys ['eps', 'w'] (sample_noise), got {got}")
-    noise = {"eps": _as_finite("noise['eps']", noise["eps"], (N, cfg.z_dim), dtype),
-             "w": _as_finite("noise['w']", noise["w"], (N, K, cfg.z_dim), dtype)}
-    return x, u, noise
-
-
 # =============================================================================
 # 5. Gradient check
 # =============================================================================
@@ -1150,9 +965,8 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     keys: the names to check (default: all).
     -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
 
-    The error of each entry is measured against the largest gradient of its tensor, not
-    against the entry itself: an entry near zero has a relative error of order
-    round-off / h whatever the code, so entrywise ratios would test the arithmetic."""
+    Each entry's error is scaled by its tensor's largest gradient, not by itself: an entry
+    near zero has a relative error of order round-off / h whatever the code."""
     h = _as_float("h", h)
     keys = list(params) if keys is None else keys
     if isinstance(keys, str) or not set(keys) <= set(params) & set(grads):
@@ -1198,11 +1012,10 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
         p = p - lr m^ / (sqrt(v^) + eps),  m^ = m / (1 - beta1^t),  v^ = v / (1 - beta2^t).
 
     params: a dict of arrays; grads: gradients for some or all of them; state from
-    `adam_init(params)`. A parameter missing from grads is left as it is, its moments and
-    its step count t too, as PyTorch's Adam leaves a parameter whose .grad is None: a
-    parameter held still for a while (`TrainSettings.freeze_transition`) starts with
-    t = 1 when it is released, so its first steps are the size of lr, not several times it.
-    The hyper-parameters are Python floats, so float32 parameters stay float32."""
+    `adam_init(params)`. A parameter missing from grads keeps its value, moments and step
+    count t, as in PyTorch for a .grad of None: one held still (`freeze_transition`) is
+    released at t = 1, so its first steps are of size lr, not several times it.
+    Hyper-parameters are Python floats, so float32 parameters stay float32."""
     lr, eps = _as_float("lr", lr), _as_float("eps", eps)
     beta1 = _as_float("beta1", beta1, zero_ok=True)
     beta2 = _as_float("beta2", beta2, zero_ok=True)
@@ -1245,7 +1058,7 @@ SCHEDULES = ("constant", "cosine", "step")
 @dataclass(frozen=True)
 class TrainSettings:
     """The knobs of a training run, besides the model's Config and the number of steps.
-    The defaults are the ones measured to train best here (README, "Training");
+    The defaults are the ones measured to train best here (docs/training.md, "The defaults");
     `reference_settings()` gives the public code's."""
 
     batch: int = 128                    # windows of K + 1 frames per step
@@ -1254,26 +1067,15 @@ class TrainSettings:
                                         # halved after each third of the run (PCC's)
     lr_final: float = 1e-5              # where "cosine" ends
     warmup: int = 0                     # steps of linear warm-up from 0 to lr
-    weight_decay: float = 0.0           # L2 on every parameter, added to the gradient
-                                        # (the reference uses 1e-3, as PyTorch's Adam does)
+    weight_decay: float = 0.0           # L2 added to the gradient, as PyTorch's Adam (1e-3)
     clip_norm: float = 0.0              # clip the global gradient norm to this; 0: off
-    freeze_transition: int = 2000       # steps during which the transition keeps its
-                                        # starting point (z' = z + B_init a) while the
-                                        # encoder and decoder learn a map that obeys it
+    freeze_transition: int = 2000       # steps the transition keeps its start (z' = z +
+                                        # B_init a) while the encoder and decoder learn a
+                                        # map that obeys it
     eval_every: int = 1000              # steps between test-set evaluations (0: none)
 
     def __post_init__(self):
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule: expected one of {SCHEDULES}, got {self.schedule!r}")
-        object.__setattr__(self, "batch", _as_positive_int("batch", self.batch))
-        for name in ("warmup", "freeze_transition", "eval_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-                raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
-            object.__setattr__(self, name, int(value))
-        for name, zero_ok in (("lr", False), ("lr_final", False), ("weight_decay", True),
-                              ("clip_norm", True)):         # lr_final > 0: Adam needs lr > 0
-            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
+        _check_settings_fields(self)
 
 
 def reference_settings():
@@ -1364,41 +1166,20 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     data: a planar.Dataset (its train split) or a split with x (N, T+1, D), u (N, T, U),
     T >= K; rng: a numpy.random.Generator for a fresh run (it draws the parameters, every
     batch and every noise sample); state: a TrainState to resume instead (from `load`);
-    settings: TrainSettings (default: TrainSettings()); eval_data: a split (x, u) on which
-    state and next state loss are measured every settings.eval_every steps; verbose: a
-    progress line every 5 seconds; callback(state, terms): called after every step;
-    checkpoint: a path, written every `checkpoint_every` steps and at the end; info: a dict
-    saved in the checkpoint (the command line stores its command there).
+    settings: default TrainSettings(); eval_data: a split (x, u) on which state and next
+    state loss are measured every settings.eval_every steps; verbose: a progress line every
+    5 seconds; callback(state, terms): called after every step; checkpoint: a path, written
+    every `checkpoint_every` steps and at the end; info: a dict saved in the checkpoint.
 
-    Each step: a batch of windows, `loss_and_grads`, the frozen transition's gradients
-    dropped (settings.freeze_transition: Adam leaves it and its step count be), weight
-    decay, the checks, clipping, `adam_step`.
-    A step whose loss or gradient is not finite, whose gradient would overflow Adam's
-    second moment, or whose rollout covariance is not positive definite, is not applied:
-    the run stops, `state.diverged` says at which step and in which term, and
-    `state.params` are those the failing step started from, every applied update having
-    been finite. -> the TrainState."""
-    _check_config(cfg)
+    A step whose loss or gradient is not finite (or would overflow Adam's second moment),
+    or whose rollout covariance is not positive definite, is not applied: the run stops,
+    `state.diverged` says at which step and in which term, and `state.params` are those
+    the failing step started from. -> the TrainState."""
     settings = TrainSettings() if settings is None else settings
-    if not isinstance(settings, TrainSettings):
-        raise ValueError(f"settings: expected a mse2c.TrainSettings, got {type(settings).__name__}")
-    steps = _as_positive_int("steps", steps)
-    if state is None:
-        _check_rng(rng)
-        state = new_state(cfg, rng)
-    elif rng is not None or not isinstance(state, TrainState):
-        raise ValueError("state: expected a TrainState to resume (with rng=None: the state "
-                         f"carries its generator), got state={type(state).__name__}, "
-                         f"rng={type(rng).__name__}")
-    x, u = _windows(data)
-    if x.ndim != 3 or x.shape[1] < cfg.K + 1:
-        raise ValueError(f"data: expected trajectories x (N, T+1, D) with T >= K = {cfg.K}, "
-                         f"got x of shape {x.shape}")
-    _check_inputs(state.params, cfg, x[:1, :cfg.K + 1], u[:1, :cfg.K],
-                  sample_noise(cfg, 1, np.random.default_rng(0)))
-    checkpoint_every = _as_positive_int("checkpoint_every", checkpoint_every)
-    if checkpoint is not None:
-        _check_checkpointable(state.rng)
+    steps, checkpoint_every = _check_train_args(cfg, steps, rng, settings, state,
+                                                checkpoint, checkpoint_every)
+    state = new_state(cfg, rng) if state is None else state
+    x, u = _check_train_data(state.params, cfg, data)
     params, adam, run_rng = state.params, state.adam, state.rng
     first_step, started = state.step, time.perf_counter()
     last_line, since_line = started, []
@@ -1522,27 +1303,6 @@ def save(path, cfg, state, settings=None, steps=None, info=None):
         raise
 
 
-def _check_checkpointable(rng):
-    """Checkpoints store the generator's state as JSON: PCG64's (np.random.default_rng)."""
-    if not isinstance(rng.bit_generator, np.random.PCG64):
-        raise ValueError(f"rng: a checkpointed run needs a PCG64 generator "
-                         f"(numpy.random.default_rng), got {type(rng.bit_generator).__name__}")
-
-
-def _step_counts(counts, specs, step):
-    """Adam's step counts from a checkpoint's JSON: an int in [0, step] per parameter."""
-    if not isinstance(counts, dict) or set(counts) != set(specs):
-        raise ValueError("its adam_t: expected a step count for each parameter of the model, "
-                         f"got {type(counts).__name__} "
-                         + (f"with keys missing {sorted(set(specs) - set(counts))[:3]} and "
-                            f"extra {sorted(set(counts) - set(specs))[:3]}"
-                            if isinstance(counts, dict) else ""))
-    for name, t in counts.items():
-        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= step:
-            raise ValueError(f"its adam_t[{name!r}]: expected an int in [0, {step}], got {t!r}")
-    return dict(counts)
-
-
 def load(path):
     """Read a checkpoint written by `save` -> Checkpoint. The model it holds gives
     bit-identical losses, and `train(..., state=checkpoint.state)` goes on bit for bit.
@@ -1608,12 +1368,11 @@ def encode(params, cfg, x, chunk=2048):
 def predict_means(params, cfg, z, u, hold=True):
     """The transition's mean rollout from z (N, Z) under actions u (N, J, U) -> (N, J, Z).
 
-    hold=True: A_t, B_t, o_t evaluated once at z and held for every step, as ms-E2C's own
-    rollout (2) does; hold=False: re-evaluated at each predicted mean, as a controller
-    would use the model. The global and nonlinear transitions give the same either way.
-    A rollout that runs away overflows quietly to inf or nan; `_nll` scores it inf."""
+    hold=True: A_t, B_t, o_t evaluated once at z and held, as ms-E2C's rollout (2) does;
+    hold=False: re-evaluated at each predicted mean, as a controller uses the model (the
+    same for global and nonlinear). A runaway overflows quietly; `_nll` scores it inf."""
     means = []
-    with np.errstate(invalid="ignore", over="ignore"):      # a runaway scores inf in _nll
+    with np.errstate(invalid="ignore", over="ignore"):
         if cfg.transition != "nonlinear":
             A, B, o, _ = transition_forward(params, cfg, z)
         for j in range(u.shape[1]):
@@ -1683,8 +1442,7 @@ def _quick_eval(params, cfg, data, n=300):
     """State and next state loss on the first n test trajectories, for the curves."""
     x, u = _windows(data)
     metrics = evaluate(params, cfg, SimpleNamespace(x=x[:n], u=u[:n]), horizon=1)
-    return {"state_loss": metrics["state_loss"]["mean"],
-            "next_state_loss": metrics["next_state_loss"]["mean"]}
+    return {name: metrics[name]["mean"] for name in ("state_loss", "next_state_loss")}
 
 
 def latent_map(params, cfg):
@@ -1697,14 +1455,13 @@ def latent_map(params, cfg):
 
 def map_quality(pos, mu):
     """How well a 2-D latent map shows the world: two numbers in [0, 1], 1 at best.
+    pos (M, 2) int valid positions, mu (M, 2) -> {"unfolded": float, "affine_r2": float}.
 
-    "unfolded": of the grid's unit triangles (p, p + (1, 0), p + (0, 1)) whose corners are
-    all valid, the share that keeps the majority's orientation in the latent space (a fold
-    or a tear flips the triangles on one side of it). "affine_r2": the share of the
-    positions' variance that the best affine map from mu explains (1 when the map is an
-    affine image of the grid: the true dynamics are translations, which a linear latent
-    model can only carry on such a map).
-    pos (M, 2) int valid positions, mu (M, 2) -> {"unfolded": float, "affine_r2": float}."""
+    "unfolded": of the grid's unit triangles (p, p + (1, 0), p + (0, 1)) with all corners
+    valid, the share keeping the majority's orientation in latent space (a fold or a tear
+    flips those on one side of it). "affine_r2": the share of the positions' variance that
+    the best affine map from mu explains; 1 on an affine image of the grid, the only map on
+    which a linear latent model can carry the true dynamics, translations."""
     pos, mu = np.asarray(pos), np.asarray(mu, dtype=np.float64)
     if mu.ndim != 2 or mu.shape != (len(pos), 2):
         raise ValueError(f"mu: expected shape ({len(pos)}, 2), a 2-D latent per position, "
@@ -1725,1226 +1482,227 @@ def map_quality(pos, mu):
 
 
 # =============================================================================
-# 9. Control
+# 9. Argument checks
 # =============================================================================
 #
-# What E2C is for: planning in the learned latent space. Receding-horizon iLQR (Li and
-# Todorov, 2004) with the model's transition: encode the goal image once; at every
-# environment step encode the current image, plan `horizon` actions against
-#
-#     J = sum_{t=1..T} (z_t - r_t)^T Q (z_t - r_t) + sum_{t=0..T-1} a_t^T R a_t,
-#
-# execute the first action, and plan again from the next image. The reference r_t is the
-# encoded goal at every t (plain iLQR, the protocol's planner), or, with a roadmap, the next
-# T nodes of the shortest route through the moves the data showed, then the goal (see
-# `Roadmap`). The linearisation is the model's own: A_t, B_t for the locally-linear and
-# global transitions (as E2C's controller uses them), the Jacobians of f for the non-linear
-# one. Actions are clamped to the box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not
-# solved as a box QP.
-
-@dataclass(frozen=True)
-class ControlSettings:
-    """iLQR and the task protocol: PCC's on Planar (REFERENCE.md, section 4)."""
-
-    horizon: int = 10                   # T, actions per plan
-    iterations: int = 4                 # iLQR iterations per plan
-    Q: float = 10.0                     # state cost weight, Q = 10 I
-    R: float = 1.0                      # action cost weight, R = 1 I
-    random_plans: int = 4               # initial plans drawn uniform in the box, besides
-                                        # the previous plan shifted, zero, and the 4 extremes
-    steps: int = 40                     # environment steps per task
-    goal_radius: float = 2.0            # "in the goal": within this distance, in pixels
-
-    def __post_init__(self):
-        for name in ("horizon", "iterations", "steps"):
-            object.__setattr__(self, name, _as_positive_int(name, getattr(self, name)))
-        if isinstance(self.random_plans, bool) or not isinstance(self.random_plans, int) \
-                or self.random_plans < 0:
-            raise ValueError(f"random_plans: expected a non-negative int, got {self.random_plans!r}")
-        for name, zero_ok in (("Q", False), ("R", False), ("goal_radius", True)):
-            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
-
-
-# The roadmap planner tracks a route of observed moves, each one whole action. A larger R
-# shortens them, and near a wall the shortened move can be blocked where the full one is
-# not: with the exact model, the agent stuck at a corner at R = 1, and on one data set of
-# the test at R = 0.1; at 0.01 the moves come out whole.
-ROADMAP_SETTINGS = ControlSettings(R=0.01)
-
-
-def latent_step(params, cfg, z, a):
-    """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
-    F_z (P, Z, Z), F_a (P, Z, U). locally_linear, global: z' = A_t z + B_t a + o_t with
-    F_z = A_t, F_a = B_t, A_t, B_t, o_t at z; nonlinear: z' = f(z, a) and its Jacobians,
-    one backward pass of f per output."""
-    if cfg.transition != "nonlinear":
-        A, B, o, _ = transition_forward(params, cfg, z)
-        return _matvec(A, z) + _matvec(B, a) + o, A, B
-    out, cache = nonlinear_step_forward(params, cfg, z, a)
-    Fz, Fa = [], []
-    for i in range(cfg.z_dim):
-        unit = np.zeros_like(out)
-        unit[:, i] = 1.0
-        dz, da = nonlinear_step_backward(unit, cache, cfg, {})          # d f_i / d z, d a
-        Fz.append(dz)
-        Fa.append(da)
-    return out, np.stack(Fz, axis=1), np.stack(Fa, axis=1)
-
-
-def _plan_cost(z, a, goal, settings):
-    """J of each plan: z (P, T+1, Z) from z_0, a (P, T, U), goal (Z,) or the reference
-    path r_1..r_T (T, Z) -> (P,)."""
-    d = z[:, 1:] - goal
-    return settings.Q * np.sum(d * d, axis=(1, 2)) + settings.R * np.sum(a * a, axis=(1, 2))
-
-
-def _rollout(step, z0, a, bound, k=None, K=None, z_ref=None, alpha=1.0):
-    """Run the plans a (P, T, U) from z0 (P, Z); with the gains k (P, T, U), K (P, T, U, Z)
-    of a backward pass, a_t + alpha k_t + K_t (z_t - z_ref_t) instead. Actions are clamped
-    to [-bound, bound]. -> z (P, T+1, Z), a (P, T, U), F_z (P, T, Z, Z), F_a (P, T, Z, U)."""
-    z, actions, Fz, Fa = [z0], [], [], []
-    for t in range(a.shape[1]):
-        at = a[:, t] if k is None else a[:, t] + alpha * k[:, t] + _matvec(K[:, t], z[-1] - z_ref[:, t])
-        at = np.clip(at, -bound, bound)
-        nxt, fz, fa = step(z[-1], at)
-        z.append(nxt)
-        actions.append(at)
-        Fz.append(fz)
-        Fa.append(fa)
-    return (np.stack(z, axis=1), np.stack(actions, axis=1), np.stack(Fz, axis=1),
-            np.stack(Fa, axis=1))
-
-
-def ilqr_backward(z, a, Fz, Fa, goal, settings):
-    """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
-    plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
-    (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I.
-    -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
-    a gain, not the horizon)."""
-    P, T, U = a.shape
-    Z = z.shape[-1]
-    r = np.broadcast_to(goal, (T, Z))                                   # r_1..r_T
-    eye_z, eye_u = np.eye(Z), np.eye(U)
-    Vx = 2 * settings.Q * (z[:, T] - r[T - 1])                          # (P, Z)
-    Vxx = np.broadcast_to(2 * settings.Q * eye_z, (P, Z, Z))
-    k, K = np.zeros((P, T, U)), np.zeros((P, T, U, Z))
-    for t in reversed(range(T)):
-        fz, fa = Fz[:, t], Fa[:, t]
-        fzT, faT = np.swapaxes(fz, 1, 2), np.swapaxes(fa, 1, 2)
-        Qx, Qu = _matvec(fzT, Vx), 2 * settings.R * a[:, t] + _matvec(faT, Vx)
-        Qxx, Qux = fzT @ Vxx @ fz, faT @ Vxx @ fz
-        Quu = 2 * settings.R * eye_u + faT @ Vxx @ fa + 1e-6 * eye_u
-        k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
-        K[:, t] = -np.linalg.solve(Quu, Qux)
-        KT, QuxT = np.swapaxes(K[:, t], 1, 2), np.swapaxes(Qux, 1, 2)
-        Vx = Qx + _matvec(KT, _matvec(Quu, k[:, t])) + _matvec(KT, Qu) + _matvec(QuxT, k[:, t])
-        Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + QuxT @ K[:, t]
-        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
-        if t > 0:                                                       # the cost of z_t
-            Vx = Vx + 2 * settings.Q * (z[:, t] - r[t - 1])
-            Vxx = Vxx + 2 * settings.Q * eye_z
-    return k, K
-
-
-LINE_SEARCH = (1.0, 0.5, 0.25, 0.125)
-
-
-def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND):
-    """iLQR from z0 (Z,) towards goal (Z,), or along a reference path (T, Z), from each
-    initial plan (P, T, U) at once.
-
-    step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: the
-    backward pass (`ilqr_backward`), then forward passes with the step sizes LINE_SEARCH,
-    all from the same plan, keeping, plan by plan, the one with the lowest J if it is lower
-    than before. A plan that runs away costs inf. -> the best plan a (T, U), its latent
-    path z (T+1, Z), its J (inf if every plan ran away)."""
-    settings = ControlSettings() if settings is None else settings
-    T = plans.shape[1]
-    z, a, Fz, Fa = _rollout(step, np.repeat(z0[None], len(plans), axis=0), plans, bound)
-    cost = _finite(_plan_cost(z, a, goal, settings))
-    for _ in range(settings.iterations):
-        k, K = ilqr_backward(z, a, Fz, Fa, goal, settings)
-        base = tuple(x.copy() for x in (z, a))                  # every step size from here
-        for alpha in LINE_SEARCH:
-            trial = _rollout(step, base[0][:, 0], base[1], bound, k, K, base[0][:, :T], alpha)
-            trial_cost = _finite(_plan_cost(trial[0], trial[1], goal, settings))
-            better = trial_cost < cost                              # the best so far, per plan
-            for mine, theirs in zip((z, a, Fz, Fa), trial):
-                mine[better] = theirs[better]
-            cost = np.where(better, trial_cost, cost)
-    best = int(np.argmin(cost))
-    return a[best], z[best], float(cost[best])
-
-
-def _finite(cost):
-    """A plan whose rollout ran away (inf or nan) costs inf, so that it never wins."""
-    return np.where(np.isfinite(cost), cost, np.inf)
-
-
-def _initial_plans(previous, settings, rng, bound=planar.ACTION_BOUND):
-    """The plans iLQR starts from: the previous plan shifted by a step, zero, the four
-    extreme constant actions (+-bound, +-bound), and random ones in the box. -> (P, T, U)."""
-    T, U = previous.shape
-    shifted = np.concatenate([previous[1:], previous[-1:]])
-    corners = [np.full((T, U), [sx, sy]) * bound for sx in (-1, 1) for sy in (-1, 1)]
-    random = rng.uniform(-bound, bound, (settings.random_plans, T, U))
-    return np.concatenate([shifted[None], np.zeros((1, T, U)), np.stack(corners), random])
-
-
-# --- the roadmap ---------------------------------------------------------------
-#
-# A quadratic cost pulls the plan straight at the goal, and in a latent space that copies
-# the world a straight line runs into the walls: the model has never seen a blocked move
-# (the data hold valid moves only), so no cost it defines knows where the walls are. The
-# data do know which moves exist. The roadmap places them in the latent space: one node per
-# distinct training image at its encoded mean, one edge per transition the data showed
-# (as in semi-parametric topological memory, Savinov et al. 2018). The route is then the
-# fewest observed moves to the goal's node, and iLQR tracks its next T nodes with the
-# learned transition. The route comes from the data, not from the model: what the model
-# adds is the space the nodes sit in (where the agent and the goal are) and the actions
-# that make each move.
-
-@dataclass(frozen=True)
-class Roadmap:
-    """The moves of the training data in a latent space.
-
-    nodes (M, Z): the encoded means of the M distinct training images.
-    moves (M, M) bool: True where the data go from image i to image j in one step (i != j).
-    """
-
-    nodes: np.ndarray
-    moves: np.ndarray
-
-
-def latent_roadmap(params, cfg, x):
-    """The roadmap of the training trajectories x (N, T+1, D) in the model's latent space:
-    images are told apart by their bytes, so a position seen twice is one node."""
-    N, T1, D = x.shape
-    frames = np.ascontiguousarray(x.reshape(N * T1, D))
-    keys = frames.view(np.dtype((np.void, D * frames.itemsize)))[:, 0]   # one per image
-    _, first, index = np.unique(keys, return_index=True, return_inverse=True)
-    index = index.reshape(N, T1)
-    moves = np.zeros((len(first), len(first)), bool)
-    moves[index[:, :-1].ravel(), index[:, 1:].ravel()] = True
-    np.fill_diagonal(moves, False)                        # a move that stays leads nowhere
-    return Roadmap(encode(params, cfg, frames[first])[0].astype(np.float64), moves)
-
-
-def _nearest(roadmap, z):
-    """The node nearest to z (Z,) in the latent space."""
-    return int(np.argmin(np.sum((roadmap.nodes - z) ** 2, axis=1)))
-
-
-def moves_to(roadmap, goal):
-    """The fewest observed moves from every node to node `goal`, by breadth-first search
-    backwards from it. -> (M,) float, inf where no route leads there."""
-    hops = np.full(len(roadmap.nodes), np.inf)
-    frontier = np.zeros(len(hops), bool)
-    frontier[goal], hops[goal], n = True, 0.0, 0
-    while frontier.any():
-        n += 1
-        frontier = roadmap.moves[:, frontier].any(axis=1) & np.isinf(hops)
-        hops[frontier] = n
-    return hops
-
-
-def route(roadmap, hops, node, T):
-    """Up to T nodes after `node` down the hop counts `hops` (from `moves_to`): fewer when
-    the goal comes sooner, none when no route leads there. Of the successors one move
-    nearer the goal, the nearest in the latent space: a move at the edge of the action box
-    asks iLQR for a clamped action, and one that comes out short can be blocked by a wall.
-    -> list of node indices."""
-    path = []
-    while len(path) < T and 0 < hops[node] < np.inf:
-        successors = np.flatnonzero(roadmap.moves[node])
-        nearer = successors[hops[successors] == hops[successors].min()]
-        step = np.sum((roadmap.nodes[nearer] - roadmap.nodes[node]) ** 2, axis=1)
-        node = int(nearer[np.argmin(step)])
-        path.append(node)
-    return path
-
-
-def control_tasks(n, rng):
-    """n tasks of the protocol: start uniform in [3, 7]^2, goal one of (37, 37), (37, 3),
-    (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
-    draws = rng.integers([3, 3, 0], [8, 8, 3], size=(n, 3))        # task by task: the first
-    goals = np.array([(37, 37), (37, 3), (3, 37)])[draws[:, 2]]    # k tasks of any n agree
-    return draws[:, :2], goals
-
-
-def _score(path, goal, settings):
-    """The protocol's numbers of one episode: path (steps+1, 2) positions from the start."""
-    distance = np.linalg.norm(path[1:] - goal, axis=1)
-    return {"score": float(np.mean(distance <= settings.goal_radius)),
-            "final_distance": float(distance[-1]),
-            "ends_in_goal": bool(distance[-1] <= settings.goal_radius)}
-
-
-def control_episode(params, cfg, start, goal, rng, settings=None, roadmap=None):
-    """One task: receding-horizon iLQR from the image of `start` to the image of `goal`;
-    with a `Roadmap`, along its route (the reference r_t: the route's next nodes, then the
-    goal). -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent"
-    (steps+1, Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent
-    path."""
-    settings = ControlSettings() if settings is None else settings
-
-    def encoded(p):                                    # the mean of the image at p, (Z,)
-        return encode(params, cfg, planar.render(p, cfg.dtype).reshape(1, -1))[0][0]
-
-    def step(z, a):                                    # the model, in its own dtype
-        return latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))
-
-    z_goal = encoded(goal).astype(np.float64)
-    if roadmap is not None:
-        hops = moves_to(roadmap, _nearest(roadmap, z_goal))
-    T = settings.horizon
-    plan, pos, path, latent, first = np.zeros((T, cfg.u_dim)), start, [start], [], None
-    for _ in range(settings.steps):
-        z = encoded(pos).astype(np.float64)
-        reference = z_goal
-        if roadmap is not None:
-            ahead = roadmap.nodes[route(roadmap, hops, _nearest(roadmap, z), T)]
-            reference = np.concatenate([ahead, np.repeat(z_goal[None], T - len(ahead), axis=0)])
-        with np.errstate(over="ignore", invalid="ignore"):
-            plan, planned, cost = ilqr(step, z, reference, _initial_plans(plan, settings, rng),
-                                       settings)
-        if not np.isfinite(cost):                      # every plan ran away: stand still
-            plan = np.zeros_like(plan)
-        first = planned if first is None else first
-        pos, _ = planar.step(pos, np.clip(plan[0], -planar.ACTION_BOUND, planar.ACTION_BOUND))
-        path.append(pos)
-        latent.append(z)
-    latent.append(encoded(pos))
-    path = np.array(path)
-    return {**_score(path, goal, settings), "path": path, "latent": np.array(latent),
-            "plan": first}
-
-
-def oracle_episode(start, goal, settings=None):
-    """The ceiling: the fewest moves on the true grid into the goal's disc, then onto the
-    goal (`planar.shortest_path` with the goal radius), one move per step, then standing
-    there. -> the protocol's numbers and "path"."""
-    settings = ControlSettings() if settings is None else settings
-    route = planar.shortest_path(start, goal, radius=settings.goal_radius)
-    path = np.concatenate([route, np.repeat(route[-1:], max(0, settings.steps + 1 - len(route)), axis=0)])
-    path = path[:settings.steps + 1]
-    return {**_score(path, goal, settings), "path": path}
-
-
-def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0, roadmap=None):
-    """The protocol for one model: n_tasks tasks drawn from `seed` (the same for every
-    model), iLQR (with a `Roadmap`, along its routes) against the oracle on each. Settings
-    default to ControlSettings(), with a roadmap to ROADMAP_SETTINGS. -> {"model": {"score",
-    "final_distance", "ends_in_goal"}: mean over tasks, "oracle": the same, "episodes": the
-    first `keep` episodes with their paths}."""
-    if settings is None:
-        settings = ControlSettings() if roadmap is None else ROADMAP_SETTINGS
-    starts, goals = control_tasks(n_tasks, np.random.default_rng(seed))
-    rng = np.random.default_rng(seed + 1)
-    model = [control_episode(params, cfg, s, g, rng, settings, roadmap)
-             for s, g in zip(starts, goals)]
-    oracle = [oracle_episode(s, g, settings) for s, g in zip(starts, goals)]
-    def mean(episodes):
-        return {key: float(np.mean([e[key] for e in episodes]))
-                for key in ("score", "final_distance", "ends_in_goal")}
-
-    return {"model": mean(model), "oracle": mean(oracle), "episodes": model[:keep],
-            "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
-
-
-def exact_planar_model():
-    """A Global E2C set by hand to be exact on Planar: what a perfect model gives a planner.
-
-    The encoder reads the agent's centroid off the image (a linear map once the obstacles
-    are subtracted; the ReLU passes it, as x, y > 0): mu = 0.15 (x, y), variance e^-8. The
-    transition z' = z + 0.15 a is then true for every unblocked move of an integer action.
-    -> params, cfg (float64)."""
-    cfg = Config(K=1, transition="global", encoder_hidden=(2,), dtype="float64")
-    params = init_params(cfg, np.random.default_rng(0))    # the decoder stays random
-    ys, xs = np.divmod(np.arange(planar.PIXELS), planar.IMAGE_SIZE)
-    W = np.stack([xs, ys], axis=1) / 9.0                   # the agent's 9 pixels -> (x, y)
-    params["enc.0.W"] = W
-    params["enc.0.b"] = -(planar.obstacle_image().reshape(-1) @ W)
-    params["enc.1.W"] = np.array([[cfg.B_init, 0, 0, 0], [0, cfg.B_init, 0, 0]])
-    params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
-    return params, cfg
-
-
-# --- curvature ---------------------------------------------------------------------
-
-def transition_jacobians(params, cfg, z, a):
-    """The exact Jacobians of the one-step mean f(z, a) (for locally_linear, of
-    A(z) z + B(z) a + o(z), through the network that makes A, B, o): z (P, Z), a (P, U) ->
-    f (P, Z), J_z (P, Z, Z), J_a (P, Z, U)."""
-    if cfg.transition != "locally_linear":
-        return latent_step(params, cfg, z, a)          # linear in z (global) or f's
-    A, B, o, cache = transition_forward(params, cfg, z)
-    f = _matvec(A, z) + _matvec(B, a) + o
-    rows = []
-    for i in range(cfg.z_dim):
-        unit = np.zeros_like(f)
-        unit[:, i] = 1.0
-        through = transition_backward(_outer(unit, z), _outer(unit, a), unit, cache, cfg, {})
-        rows.append(A[:, i] + through)                 # d f_i / dz: A's row, and A, B, o's
-    return f, np.stack(rows, axis=1), B                # dependence on z
-
-
-def curvature(params, cfg, rng, relative_step=0.05, samples=4):
-    """How far the one-step mean map is from linear, on the encoded valid Planar states.
-
-    "taylor_error": PCC's local curvature made scale-free, E ||f(z + dz, a + da) - f(z, a)
-    - J_z dz - J_a da||^2 / E ||J_z dz + J_a da||^2, with dz ~ N(0, (s relative_step)^2 I),
-    s the RMS spread of the encoded states, da ~ N(0, (3 relative_step)^2 I), a uniform in
-    the action box: 0 for a linear map. "A_spread": the RMS distance of A_t from its mean
-    over the states, relative to the mean's norm: 0 when the dynamics are the same
-    everywhere. -> {"taylor_error": float, "A_spread": float}."""
-    pos, mu = latent_map(params, cfg)
-    z = np.repeat(mu.astype(np.float64), samples, axis=0)
-    a = rng.uniform(-planar.ACTION_BOUND, planar.ACTION_BOUND, (len(z), cfg.u_dim))
-    p64 = {k: v.astype(np.float64) for k, v in params.items()}
-    cfg64 = dataclasses.replace(cfg, dtype="float64")
-    spread = np.sqrt(np.mean(np.sum((mu - mu.mean(axis=0)) ** 2, axis=1)))
-    dz = rng.standard_normal(z.shape) * spread * relative_step
-    da = rng.standard_normal(a.shape) * planar.ACTION_BOUND * relative_step
-    f, Jz, Ja = transition_jacobians(p64, cfg64, z, a)
-    f_moved = transition_jacobians(p64, cfg64, z + dz, a + da)[0]
-    linear = _matvec(Jz, dz) + _matvec(Ja, da)
-    error = np.sum((f_moved - f - linear) ** 2, axis=1)
-    result = {"taylor_error": float(np.mean(error) / np.mean(np.sum(linear ** 2, axis=1)))}
-    if cfg.transition == "nonlinear":
-        result["A_spread"] = None
-    else:
-        A = transition_forward(p64, cfg64, mu.astype(np.float64))[0]
-        mean_A = A.mean(axis=0)
-        result["A_spread"] = float(np.sqrt(np.mean(np.sum((A - mean_A) ** 2, axis=(1, 2))))
-                                   / np.linalg.norm(mean_A))
-    return result
-
-
-# =============================================================================
-# 10. Command line
-# =============================================================================
-#
-# python mse2c.py            the main job: E2C and ms-E2C(5) on Planar, in about 8 minutes
-# python mse2c.py train ...  one model; evaluate CHECKPOINT; table1 ...; bench
-#
-# A command that trains several models runs each as a process of `python mse2c.py train`:
-# table1 two at a time with one BLAS thread each, the main job one after the other with
-# both (README, "Speed of a whole run"). Every folder they write holds the command that
-# made it.
-
-DATA_N, DATA_T, DATA_SEED = 4000, 10, 0     # one Planar data set serves every method
-MAIN_STEPS = 8000                           # per model in the main job
-TABLE1_ROWS = (                             # name, Config overrides; the paper's Table 1
-    ("Non-linear E2C", dict(K=1, transition="nonlinear", stability="none")),
-    ("Global E2C", dict(K=1, transition="global", stability="none",
-                        lambda_consistency=LAMBDA_CONSISTENCY_GLOBAL)),
-    ("E2C", dict(K=1, stability="none")),
-    ("ms-E2C(3)", dict(K=3)),               # stability "discrete", the Config default
-    ("ms-E2C(5)", dict(K=5)),
-    ("ms-E2C(7)", dict(K=7)),
-)
-PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)), "Global E2C": ((7.6, 5.7), (10.6, 5.2)),
-                "E2C": ((7.6, 2.3), (10.1, 2.7)), "ms-E2C(3)": ((7.3, 1.7), (8.7, 1.9)),
-                "ms-E2C(5)": ((7.6, 2.1), (7.5, 1.6)), "ms-E2C(7)": ((7.7, 2.0), (6.3, 0.9))}
-ABLATION_ROWS = tuple((f"ms-E2C(7), {kind}", dict(K=7, stability=kind)) for kind in ("gershgorin", "none"))
-
-
-def load_planar(n=DATA_N, seed=DATA_SEED, cache_dir="data"):
-    """The Planar data set every command uses: n trajectories of DATA_T steps, 75 % train."""
-    return planar.load_dataset(n, DATA_T, seed, cache_dir=cache_dir)
-
-
-def _slug(name):
-    """A folder name for a method: "ms-E2C(7), none" -> "ms-e2c-7-none"."""
-    return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
-
-
-def _model_metrics(checkpoint, data):
-    """Everything reported of a trained model: evaluate() on the test split, the latent
-    map's quality, and how the run ended."""
-    cfg, state = checkpoint.cfg, checkpoint.state
-    metrics = evaluate(state.params, cfg, data.test)
-    pos, mu = latent_map(state.params, cfg)
-    metrics.update(map_quality(pos, mu) if cfg.z_dim == 2 else {})
-    metrics.update(steps=state.step, planned_steps=checkpoint.steps, diverged=state.diverged)
-    return metrics
-
-
-def _write_json(path, value):
-    """JSON with a trailing newline, written atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(value, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
-def _config_from_args(args):
-    return Config(K=args.K, transition=args.transition, A_form=args.A_form,
-                  decoder=args.decoder, stability=args.stability, dtype=args.dtype,
-                  lambda_consistency=args.lambda_consistency,
-                  lambda_stability=args.lambda_stability, transition_init=args.transition_init,
-                  B_init=args.B_init, sigma_w=args.sigma_w)
-
-
-def _settings_from_args(args):
-    if args.reference:
-        return reference_settings()
-    return TrainSettings(batch=args.batch, lr=args.lr, schedule=args.schedule,
-                         lr_final=args.lr_final, warmup=args.warmup,
-                         weight_decay=args.weight_decay, clip_norm=args.clip_norm,
-                         freeze_transition=args.freeze_transition)
-
-
-def command_train(args, argv):
-    """Train one model into args.out: checkpoint.npz, metrics.json, command.txt."""
-    out = Path(args.out)
-    path = out / "checkpoint.npz"
-    if args.resume and path.exists():
-        ckpt = load(path)
-        cfg, settings, steps, state = ckpt.cfg, ckpt.settings, ckpt.steps, ckpt.state
-        info = ckpt.info
-        args.data_n, args.data_seed = info["data_n"], info["data_seed"]   # its own data
-        if not args.quiet:
-            print(f"resuming {path} at step {state.step} of {steps}", flush=True)
-    else:
-        cfg, settings, steps, state = _config_from_args(args), _settings_from_args(args), args.steps, None
-        info = {"command": "python mse2c.py " + " ".join(argv), "seed": args.seed,
-                "data_n": args.data_n, "data_seed": args.data_seed, "cores": os.cpu_count()}
-    data = load_planar(args.data_n, args.data_seed, args.data_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "command.txt").write_text(info["command"] + "\n")
-    started = time.perf_counter()
-    if state is None or (state.step < steps and state.diverged is None):
-        state = train(cfg, data, steps, None if state else np.random.default_rng(args.seed),
-                      settings, state=state, eval_data=data.test, verbose=not args.quiet,
-                      checkpoint=path, info=info)
-        info["seconds"] = info.get("seconds", 0.0) + time.perf_counter() - started
-        save(path, cfg, state, settings, steps, info)
-    metrics = _model_metrics(load(path), data)
-    metrics["seconds"] = info.get("seconds")
-    _write_json(out / "metrics.json", metrics)
-    if not args.quiet:
-        print(_metrics_line(metrics))
-    return metrics
-
-
-def _metrics_line(metrics):
-    s, n = metrics["state_loss"], metrics["next_state_loss"]
-    line = (f"state loss {s['mean']:.2f} ± {s['std']:.2f}   next state loss "
-            f"{n['mean']:.2f} ± {n['std']:.2f}")
-    if "unfolded" in metrics:
-        line += f"   map: unfolded {metrics['unfolded']:.3f}, affine R² {metrics['affine_r2']:.3f}"
-    if metrics.get("diverged"):
-        line += f"   DIVERGED at {metrics['diverged']}"
-    return line
-
-
-def command_evaluate(args):
-    """Evaluate a checkpoint on the test split of the data it was trained on."""
-    ckpt = load(args.checkpoint)
-    data = load_planar(ckpt.info.get("data_n", DATA_N), ckpt.info.get("data_seed", DATA_SEED),
-                       args.data_dir)
-    metrics = _model_metrics(ckpt, data)
-    print(json.dumps(metrics, indent=1) if args.json else _metrics_line(metrics))
-    return metrics
-
-
-def command_control(args):
-    """Run the control protocol on a checkpoint with both planners (iLQR, and iLQR along the
-    roadmap of its training data), beside the oracle on the same tasks."""
-    ckpt = load(args.checkpoint)
-    params, cfg = ckpt.state.params, ckpt.cfg
-    data = load_planar(ckpt.info.get("data_n", DATA_N), ckpt.info.get("data_seed", DATA_SEED),
-                       args.data_dir)                  # its own data; a saved model: ours
-    analysis = _control_analysis(params, cfg, data, args.tasks, seed=args.seed)
-    report = {"model": analysis["control"], "roadmap": analysis["roadmap"],
-              "oracle": analysis["oracle"], "tasks": analysis["tasks"],
-              "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
-    if args.json:
-        print(json.dumps(report, indent=1))
-    else:
-        for who, name in (("model", "iLQR"), ("roadmap", "roadmap + iLQR"), ("oracle", "oracle")):
-            r = report[who]
-            print(f"{name:>14}: score {r['score']:.3f}, final distance {r['final_distance']:.2f}, "
-                  f"ends in the goal {r['ends_in_goal']:.2f}  ({args.tasks} tasks)")
-        c = report["curvature"]
-        print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
-              + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
-    if args.figure:
-        _figure_control({"model": [ckpt]}, Path(args.figure), data, methods=("model",))
-    return report
-
-
-def _train_argv(overrides, seed, steps, out, settings_args=()):
-    """The `python mse2c.py train` arguments of one model."""
-    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
-    for key, value in overrides.items():
-        argv += ["--" + key.replace("_", "-"), str(value)]
-    return argv + list(settings_args)
-
-
-def _run_parallel(runs, jobs, stream=sys.stdout):
-    """Run `python mse2c.py train` for each (name, folder, argv) in runs, `jobs` processes
-    at a time, sharing the cores' BLAS threads, each with its progress in <folder>/train.log; a run
-    already complete in its folder only reloads (train --resume). Every 30 seconds, a line
-    with each running model's last progress (of this run: the log may hold earlier ones).
-    Raises if a run fails."""
-    threads = str(max(1, (os.cpu_count() or 1) // jobs))     # the cores, shared out
-    env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
-               MKL_NUM_THREADS=threads)
-    pending, running, started, last = list(runs), {}, time.perf_counter(), 0.0
+# Bad input raises a ValueError that names the argument, what was expected and what was
+# given. The checks live here, apart, so that the maths above reads without them.
+
+def _check_config_fields(cfg):
+    """Config's fields, each checked and cast (ints to int, floats to Python floats);
+    lambda_consistency=None resolved to its default for K."""
+    for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS),
+                          ("encoder", ENCODERS), ("decoder", DECODERS),
+                          ("stability", STABILITIES), ("dtype", DTYPES),
+                          ("transition_init", TRANSITION_INITS)):
+        value = getattr(cfg, name)
+        if value not in allowed:
+            raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
+    for name in ("K", "z_dim", "u_dim", "x_dim"):
+        object.__setattr__(cfg, name, _as_positive_int(name, getattr(cfg, name)))
+    if cfg.decode_chunk is not None:                   # None: see decoder_nll
+        object.__setattr__(cfg, "decode_chunk",
+                           _as_positive_int("decode_chunk", cfg.decode_chunk, " or None"))
+    for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
+                 "conv_channels", "deconv_channels"):
+        value = getattr(cfg, name)
+        if not (isinstance(value, (tuple, list)) and all(
+                isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
+                for v in value)):
+            raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
+        object.__setattr__(cfg, name, tuple(int(v) for v in value))
+    if cfg.lambda_consistency is None:
+        object.__setattr__(cfg, "lambda_consistency",
+                           LAMBDA_CONSISTENCY_K1 if cfg.K == 1 else LAMBDA_CONSISTENCY)
+    for name, zero_ok in (("sigma_w", False), ("gersh_eps", False), ("B_init", True),
+                          ("lambda_consistency", True), ("lambda_stability", True)):
+        object.__setattr__(cfg, name, _as_float(name, getattr(cfg, name), zero_ok))
+    for name, needed in (("transition_hidden", cfg.transition != "global"),
+                         ("conv_channels", cfg.encoder == "conv"),
+                         ("deconv_channels", cfg.decoder == "deconv")):
+        if needed and not getattr(cfg, name):
+            raise ValueError(f"{name}: expected at least one width for "
+                             f"transition={cfg.transition!r}, encoder={cfg.encoder!r}, "
+                             f"decoder={cfg.decoder!r}, got ()")
+    if cfg.A_form != "full" and cfg.transition != "locally_linear":
+        raise ValueError(f"A_form: {cfg.A_form!r} applies to transition='locally_linear' "
+                         f"only, got transition={cfg.transition!r}")
+    if cfg.encoder == "conv":
+        _map_side(cfg.x_dim, len(cfg.conv_channels), "encoder='conv'")
+    if cfg.decoder == "deconv":
+        _map_side(cfg.x_dim, len(cfg.deconv_channels), "decoder='deconv'")
+
+
+def _check_settings_fields(settings):
+    """TrainSettings' fields, each checked and cast."""
+    if settings.schedule not in SCHEDULES:
+        raise ValueError(f"schedule: expected one of {SCHEDULES}, got {settings.schedule!r}")
+    object.__setattr__(settings, "batch", _as_positive_int("batch", settings.batch))
+    for name in ("warmup", "freeze_transition", "eval_every"):
+        value = getattr(settings, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
+        object.__setattr__(settings, name, int(value))
+    for name, zero_ok in (("lr", False), ("lr_final", False), ("weight_decay", True),
+                          ("clip_norm", True)):         # lr_final > 0: Adam needs lr > 0
+        object.__setattr__(settings, name, _as_float(name, getattr(settings, name), zero_ok))
+
+
+def _as_positive_int(name, value, or_else=""):
+    """value as a Python int >= 1, or a ValueError naming the field."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}: expected a positive int{or_else}, got {value!r}")
+    return int(value)
+
+
+def _as_float(name, value, zero_ok=False):
+    """A positive (or, with zero_ok, non-negative) finite float as a Python float: a NumPy
+    float64 scalar would promote float32 arrays, a Python float does not."""
+    if not (isinstance(value, (float, np.floating)) and math.isfinite(value)
+            and (value >= 0.0 if zero_ok else value > 0.0)):
+        raise ValueError(f"{name}: expected a {'non-negative' if zero_ok else 'positive'} "
+                         f"finite float, got {value!r}")
+    return float(value)
+
+
+def _check_config(cfg):
+    if not isinstance(cfg, Config):
+        raise ValueError(f"cfg: expected a mse2c.Config, got {type(cfg).__name__}")
+
+
+def _check_rng(rng):
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+
+
+def _as_finite(name, value, shape, dtype, what="values", bounds=None):
+    """`value` as a finite array of `dtype` (within `bounds`, if given), or a ValueError
+    naming the argument."""
+    expected = "(" + ", ".join(str(s) for s in shape) + ")"
     try:
-        while pending or running:
-            while pending and len(running) < jobs:
-                name, folder, argv = pending.pop(0)
-                Path(folder).mkdir(parents=True, exist_ok=True)
-                log = open(Path(folder) / "train.log", "a")
-                process = subprocess.Popen([sys.executable, str(Path(__file__).resolve())] + argv,
-                                           env=env, stdout=log, stderr=subprocess.STDOUT)
-                running[process] = (name, folder, log, log.tell())   # where this run's log starts
-            for process in [p for p in running if p.poll() is not None]:
-                name, folder, log, _ = running.pop(process)
-                log.close()
-                if process.returncode != 0:
-                    raise RuntimeError(f"training {name} failed; see {folder}/train.log:\n"
-                                       + (Path(folder) / "train.log").read_text()[-2000:])
-                print(f"[{time.perf_counter() - started:6.0f} s] {name}: done", file=stream,
-                      flush=True)
-            now = time.perf_counter()
-            if running and now - last > 30:
-                last = now
-                for name, folder, _, start in running.values():
-                    with open(Path(folder) / "train.log", "rb") as f:
-                        f.seek(start)
-                        lines = f.read().decode(errors="replace").splitlines()
-                    print(f"[{now - started:6.0f} s] {name}: {lines[-1] if lines else 'starting'}",
-                          file=stream, flush=True)
-            time.sleep(0.2)
-    finally:
-        for process, (_, _, log, _) in running.items():
-            process.kill()
-            log.close()
+        arr = np.asarray(value)
+    except ValueError as error:                  # ragged nested lists
+        raise ValueError(f"{name}: expected an array of shape {expected}, got {error}") from None
+    if arr.ndim != len(shape) or any(not isinstance(s, str) and s != a
+                                     for s, a in zip(shape, arr.shape)):
+        raise ValueError(f"{name}: expected shape {expected}, got {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+            or arr.dtype == bool):
+        raise ValueError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+    if arr.size == 0:
+        raise ValueError(f"{name}: expected a non-empty array of shape {expected}, got {arr.shape}")
+    # Finite before the cast, and after it: a float64 value can overflow float32.
+    # min and max are NaN or infinite exactly when some entry is: two passes, not three.
+    cast = arr.astype(dtype, copy=False)
+    for candidate, where in ((arr, ""), (cast, f" as {dtype}")):
+        low, high = candidate.min(), candidate.max()
+        if not (np.isfinite(low) and np.isfinite(high)):
+            raise ValueError(f"{name}: expected finite values, got "
+                             f"{np.sum(~np.isfinite(candidate))} non-finite entries{where}")
+        if bounds is not None and not (bounds[0] <= low and high <= bounds[1]):
+            raise ValueError(f"{name}: expected {what} in [{bounds[0]}, {bounds[1]}], got "
+                             f"range [{low}, {high}]")
+        if cast is arr:
+            break
+    return cast
+
+
+def _check_inputs(params, cfg, x, u, noise):
+    """Validate everything a forward pass takes; returns x, u, noise cast to cfg.dtype."""
+    _check_config(cfg)
+    dtype = np.dtype(cfg.dtype)
+    specs = param_specs(cfg)
+    if not isinstance(params, dict) or set(params) != set(specs):
+        got = sorted(params) if isinstance(params, dict) else type(params).__name__
+        raise ValueError(f"params: expected the keys of init_params(cfg), {sorted(specs)}, "
+                         f"got {got}")
+    for name, (shape, _) in specs.items():
+        p = params[name]
+        if not isinstance(p, np.ndarray) or p.shape != shape or p.dtype != dtype:
+            got = (p.shape, p.dtype) if isinstance(p, np.ndarray) else type(p).__name__
+            raise ValueError(f"params[{name!r}]: expected an array of shape {shape} and dtype "
+                             f"{dtype}, got {got}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"params[{name!r}]: expected finite values, got "
+                             f"{np.sum(~np.isfinite(p))} non-finite entries")
+    K = cfg.K
+    x = _as_finite("x", x, ("N", K + 1, cfg.x_dim), dtype, "pixel values", bounds=(0, 1))
+    N = x.shape[0]
+    u = _as_finite("u", u, (N, K, cfg.u_dim), dtype)
+    if not isinstance(noise, dict) or set(noise) != {"eps", "w"}:
+        got = sorted(noise) if isinstance(noise, dict) else type(noise).__name__
+        raise ValueError(f"noise: expected a dict with keys ['eps', 'w'] (sample_noise), got {got}")
+    noise = {"eps": _as_finite("noise['eps']", noise["eps"], (N, cfg.z_dim), dtype),
+             "w": _as_finite("noise['w']", noise["w"], (N, K, cfg.z_dim), dtype)}
+    return x, u, noise
+
+
+def _check_weights(weights):
+    """The caller's loss weights, None or {term: non-negative float} -> a dict of floats."""
+    if weights is None:
+        return {}
+    if not isinstance(weights, dict):
+        raise ValueError(f"weights: expected a dict of term -> float, got {type(weights).__name__}")
+    unknown = set(weights) - set(LOSS_TERMS)
+    if unknown:
+        raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
+    for name, value in weights.items():
+        if not (isinstance(value, (int, float, np.integer, np.floating))
+                and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"weights[{name!r}]: expected a non-negative finite float, "
+                             f"got {value!r}")
+    return {name: float(value) for name, value in weights.items()}
+
+
+def _check_train_args(cfg, steps, rng, settings, state, checkpoint, checkpoint_every):
+    """What `train` is given, but the data: -> steps and checkpoint_every as ints."""
+    _check_config(cfg)
+    if not isinstance(settings, TrainSettings):
+        raise ValueError(f"settings: expected a mse2c.TrainSettings, got {type(settings).__name__}")
+    steps = _as_positive_int("steps", steps)
+    if state is None:
+        _check_rng(rng)
+    elif rng is not None or not isinstance(state, TrainState):
+        raise ValueError("state: expected a TrainState to resume (with rng=None: the state "
+                         f"carries its generator), got state={type(state).__name__}, "
+                         f"rng={type(rng).__name__}")
+    if checkpoint is not None:
+        _check_checkpointable(rng if state is None else state.rng)
+    return steps, _as_positive_int("checkpoint_every", checkpoint_every)
+
+
+def _check_train_data(params, cfg, data):
+    """The trajectories `train` draws its windows from -> x (N, T+1, D), u (N, T, U)."""
+    x, u = _windows(data)
+    if x.ndim != 3 or x.shape[1] < cfg.K + 1:
+        raise ValueError(f"data: expected trajectories x (N, T+1, D) with T >= K = {cfg.K}, "
+                         f"got x of shape {x.shape}")
+    _check_inputs(params, cfg, x[:1, :cfg.K + 1], u[:1, :cfg.K],
+                  sample_noise(cfg, 1, np.random.default_rng(0)))
+    return x, u
+
 
-
-def _aggregate(rows, folders):
-    """Per method: the metrics of its seeds pooled. Mean over seeds of each model's mean;
-    "std" the test-sample spread (root mean square of the models' stds); "seed_std" the
-    spread of the models' means across seeds. -> name -> dict."""
-    table = {}
-    for name, _ in rows:
-        runs = [json.loads((f / "metrics.json").read_text()) for f in folders[name]]
-        entry = {"runs": len(runs), "diverged": sum(bool(r["diverged"]) for r in runs)}
-        for key in ("state_loss", "next_state_loss"):
-            means = [r[key]["mean"] for r in runs]
-            entry[key] = {"mean": float(np.mean(means)), "seed_std": float(np.std(means)),
-                          "std": float(np.sqrt(np.mean([r[key]["std"] ** 2 for r in runs])))}
-        for key in ("jstep_held", "jstep_reevaluated"):
-            entry[key] = np.mean([r[key]["mean"] for r in runs], axis=0).tolist()
-        for key in ("unfolded", "affine_r2"):
-            values = [r[key] for r in runs]
-            entry[key] = {"mean": float(np.mean(values)), "seed_std": float(np.std(values))}
-        entry["right_maps"] = sum(r["unfolded"] > 0.95 and r["affine_r2"] > 0.95 for r in runs)
-        entry["seeds"] = [{key: r[key] for key in ("state_loss", "next_state_loss", "unfolded",
-                                                   "affine_r2", "diverged")} for r in runs]
-        table[name] = entry
-    return table
-
-
-def _markdown_table(table, paper=True):
-    """The table of `_aggregate` as Markdown, beside the paper's numbers."""
-    head = "| method | state loss | next state loss | map unfolded | map affine R² | right maps |"
-    rule = "|---|---|---|---|---|---|"
-    if paper:
-        head += " paper: state loss | paper: next state loss |"
-        rule += "---|---|"
-    lines = [head, rule]
-    for name, e in table.items():
-        cells = [name + (f" ({e['diverged']} of {e['runs']} diverged)" if e["diverged"] else "")]
-        for key in ("state_loss", "next_state_loss"):
-            cells.append(f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f} (± {e[key]['seed_std']:.2f})")
-        for key in ("unfolded", "affine_r2"):
-            cells.append(f"{e[key]['mean']:.3f} (± {e[key]['seed_std']:.3f})")
-        cells.append(f"{e['right_maps']} of {e['runs']}")
-        if paper:
-            theirs = PAPER_TABLE1.get(name)
-            cells += [f"{m} ± {sd}" for m, sd in theirs] if theirs else ["-", "-"]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _markdown_runs(table):
-    """Every model of `_aggregate`, one row each."""
-    lines = ["| method | seed | state loss | next state loss | unfolded | affine R² | diverged |",
-             "|---|---|---|---|---|---|---|"]
-    for name, e in table.items():
-        for seed, r in enumerate(e["seeds"]):
-            lines.append(f"| {name} | {seed} | {r['state_loss']['mean']:.2f} | "
-                         f"{r['next_state_loss']['mean']:.2f} | {r['unfolded']:.3f} | "
-                         f"{r['affine_r2']:.3f} | {r['diverged'] or '-'} |")
-    return "\n".join(lines) + "\n"
-
-
-# --- figures ---------------------------------------------------------------------
-
-def _figure_latent_maps(maps, path, columns=4):
-    """One panel per method: the latent means of every valid position, coloured by x."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    rows = -(-len(maps) // columns)
-    fig, axes = plt.subplots(rows, min(columns, len(maps)), squeeze=False,
-                             figsize=(2.6 * min(columns, len(maps)), 2.8 * rows))
-    for ax in axes.flat[len(maps):]:
-        ax.axis("off")
-    for ax, (name, (pos, mu, quality)) in zip(axes.flat, maps.items()):
-        ax.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=4, linewidths=0)
-        ax.set_title(f"{name}\nunfolded {quality['unfolded']:.2f}, R² {quality['affine_r2']:.2f}",
-                     fontsize=8)
-        ax.set(xticks=[], yticks=[])
-        ax.set_aspect("equal", adjustable="datalim")        # panels of one size, true shape
-        ax.set_xlabel("z1", fontsize=7)
-        ax.set_ylabel("z2", fontsize=7)
-    fig.suptitle("Latent means of every valid position, coloured by the agent's x", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def _figure_curves(curves, path):
-    """Training curves (each term, smoothed) and the test losses measured during training."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
-    fig, axes = plt.subplots(1, len(names) + 1, figsize=(16, 3))
-    for label, (train_curves, evals) in curves.items():
-        for ax, name in zip(axes, names):
-            values = np.asarray(train_curves[name])
-            width = max(1, len(values) // 100)
-            smooth = values[:len(values) // width * width].reshape(-1, width).mean(axis=1)
-            ax.plot(np.arange(len(smooth)) * width + width, smooth, label=label, lw=1)
-        if evals:
-            line, = axes[-1].plot(evals["step"], evals["next_state_loss"], lw=1, label=label)
-            axes[-1].plot(evals["step"], evals["state_loss"], lw=1, ls="--", color=line.get_color())
-    for ax, name in zip(axes, names + ("test: state (--), next state (-)",)):
-        ax.set(title=name, xlabel="step")
-        ax.set_yscale("log")
-    axes[0].set_ylabel("nats per sample (training batches)")
-    axes[-1].legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
-def _figure_jstep(table, path):
-    """The j-step prediction loss, held and re-evaluated, one curve per method."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
-    for name, entry in table.items():
-        for ax, key in zip(axes, ("jstep_held", "jstep_reevaluated")):
-            ax.plot(np.arange(1, len(entry[key]) + 1), entry[key], marker="o", ms=3, label=name)
-    axes[0].set(title="A_t, B_t, o_t held at z_t (ms-E2C's rollout)", xlabel="steps ahead j",
-                ylabel="test NLL of s_{t+j}, nats")
-    axes[1].set(title="re-evaluated at each predicted mean (a controller's)", xlabel="steps ahead j")
-    axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
-def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks=3):
-    """For a few methods (seed 0), with each planner: the agent's path on the world for a
-    few tasks, and on the latent map the path of its encodings and the first plan."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    methods = [m for m in methods if m in checkpoints]
-    fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
-                             squeeze=False)
-    for m, name in enumerate(methods):
-        ckpt = checkpoints[name][0]
-        params, cfg = ckpt.state.params, ckpt.cfg
-        pos, mu = latent_map(params, cfg)
-        for p, roadmap in enumerate((None, latent_roadmap(params, cfg, data.train.x))):
-            report = control_report(params, cfg, n_tasks=tasks, seed=0, keep=tasks,
-                                    roadmap=roadmap)
-            world, latent = axes[0, 2 * m + p], axes[1, 2 * m + p]
-            planar.plot_world(world)
-            latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
-            for k, (episode, goal) in enumerate(zip(report["episodes"], report["tasks"]["goals"])):
-                colour = f"C{k}"
-                world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
-                           color=colour, lw=1.5)
-                world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
-                latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2,
-                            color=colour)
-                latent.plot(episode["plan"][:, 0], episode["plan"][:, 1], ":", color=colour, lw=2)
-            planner = "iLQR" if roadmap is None else "roadmap + iLQR"
-            world.set_title(f"{name}, {planner}: the agent's paths\n(score "
-                            f"{report['model']['score']:.2f} on these {tasks})", fontsize=8)
-            latent.set_title("the encoded path (solid) and the first plan (dotted)", fontsize=8)
-            latent.set_aspect("equal", adjustable="datalim")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-def _figure_predictions(models, data, path, index=0, horizon=10):
-    """A test trajectory's true frames above each model's reconstruction of s_0 and its
-    predicted frames j = 1..horizon (the held mean rollout, decoded)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    x, u = data.x[index:index + 1], data.u[index:index + 1, :horizon]
-    J = u.shape[1]
-    fig, axes = plt.subplots(1 + len(models), J + 1, figsize=(1.1 * (J + 1), 1.25 * (1 + len(models))))
-    rows = [("true", x[0, :J + 1])]
-    for name, (params, cfg) in models.items():
-        mu = encode(params, cfg, x[0, :1])[0]
-        z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
-        logits, _ = decoder_forward(params, cfg, z)
-        rows.append((name, 0.5 + 0.5 * np.tanh(0.5 * logits)))                # sigmoid
-    side = math.isqrt(data.x.shape[-1])
-    for r, (name, frames) in enumerate(rows):
-        for j in range(J + 1):
-            ax = axes[r, j]
-            ax.imshow(frames[j].reshape(side, side), cmap="gray", vmin=0, vmax=1)
-            ax.set(xticks=[], yticks=[])
-            if r == 0:
-                ax.set_title(f"t+{j}", fontsize=7)
-        axes[r, 0].set_ylabel(name, fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-
-
-# --- the multi-model commands ------------------------------------------------------
-
-def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
-    """Train every (row, seed) in out/<method>-seed<s>/, `jobs` at a time; a model already
-    trained there is loaded, not retrained. args: data_n, data_dir, train_args (passed on
-    to every `train`). -> (table of `_aggregate`, the checkpoints, how many were trained)."""
-    folders = {name: [out / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
-    passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
-    runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, passed_on))
-            for name, overrides in rows for s, folder in zip(seeds, folders[name])]
-    if jobs > 1:                                   # the largest K first, for the load balance
-        horizon = {folder: overrides.get("K", Config.K)
-                   for name, overrides in rows for folder in folders[name]}
-        runs.sort(key=lambda run: -horizon[run[1]])
-    trained = sum(not _finished(folder) for _, folder, _ in runs)
-    _run_parallel(runs, jobs, stream)
-    checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
-    return _aggregate(rows, folders), checkpoints, trained
-
-
-def _finished(folder):
-    """Whether folder holds a model whose run is over (all its steps, or diverged)."""
-    try:
-        ckpt = load(Path(folder) / "checkpoint.npz")
-    except CheckpointError:
-        return False
-    return (Path(folder) / "metrics.json").exists() and (
-        ckpt.state.step >= ckpt.steps or ckpt.state.diverged is not None)
-
-
-def _fingerprint(params):
-    """A short hash of a model's parameters: whether a cached analysis is of this model."""
-    digest = hashlib.sha256()
-    for name in sorted(params):
-        digest.update(name.encode())
-        digest.update(np.ascontiguousarray(params[name]).tobytes())
-    return digest.hexdigest()[:16]
-
-
-def _analysis(folder, ckpt, data, n_tasks=10):
-    """Control with both planners (the protocol's tasks, seed 0: the same for every model)
-    and curvature of a trained model, cached in folder/analysis.json with the model's
-    fingerprint and the number of tasks, and made again when either differs or a part is
-    missing (an analysis made before the roadmap has no "roadmap")."""
-    params, cfg = ckpt.state.params, ckpt.cfg
-    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": n_tasks}
-    try:
-        cached = json.loads(path.read_text())
-        if cached.get("of") == key and {"control", "roadmap", "oracle", "curvature"} <= set(cached):
-            return cached
-    except (OSError, ValueError):
-        pass
-    control = _control_analysis(params, cfg, data, n_tasks)   # (its tasks: the same for all)
-    result = {"of": key, **{part: control[part] for part in ("control", "roadmap", "oracle")},
-              "curvature": curvature(params, cfg, np.random.default_rng(0))}
-    _write_json(path, result)
-    return result
-
-
-def _control_analysis(params, cfg, data, n_tasks, seed=0):
-    """Both planners on the protocol's tasks drawn from `seed`: {"control": iLQR's numbers,
-    "roadmap": iLQR along the roadmap of data.train, "oracle", "tasks"}."""
-    report = control_report(params, cfg, n_tasks=n_tasks, seed=seed)
-    roadmap = latent_roadmap(params, cfg, data.train.x)
-    return {"control": report["model"], "oracle": report["oracle"], "tasks": report["tasks"],
-            "roadmap": control_report(params, cfg, n_tasks=n_tasks, seed=seed,
-                                      roadmap=roadmap)["model"]}
-
-
-def _markdown_control(rows, analyses, exact):
-    """Control with both planners and curvature per method, mean ± std across its models,
-    then the exact model made by hand (`exact`, one analysis), the oracle and the papers."""
-    numbers = ("score", "final_distance", "ends_in_goal")
-    lines = ["| method | iLQR: score | final distance | ends in goal | roadmap + iLQR: score | "
-             "final distance | ends in goal | Taylor error | A_t spread |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    def stat(values):
-        if any(v is None for v in values):                       # no A_t: nonlinear
-            return "-"
-        return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
-
-    for name, _ in rows:
-        a = analyses[name]
-        lines.append(f"| {name} | " + " | ".join(
-            [stat([x[planner][k] for x in a]) for planner in ("control", "roadmap") for k in numbers]
-            + [stat([x["curvature"][k] for x in a]) for k in ("taylor_error", "A_spread")]) + " |")
-    lines.append("| exact model, made by hand (`exact_planar_model`) | " + " | ".join(
-        f"{exact[planner][k]:.3f}" for planner in ("control", "roadmap") for k in numbers)
-        + " | 0 | 0 |")
-    oracle = exact["oracle"]
-    lines.append("| oracle (shortest path on the true grid) | " + " | ".join(
-        f"{oracle[k]:.3f}" for k in numbers) + " | - | - | - | - | - |")
-    lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - | - | - | - |",
-              "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - | - | - | - |"]
-    return "\n".join(lines) + "\n"
-
-
-def _write_figures(out, table, checkpoints, data):
-    """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png."""
-    maps, curves, models = {}, {}, {}
-    for name, ckpts in checkpoints.items():
-        first = ckpts[0]
-        pos, mu = latent_map(first.state.params, first.cfg)
-        maps[name] = (pos, mu, map_quality(pos, mu))
-        curves[name] = (first.state.curves, first.state.evals)
-        models[name] = (first.state.params, first.cfg)
-    _figure_latent_maps(maps, out / "latent_maps.png")
-    _figure_curves(curves, out / "curves.png")
-    _figure_jstep(table, out / "jstep.png")
-    _figure_predictions(models, data.test, out / "predictions.png")
-
-
-def _run_record(out, argv, started, trained, models, **settings):
-    """out/run.json: the command, its settings, the machine, and every invocation of it
-    (a stopped run resumed by the same command adds one), with the wall time summed. An
-    invocation that trained all `models` starts the record again: the models of the
-    earlier ones are gone."""
-    path, command = out / "run.json", " ".join(["python mse2c.py"] + list(argv))
-    data_n = settings.pop("data_n")
-    try:
-        previous = json.loads(path.read_text())
-    except (OSError, ValueError):
-        previous = {}
-    same = previous.get("command") == command and trained < models
-    invocations = previous.get("invocations", []) if same else []
-    invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
-                        "wall_seconds": round(time.perf_counter() - started, 1)})
-    record = {"command": command, **settings, "cores": os.cpu_count(),
-              "data": {"n": data_n, "T": DATA_T, "seed": DATA_SEED},
-              "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1),
-              "invocations": invocations}
-    _write_json(path, record)
-    return record
-
-
-def _protocol_note(record):
-    runs = len(record["invocations"])
-    return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
-            f"{record['seeds']}, {record['steps']} steps each. Map columns: see the README, "
-            f"\"How the maps are judged\"; a map is right when both are above 0.95. Made by "
-            f"`{record['command']}` in {record['wall_seconds'] / 60:.1f} min on "
-            f"{record['cores']} cores" + (f" ({runs} invocations)" if runs > 1 else "") + ".\n")
-
-
-def _report(out, name, title, sections, table, checkpoints, data, record):
-    """Write out/<name>.md and .json, the figures, and print the tables."""
-    text = [f"# {title}\n"] + sections + [_protocol_note(record)]
-    (out / f"{name}.md").write_text("\n".join(text))
-    _write_json(out / f"{name}.json", table)
-    print("\n".join(text))
-    print(f"wrote {out}/{name}.md, {name}.json, latent_maps.png, curves.png, jstep.png, "
-          f"predictions.png, run.json and one folder per model")
-
-
-def command_table1(args, argv):
-    """All six rows of Table 1 and the stability ablation, `args.seeds` seeds each."""
-    started, out = time.perf_counter(), Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
-    rows = TABLE1_ROWS + (() if args.no_ablation else ABLATION_ROWS)
-    seeds = list(range(args.seeds))
-    table, checkpoints, trained = _compare(rows, seeds, args.steps, out, args.jobs, args)
-    sections = [_markdown_table({name: table[name] for name, _ in TABLE1_ROWS})]
-    if not args.no_ablation:
-        ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
-        sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
-                     _markdown_table({name: table[name] for name in ablation}, paper=False)]
-    folders = {name: [out / f"{_slug(name)}-seed{seed}" for seed in seeds] for name, _ in rows}
-    analyses = {name: [_analysis(f, c, data, args.control_tasks)
-                       for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
-    exact = _control_analysis(*exact_planar_model(), data, args.control_tasks)
-    sections += ["\n## Control in the latent space, and curvature\n",
-                 _markdown_control(rows, analyses, exact),
-                 f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
-                 "(start in [3, 7]^2, goal (37, 37), (37, 3) or (3, 37), 40 steps); score = "
-                 "share of steps within 2 pixels of the goal. iLQR: the cost pulls towards the "
-                 "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the "
-                 "shortest route through the training data's moves, then the goal (R = 0.01). "
-                 "Taylor error: the one-step mean map's relative second-order error; A_t "
-                 "spread: A_t's relative spread over the valid states (README, \"Control\").\n",
-                 "\n## Every model\n", _markdown_runs(table)]
-    _write_figures(out, table, checkpoints, data)
-    _figure_control(checkpoints, out / "control.png", data, tasks=min(3, args.control_tasks))
-    record = _run_record(out, argv, started, trained, len(rows) * len(seeds), seeds=seeds,
-                         steps=args.steps, jobs=args.jobs, train_args=args.train_args,
-                         data_n=args.data_n)
-    _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
-
-
-def command_main(args, argv):
-    """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
-    started, out = time.perf_counter(), Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    data = load_planar(args.data_n, cache_dir=args.data_dir)
-    rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
-    print(f"Training E2C, then ms-E2C(5), on Planar for {args.steps} steps each; progress "
-          f"every 30 s, output in {out}/", flush=True)
-    args.train_args = []
-    table, checkpoints, trained = _compare(rows, [args.seed], args.steps, out, 1, args)
-    _write_figures(out, table, checkpoints, data)
-    record = _run_record(out, argv, started, trained, len(rows), seeds=[args.seed],
-                         steps=args.steps, jobs=1, train_args=[], data_n=args.data_n)
-    _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
-            [_markdown_table(table)], table, checkpoints, data, record)
-
-
-# --- bench ------------------------------------------------------------------------
-
-def _matmul_flops(cfg, N):
-    """2 x the multiply-adds of the dense and conv layers in one loss_and_grads call, the
-    dominant cost: each weight is used once forward and twice backward (dx and dW)."""
-    M, side = N * (cfg.K + 1), math.isqrt(cfg.x_dim)
-    transition_rows = N * (cfg.K if cfg.transition == "nonlinear" else 1)
-    flops = 0
-    for name, (shape, _) in param_specs(cfg).items():
-        if not name.endswith(".W"):
-            continue
-        uses = transition_rows if name.startswith("trans") else M
-        if name.startswith("enc.conv"):       # every output pixel of conv i
-            uses *= (side // 2 ** (int(name[8:].split(".")[0]) + 1)) ** 2
-        elif name.startswith("dec.deconv"):   # every input pixel of transposed conv i
-            n = len(cfg.deconv_channels)
-            uses *= (side // 2 ** (n - int(name[10:].split(".")[0]))) ** 2
-        # The first encoder layer reads data: its backward computes dW only.
-        first = name == ("enc.conv0.W" if cfg.encoder == "conv" else "enc.0.W")
-        flops += (2 if first else 3) * 2 * uses * math.prod(shape)
-    return flops
-
-
-def _best_seconds(f, repeats):
-    f()                                                               # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        f()
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
-def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
-    """Milliseconds per loss_and_grads call, and per step with Adam, float32, for both
-    decoders; prints a table. decode_chunk: Config.decode_chunk (None: its default)."""
-    rng = np.random.default_rng(seed)
-    chunk = "default" if decode_chunk is None else decode_chunk
-    print(f"loss_and_grads, N={N}, K={K}, float32, decode_chunk={chunk}, "
-          f"best of {repeats} calls")
-    print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
-    for decoder in DECODERS:
-        cfg = Config(K=K, decoder=decoder, decode_chunk=decode_chunk)
-        params = init_params(cfg, rng)
-        x = (rng.random((N, K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
-        u = rng.uniform(-1, 1, (N, K, cfg.u_dim)).astype(np.float32)
-        noise = sample_noise(cfg, N, rng)
-        best = _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)
-        state = adam_init(params)
-        # a small learning rate keeps the parameters, and so the timing, where they were
-        step = _best_seconds(lambda: adam_step(params, loss_and_grads(
-            params, cfg, x, u, noise)[1], state, lr=1e-6), repeats)
-        print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f} "
-              f"{step * 1e3:9.1f}")
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose errors are one line on stderr and exit status 2, no usage dump."""
-
-    def error(self, message):
-        self.exit(2, f"mse2c: error: {message}\n")
-
-
-def _positive_int(text):
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
-
-
-def _add_data_options(p, size=False):
-    p.add_argument("--data-dir", default="data",
-                   help="folder of the Planar data cache (default: data)")
-    if size:
-        p.add_argument("--data-n", type=_positive_int, default=DATA_N,
-                       help=f"trajectories in the data set, 75%% for training (default {DATA_N})")
-
-
-def _build_parser():
-    parser = _Parser(prog="python mse2c.py", description=__doc__.split("\n")[0] + " With no "
-                     "command: the main job (train E2C and ms-E2C(5), write results/main/).")
-    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
-    t = sub.add_parser("train", help="train one model; write OUT/checkpoint.npz, metrics.json",
-                       description="Train one model on the Planar data set and evaluate it. "
-                       "Writes OUT/checkpoint.npz (model, Adam, generator, curves), "
-                       "OUT/metrics.json and OUT/command.txt.")
-    m = t.add_argument_group("model")
-    model_defaults = Config()
-    m.add_argument("--K", type=_positive_int, default=5, help="prediction horizon; 1 is E2C (default 5)")
-    m.add_argument("--transition", choices=TRANSITIONS, default="locally_linear",
-                   help="locally_linear (E2C), global (Global E2C) or nonlinear (Non-linear E2C)")
-    m.add_argument("--A-form", choices=A_FORMS, default="full",
-                   help="locally_linear only: full Z x Z A_t, or rank1 (A = I + v r^T)")
-    m.add_argument("--decoder", choices=DECODERS, default="mlp",
-                   help="mlp (2-200-200-1600, the public code's) or deconv (the paper's)")
-    m.add_argument("--stability", choices=STABILITIES, default=model_defaults.stability,
-                   help="discrete (spectral radius < 1, the default), gershgorin (the paper's "
-                   "formula: every eigenvalue in Re < 0) or none")
-    m.add_argument("--lambda-consistency", type=float, default=None,
-                   help=f"lambda_1, the consistency KL's weight (default "
-                        f"{LAMBDA_CONSISTENCY:g}, or {LAMBDA_CONSISTENCY_K1:g} at K = 1)")
-    m.add_argument("--lambda-stability", type=float, default=model_defaults.lambda_stability,
-                   help=f"lambda_2, the stability term's weight (default {model_defaults.lambda_stability})")
-    m.add_argument("--transition-init", choices=TRANSITION_INITS, default=model_defaults.transition_init,
-                   help="identity: start at z' = z + B_init a; small: A, B, o near 0 (E2C's)")
-    m.add_argument("--B-init", type=float, default=model_defaults.B_init,
-                   help=f"latent move per unit action at the start (default {model_defaults.B_init})")
-    m.add_argument("--sigma-w", type=float, default=model_defaults.sigma_w,
-                   help=f"transition noise, Sigma_W = sigma_w^2 I (default {model_defaults.sigma_w})")
-    m.add_argument("--dtype", choices=DTYPES, default="float32")
-    o = t.add_argument_group("training")
-    o.add_argument("--steps", type=_positive_int, default=20000, help="Adam steps (default 20000)")
-    o.add_argument("--seed", type=int, default=0, help="seed of the run's generator (default 0)")
-    defaults = TrainSettings()
-    o.add_argument("--lr", type=float, default=defaults.lr, help=f"peak learning rate (default {defaults.lr})")
-    o.add_argument("--batch", type=_positive_int, default=defaults.batch, help="windows per step")
-    o.add_argument("--schedule", choices=SCHEDULES, default=defaults.schedule,
-                   help="learning-rate schedule (default cosine)")
-    o.add_argument("--lr-final", type=float, default=defaults.lr_final, help="end of the cosine")
-    o.add_argument("--warmup", type=int, default=defaults.warmup, help="steps of linear warm-up")
-    o.add_argument("--weight-decay", type=float, default=defaults.weight_decay,
-                   help="L2 added to the gradient, as PyTorch's Adam (reference: 1e-3)")
-    o.add_argument("--clip-norm", type=float, default=defaults.clip_norm,
-                   help="clip the global gradient norm to this (0: off)")
-    o.add_argument("--freeze-transition", type=int, default=defaults.freeze_transition,
-                   help="first steps in which the transition keeps its starting point "
-                   f"(default {defaults.freeze_transition}; 0: off)")
-    o.add_argument("--reference", action="store_true",
-                   help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
-    t.add_argument("--data-seed", type=int, default=DATA_SEED, help="seed of the data set")
-    _add_data_options(t, size=True)
-    t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
-    t.add_argument("--resume", action="store_true",
-                   help="go on from OUT/checkpoint.npz if it exists, with its own config, "
-                   "settings and steps (a finished run is only re-evaluated)")
-    t.add_argument("--quiet", action="store_true", help="no progress lines")
-
-    e = sub.add_parser("evaluate", help="evaluate a checkpoint on its test split",
-                       description="State loss, next state loss, j-step losses and the "
-                       "latent map's quality of a checkpoint, on the test split of the data "
-                       "it was trained on.")
-    e.add_argument("checkpoint", help="a checkpoint.npz written by train")
-    e.add_argument("--json", action="store_true", help="print every metric as JSON")
-    _add_data_options(e)
-
-    c = sub.add_parser("control", help="control with a checkpoint's latent model",
-                       description="Receding-horizon iLQR in the latent space of a checkpoint "
-                       "on the control protocol (start in [3, 7]^2, goal (37, 37), (37, 3) or "
-                       "(3, 37), 40 steps), with two planners: iLQR towards the goal, and iLQR "
-                       "along the roadmap of the training data's moves (the data the model was "
-                       "trained on, from the cache). Beside them the oracle on the same tasks, "
-                       "and the model's curvature.")
-    c.add_argument("checkpoint", help="a checkpoint.npz written by train")
-    c.add_argument("--tasks", type=_positive_int, default=10, help="tasks (default 10)")
-    c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
-    c.add_argument("--figure", help="also draw the paths of the first 3 tasks into this PNG")
-    c.add_argument("--json", action="store_true", help="print the numbers as JSON")
-    _add_data_options(c)
-
-    r = sub.add_parser("table1", help="reproduce Table 1 and the stability ablation",
-                       description="Train every row of the paper's Table 1 (and ms-E2C(7) "
-                       "with the paper's Gershgorin term and with none) for each seed, in parallel "
-                       "processes, and write OUT/table1.md and the figures. Resumable: "
-                       "models already trained in OUT are loaded, not retrained.")
-    r.add_argument("--seeds", type=_positive_int, default=3, help="seeds per method (default 3)")
-    r.add_argument("--steps", type=_positive_int, default=9000, help="steps per model (default 9000)")
-    r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
-    r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
-                   help="models trained at once, one BLAS thread each (default: the cores)")
-    r.add_argument("--no-ablation", action="store_true", help="only the six rows of Table 1")
-    r.add_argument("--control-tasks", type=_positive_int, default=10,
-                   help="control tasks per model (default 10)")
-    _add_data_options(r, size=True)
-
-    q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",
-                       description="Train E2C, then ms-E2C(5), print the two metrics, "
-                       "write metrics, curves, latent maps and predicted frames.")
-    q.add_argument("--steps", type=_positive_int, default=MAIN_STEPS,
-                   help=f"steps per model (default {MAIN_STEPS})")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--out", default="results/main", help="output folder (default results/main)")
-    _add_data_options(q, size=True)
-
-    b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
-    b.add_argument("--N", type=_positive_int, default=128)
-    b.add_argument("--K", type=_positive_int, default=5)
-    b.add_argument("--repeats", type=_positive_int, default=20)
-    b.add_argument("--decode-chunk", type=_positive_int, default=None,
-                   help="images per decoder pass (default: 64 for deconv, all for mlp)")
-    return parser
-
-
-def main(argv=None):
-    """The command line. Bad options and bad values give one line on stderr and exit 2."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    parser = _build_parser()
-    args, rest = parser.parse_known_args(argv or ["main"])
-    if args.command == "table1":
-        args.train_args = rest                 # passed on to every `train`, e.g. --lr 3e-4
-    elif rest:
-        parser.error(f"unrecognized arguments: {' '.join(rest)}")
-    try:
-        if args.command == "train":
-            command_train(args, argv)
-        elif args.command == "evaluate":
-            command_evaluate(args)
-        elif args.command == "control":
-            command_control(args)
-        elif args.command == "table1":
-            command_table1(args, argv)
-        elif args.command == "main":
-            command_main(args, argv)
-        else:
-            bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
-    except (ValueError, RuntimeError) as error:
-        parser.exit(1, f"mse2c: error: {error}\n")
+def _check_checkpointable(rng):
+    """Checkpoints store the generator's state as JSON: PCG64's (np.random.default_rng)."""
+    if not isinstance(rng.bit_generator, np.random.PCG64):
+        raise ValueError(f"rng: a checkpointed run needs a PCG64 generator "
+                         f"(numpy.random.default_rng), got {type(rng.bit_generator).__name__}")
+
+
+def _step_counts(counts, specs, step):
+    """Adam's step counts from a checkpoint's JSON: an int in [0, step] per parameter."""
+    if not isinstance(counts, dict) or set(counts) != set(specs):
+        raise ValueError("its adam_t: expected a step count for each parameter of the model, "
+                         f"got {type(counts).__name__} "
+                         + (f"with keys missing {sorted(set(specs) - set(counts))[:3]} and "
+                            f"extra {sorted(set(counts) - set(specs))[:3]}"
+                            if isinstance(counts, dict) else ""))
+    for name, t in counts.items():
+        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= step:
+            raise ValueError(f"its adam_t[{name!r}]: expected an int in [0, {step}], got {t!r}")
+    return dict(counts)
 
 
 if __name__ == "__main__":
+    from lab.cli import main    # the command line lives in the laboratory, lab/
     main()

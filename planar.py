@@ -2,12 +2,12 @@
 
 Every result in the ms-E2C paper is measured on this system: a 40x40 black-and-white
 image of a grid world with six white circular obstacles and a white disc for the agent
-(paper, "Planar system"; REFERENCE.md section 3). The state is the agent's integer pixel
+(paper, "Planar system"; docs/reference.md, "Planar"). The state is the agent's integer pixel
 position, the action a 2-D displacement in [-3, 3]^2. This file holds the world
 (`render`, `is_valid`, `valid_positions`, `step`), the data (`sample_trajectories`,
 `load_dataset`), the oracle (`shortest_path`) and the pictures (`position_colours`,
 `plot_world`, `plot_trajectory`).
-It leaves out the model, training and control (mse2c.py).
+It leaves out the model and training (mse2c.py) and control (control.py).
 
 Symbols: N trajectories, K steps per trajectory, S = 40 image side, D = S*S = 1600
 pixels, M = 1010 valid positions.
@@ -50,7 +50,7 @@ corner). So in every valid image the agent and each obstacle are separate 8-conn
 white blobs with black between them, and a decoder can always tell them apart. Around
 each obstacle this blocks a 9x9 block of agent centres without its 4 corners.
 
-How this relates to the variants (REFERENCE.md section 3):
+How this relates to the variants (docs/reference.md, "Planar"):
 
 - Obstacles: the E2C / ms-E2C centres; PCC and PC3 move the second to (20.5, 13.5).
 - Agent: the paper describes a white circle; the public implementations draw squares of
@@ -93,6 +93,7 @@ OBSTACLE_RADIUS = 2.5
 AGENT_RADIUS = 1.5
 ACTION_BOUND = 3.0
 CACHE_VERSION = 1
+DATA_N, DATA_T, DATA_SEED = 4000, 10, 0     # the data set every command and table uses
 
 
 # ---------------------------------------------------------------------------
@@ -432,7 +433,7 @@ def _write_cache(path, key, u, pos):
         raise
 
 
-def load_dataset(n, K, seed, cache_dir="data", test_fraction=0.25, dtype=np.float32):
+def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir="data", test_fraction=0.25, dtype=np.float32):
     """The Planar data set for (n, K, seed), sampled once and then read from a cache.
 
     The n trajectories are ``sample_trajectories(n, K, np.random.default_rng(seed),

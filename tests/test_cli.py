@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import mse2c
+from lab import runs
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -120,7 +121,7 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     result = cli(*args, cwd=tmp_path)
     assert result.returncode == 0, result.stderr + result.stdout
     table = (out / "table1.md").read_text()
-    for name, _ in mse2c.TABLE1_ROWS + mse2c.ABLATION_ROWS:
+    for name, _ in runs.TABLE1_ROWS + runs.ABLATION_ROWS:
         assert f"| {name} |" in table or f"| {name} (" in table
     assert "7.3 ± 1.7" in table                                   # the paper's ms-E2C(3)
     assert "| oracle (shortest path on the true grid) |" in table
@@ -131,8 +132,8 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     assert record["command"] == "python mse2c.py " + " ".join(args)
     assert record["cores"] == os.cpu_count() and record["wall_seconds"] > 0
     folders = sorted(p.name for p in out.iterdir() if p.is_dir())
-    assert folders == sorted(f"{mse2c._slug(n)}-seed0" for n, _ in
-                             mse2c.TABLE1_ROWS + mse2c.ABLATION_ROWS)
+    assert folders == sorted(f"{runs._slug(n)}-seed0" for n, _ in
+                             runs.TABLE1_ROWS + runs.ABLATION_ROWS)
     # E2C's checkpoint lost: the second run trains it again. Its cached analysis (control,
     # curvature) claims another model: it is made again, not reused.
     stale = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
@@ -154,7 +155,7 @@ def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
     retrained = mse2c.load(out / "e2c-seed0" / "checkpoint.npz")
     assert retrained.cfg.K == 1 and retrained.cfg.lambda_consistency == 40.0   # by default
     assert mse2c.load(out / "global-e2c-seed0" / "checkpoint.npz").cfg.lambda_consistency == 100.0
-    assert analysis["of"] == {"model": mse2c._fingerprint(retrained.state.params), "tasks": 1}
+    assert analysis["of"] == {"model": runs._fingerprint(retrained.state.params), "tasks": 1}
     assert 0 <= analysis["roadmap"]["score"] <= 1
     remade = json.loads((out / "global-e2c-seed0" / "analysis.json").read_text())
     assert remade["of"] == older["of"] and 0 <= remade["roadmap"]["score"] <= 1
@@ -167,7 +168,7 @@ def test_run_record_adds_up_resumed_invocations_and_restarts_when_all_models_are
     """A resumed run (some models loaded) adds an invocation; one that trained every model
     made the models of the earlier ones obsolete, so the record starts again."""
     def record(trained, seconds):
-        return mse2c._run_record(tmp_path, ["table1"], time.perf_counter() - seconds, trained,
+        return runs._run_record(tmp_path, ["table1"], time.perf_counter() - seconds, trained,
                                  2, seeds=[0], steps=5, jobs=1, train_args=[], data_n=40)
 
     assert [i["models_trained"] for i in record(2, 100)["invocations"]] == [2]
@@ -185,7 +186,7 @@ def test_progress_shows_only_this_run_of_a_log_that_holds_an_earlier_one(tmp_pat
     new run's lines appended; the progress must not show the old run's last line as news."""
     (tmp_path / "train.log").write_text("step 8000/8000 of an earlier run\n")
     stream = io.StringIO()
-    mse2c._run_parallel([("model", tmp_path, ["train", "--help"])], jobs=1, stream=stream)
+    runs._run_parallel([("model", tmp_path, ["train", "--help"])], jobs=1, stream=stream)
     shown = stream.getvalue()
     assert "model: done" in shown and "earlier run" not in shown
     assert "usage:" in (tmp_path / "train.log").read_text()     # the run did write to it

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import mse2c
+import control
 import planar
 from helpers import generic_problem, small_config
 
@@ -46,9 +47,9 @@ def test_ilqr_solves_a_linear_latent_system_to_the_lqr_optimum(reference):
     z0, goal = np.array([0.5, -0.3]), np.array([-0.4, 0.6])
     if reference:
         goal = goal + np.cumsum(rng.uniform(-0.2, 0.2, (8, 2)), axis=0)
-    settings = mse2c.ControlSettings(horizon=8, iterations=2)
+    settings = control.ControlSettings(horizon=8, iterations=2)
     plans = rng.uniform(-1, 1, (3, 8, 2))
-    plan, path, cost = mse2c.ilqr(linear_step(A, B, o), z0, goal, plans, settings, bound=1e9)
+    plan, path, cost = control.ilqr(linear_step(A, B, o), z0, goal, plans, settings, bound=1e9)
     expected = lqr_plan(A, B, o, z0, goal, 8, settings.Q, settings.R)
     np.testing.assert_allclose(plan, expected, rtol=1e-8, atol=1e-10)
     z = z0
@@ -63,9 +64,9 @@ def test_ilqr_keeps_every_action_inside_the_box():
     """A goal far away asks for large actions: every planned action is clamped to
     [-bound, bound], and the plan is still better than doing nothing."""
     A, B, o = np.eye(2), 0.1 * np.eye(2), np.zeros(2)
-    settings = mse2c.ControlSettings(horizon=6)
+    settings = control.ControlSettings(horizon=6)
     plans = np.zeros((2, 6, 2))
-    plan, path, cost = mse2c.ilqr(linear_step(A, B, o), np.zeros(2), np.array([50.0, -50.0]),
+    plan, path, cost = control.ilqr(linear_step(A, B, o), np.zeros(2), np.array([50.0, -50.0]),
                                   plans, settings, bound=3.0)
     assert np.abs(plan).max() <= 3.0
     assert np.allclose(plan, [3.0, -3.0])        # the bound is active on every step
@@ -75,7 +76,7 @@ def test_ilqr_keeps_every_action_inside_the_box():
 
 def test_initial_plans_hold_the_shifted_plan_zero_the_corners_and_random_ones():
     previous = np.arange(20, dtype=float).reshape(10, 2) / 10
-    plans = mse2c._initial_plans(previous, mse2c.ControlSettings(), np.random.default_rng(0))
+    plans = control._initial_plans(previous, control.ControlSettings(), np.random.default_rng(0))
     assert plans.shape == (1 + 1 + 4 + 4, 10, 2)
     np.testing.assert_array_equal(plans[0, :9], previous[1:])
     assert not plans[1].any()
@@ -89,7 +90,7 @@ def test_latent_step_gives_the_models_linearisation():
         params, _, _, _ = generic_problem(cfg)
         rng = np.random.default_rng(1)
         z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, 2))
-        f, Fz, Fa = mse2c.latent_step(params, cfg, z, a)
+        f, Fz, Fa = control.latent_step(params, cfg, z, a)
         if transition == "nonlinear":
             continue                                # below, for every U and start
         A, B, o, _ = mse2c.transition_forward(params, cfg, z)     # as E2C's controller
@@ -109,15 +110,15 @@ def test_latent_step_gives_the_nonlinear_transitions_jacobians(u_dim, transition
     params, _, _, _ = generic_problem(cfg)
     rng = np.random.default_rng(1)
     z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, u_dim))
-    f, Fz, Fa = mse2c.latent_step(params, cfg, z, a)
+    f, Fz, Fa = control.latent_step(params, cfg, z, a)
     assert Fz.shape == (4, 2, 2) and Fa.shape == (4, 2, u_dim)
     h = 1e-6
     for x, F, move in ((z, Fz, lambda e: (z + e, a)), (a, Fa, lambda e: (z, a + e))):
         for i in range(x.shape[1]):
             e = np.zeros(x.shape[1])
             e[i] = h
-            numeric = (mse2c.latent_step(params, cfg, *move(e))[0]
-                       - mse2c.latent_step(params, cfg, *move(-e))[0]) / (2 * h)
+            numeric = (control.latent_step(params, cfg, *move(e))[0]
+                       - control.latent_step(params, cfg, *move(-e))[0]) / (2 * h)
             np.testing.assert_allclose(F[:, :, i], numeric, rtol=1e-6, atol=1e-8)
 
 
@@ -127,13 +128,13 @@ def test_transition_jacobians_are_exact_for_the_locally_linear_map():
     params, _, _, _ = generic_problem(cfg)
     rng = np.random.default_rng(2)
     z, a = rng.standard_normal((3, 2)), rng.standard_normal((3, 2))
-    f, Jz, Ja = mse2c.transition_jacobians(params, cfg, z, a)
+    f, Jz, Ja = control.transition_jacobians(params, cfg, z, a)
     h = 1e-6
     for i in range(2):
         e = np.zeros(2)
         e[i] = h
-        numeric = (mse2c.transition_jacobians(params, cfg, z + e, a)[0]
-                   - mse2c.transition_jacobians(params, cfg, z - e, a)[0]) / (2 * h)
+        numeric = (control.transition_jacobians(params, cfg, z + e, a)[0]
+                   - control.transition_jacobians(params, cfg, z - e, a)[0]) / (2 * h)
         np.testing.assert_allclose(Jz[:, :, i], numeric, rtol=1e-6, atol=1e-8)
     assert not np.allclose(Jz, mse2c.transition_forward(params, cfg, z)[0])
 
@@ -194,15 +195,15 @@ def test_shortest_path_rejects_invalid_positions():
 def test_protocol_tasks_and_the_oracle_score():
     """The oracle enters the goal's disc in the fewest moves m (against the Bellman-Ford
     distances), then stays in it: its score is exactly (steps + 1 - m) / steps."""
-    starts, goals = mse2c.control_tasks(50, np.random.default_rng(0))
+    starts, goals = control.control_tasks(50, np.random.default_rng(0))
     assert starts.min() >= 3 and starts.max() <= 7
     assert {tuple(g) for g in goals} == {(37, 37), (37, 3), (3, 37)}
-    first, _ = mse2c.control_tasks(3, np.random.default_rng(0))
+    first, _ = control.control_tasks(3, np.random.default_rng(0))
     np.testing.assert_array_equal(first, starts[:3])        # the first tasks of any n agree
-    settings = mse2c.ControlSettings()
+    settings = control.ControlSettings()
     valid = planar.valid_positions()
     for s, g in zip(starts[:6], goals[:6]):
-        episode = mse2c.oracle_episode(s, g, settings)
+        episode = control.oracle_episode(s, g, settings)
         d = move_distances(s)
         disc = valid[np.linalg.norm(valid - g, axis=1) <= settings.goal_radius]
         m = d[disc[:, 0], disc[:, 1]].min()
@@ -213,11 +214,11 @@ def test_protocol_tasks_and_the_oracle_score():
 
 def test_bad_control_settings_raise_value_error_naming_the_field():
     with pytest.raises(ValueError, match="horizon: expected a positive int"):
-        mse2c.ControlSettings(horizon=0)
+        control.ControlSettings(horizon=0)
     with pytest.raises(ValueError, match="Q: expected a positive finite float"):
-        mse2c.ControlSettings(Q=-1.0)
+        control.ControlSettings(Q=-1.0)
     with pytest.raises(ValueError, match="random_plans: expected a non-negative int"):
-        mse2c.ControlSettings(random_plans=-1)
+        control.ControlSettings(random_plans=-1)
     with pytest.raises(ValueError, match="radius must be in"):
         planar.shortest_path(np.array([5, 5]), np.array([9, 9]), radius=5.0)
 
@@ -231,17 +232,17 @@ def test_ilqr_line_search_keeps_the_best_step_size_from_the_same_plan():
         B = np.broadcast_to(0.5 * np.eye(2), (P, 2, 2))
         return z + 0.5 * a + 0.3 * np.sin(3 * z), A, B        # a crude linearisation
 
-    settings = mse2c.ControlSettings(horizon=5, iterations=1)
+    settings = control.ControlSettings(horizon=5, iterations=1)
     plans = np.random.default_rng(0).uniform(-1, 1, (1, 5, 2))
     z0, goal = np.zeros(2), np.array([2.0, -1.0])
-    z, a, Fz, Fa = mse2c._rollout(curved, z0[None], plans, 3.0)
-    k, K = mse2c.ilqr_backward(z, a, Fz, Fa, goal, settings)
-    costs = [mse2c._plan_cost(z, a, goal, settings)[0]]
-    for alpha in mse2c.LINE_SEARCH:
-        trial = mse2c._rollout(curved, z[:, 0], a, 3.0, k, K, z[:, :5], alpha)
-        costs.append(mse2c._plan_cost(trial[0], trial[1], goal, settings)[0])
+    z, a, Fz, Fa = control._rollout(curved, z0[None], plans, 3.0)
+    k, K = control.ilqr_backward(z, a, Fz, Fa, goal, settings)
+    costs = [control._plan_cost(z, a, goal, settings)[0]]
+    for alpha in control.LINE_SEARCH:
+        trial = control._rollout(curved, z[:, 0], a, 3.0, k, K, z[:, :5], alpha)
+        costs.append(control._plan_cost(trial[0], trial[1], goal, settings)[0])
     assert len(set(np.round(costs, 9))) == len(costs)          # the step sizes differ
-    plan, path, cost = mse2c.ilqr(curved, z0, goal, plans, settings, bound=3.0)
+    plan, path, cost = control.ilqr(curved, z0, goal, plans, settings, bound=3.0)
     assert cost == pytest.approx(min(costs), rel=1e-12)
 
 
@@ -253,15 +254,15 @@ def test_a_plan_that_runs_away_never_wins():
         out[np.abs(a).max(axis=1) > 2.5] = np.inf             # large actions blow it up
         return out, np.broadcast_to(np.eye(2), (P, 2, 2)), np.broadcast_to(np.eye(2), (P, 2, 2))
 
-    settings = mse2c.ControlSettings(horizon=3, iterations=2)
+    settings = control.ControlSettings(horizon=3, iterations=2)
     plans = np.stack([np.full((3, 2), 3.0), np.zeros((3, 2))])
     with np.errstate(invalid="ignore"):
-        plan, path, cost = mse2c.ilqr(explosive, np.zeros(2), np.array([1.0, 1.0]), plans,
+        plan, path, cost = control.ilqr(explosive, np.zeros(2), np.array([1.0, 1.0]), plans,
                                       settings, bound=3.0)
     assert np.isfinite(cost) and np.all(np.isfinite(path))
     all_bad = np.stack([np.full((3, 2), 3.0)])
     with np.errstate(invalid="ignore"):
-        cost = mse2c.ilqr(explosive, np.zeros(2), np.array([9.0, 9.0]), all_bad, settings,
+        cost = control.ilqr(explosive, np.zeros(2), np.array([9.0, 9.0]), all_bad, settings,
                           bound=3.0)[2]
     assert cost == np.inf
 
@@ -271,10 +272,10 @@ def test_control_with_a_true_latent_space_reaches_an_open_goal_within_the_bounds
     """The Global E2C made true by hand (`exact_planar_model`): mu = 0.15 (x, y) and
     z' = z + 0.15 a. iLQR must take it to the goal and keep it there, every move in the
     box."""
-    params, cfg = mse2c.exact_planar_model()
+    params, cfg = control.exact_planar_model()
     pos, mu = mse2c.latent_map(params, cfg)
     np.testing.assert_allclose(mu, 0.15 * pos, atol=1e-9)
-    episode = mse2c.control_episode(params, cfg, np.array([5, 5]), np.array([12, 10]),
+    episode = control.control_episode(params, cfg, np.array([5, 5]), np.array([12, 10]),
                                     np.random.default_rng(0))
     assert np.abs(np.diff(episode["path"], axis=0)).max() <= 3
     assert episode["ends_in_goal"] and episode["score"] >= 0.9
@@ -285,15 +286,15 @@ def test_curvature_is_zero_for_a_global_model_and_positive_for_a_curved_one():
     flat = mse2c.Config(K=1, transition="global")
     params = mse2c.init_params(flat, rng)
     params["trans.A"] = np.array([[0.9, 0.2], [-0.1, 1.0]], np.float32)
-    result = mse2c.curvature(params, flat, np.random.default_rng(1))
+    result = control.curvature(params, flat, np.random.default_rng(1))
     assert result["taylor_error"] < 1e-20 and result["A_spread"] == 0.0
     curved = mse2c.Config(K=1)
     params = {k: v * (3.0 if k.startswith("trans.") and k.endswith(".W") else 1.0)
               for k, v in mse2c.init_params(curved, rng).items()}
-    result = mse2c.curvature(params, curved, np.random.default_rng(1))
+    result = control.curvature(params, curved, np.random.default_rng(1))
     assert result["taylor_error"] > 1e-6 and result["A_spread"] > 1e-3
     nonlinear = mse2c.Config(K=1, transition="nonlinear")
-    result = mse2c.curvature(mse2c.init_params(nonlinear, rng), nonlinear, np.random.default_rng(1))
+    result = control.curvature(mse2c.init_params(nonlinear, rng), nonlinear, np.random.default_rng(1))
     assert result["taylor_error"] > 1e-6 and result["A_spread"] is None
 
 
@@ -311,7 +312,7 @@ def test_roadmap_has_a_node_per_distinct_image_and_an_edge_per_observed_move(wal
     roadmap can be read back as positions: one node per distinct position visited, one
     edge per move the walks made (staying put is none)."""
     x, _, pos = walks
-    roadmap = mse2c.latent_roadmap(*mse2c.exact_planar_model(), x)
+    roadmap = control.latent_roadmap(*control.exact_planar_model(), x)
     where = np.round(roadmap.nodes / 0.15).astype(int)
     np.testing.assert_allclose(roadmap.nodes, 0.15 * where, atol=1e-9)
     distinct = np.unique(pos.reshape(-1, 2), axis=0)
@@ -327,9 +328,9 @@ def test_roadmap_has_a_node_per_distinct_image_and_an_edge_per_observed_move(wal
 def test_moves_to_counts_the_fewest_observed_moves_and_route_follows_them(walks):
     """Hop counts against Bellman-Ford relaxation over the edge list; a route goes down
     them one observed move at a time and ends on the goal."""
-    roadmap = mse2c.latent_roadmap(*mse2c.exact_planar_model(), walks[0])
+    roadmap = control.latent_roadmap(*control.exact_planar_model(), walks[0])
     goal = 0
-    hops = mse2c.moves_to(roadmap, goal)
+    hops = control.moves_to(roadmap, goal)
     d = np.full(len(hops), np.inf)
     d[goal] = 0
     i, j = np.nonzero(roadmap.moves)
@@ -340,7 +341,7 @@ def test_moves_to_counts_the_fewest_observed_moves_and_route_follows_them(walks)
             break
     np.testing.assert_array_equal(hops, d)
     start = int(np.argmax(np.where(np.isfinite(hops), hops, -1)))      # the farthest node
-    path = mse2c.route(roadmap, hops, start, 100)
+    path = control.route(roadmap, hops, start, 100)
     assert len(path) == hops[start] > 5 and path[-1] == goal
     steps = [start] + path
     assert all(roadmap.moves[a, b] for a, b in zip(steps, steps[1:]))
@@ -348,20 +349,20 @@ def test_moves_to_counts_the_fewest_observed_moves_and_route_follows_them(walks)
         equal = np.flatnonzero(roadmap.moves[a] & (hops == hops[b]))
         lengths = np.linalg.norm(roadmap.nodes[equal] - roadmap.nodes[a], axis=1)
         assert np.linalg.norm(roadmap.nodes[b] - roadmap.nodes[a]) == lengths.min()
-    assert mse2c.route(roadmap, hops, start, 3) == path[:3]
-    assert mse2c.route(roadmap, hops, goal, 3) == []
+    assert control.route(roadmap, hops, start, 3) == path[:3]
+    assert control.route(roadmap, hops, goal, 3) == []
 
 
 @pytest.mark.slow
 def test_the_roadmap_takes_the_exact_model_round_the_wall_where_ilqr_stops(walks):
     """From the top-left room to (37, 3) the straight line meets the wall x = 16..24; with
     a perfect model iLQR stops there, the roadmap's route goes through the centre."""
-    params, cfg = mse2c.exact_planar_model()
-    roadmap = mse2c.latent_roadmap(params, cfg, walks[0])
+    params, cfg = control.exact_planar_model()
+    roadmap = control.latent_roadmap(params, cfg, walks[0])
     start, goal = np.array([7, 6]), np.array([37, 3])
-    plain = mse2c.control_episode(params, cfg, start, goal, np.random.default_rng(0))
+    plain = control.control_episode(params, cfg, start, goal, np.random.default_rng(0))
     assert plain["final_distance"] > 10 and plain["score"] == 0.0
-    routed = mse2c.control_episode(params, cfg, start, goal, np.random.default_rng(0),
-                                   mse2c.ROADMAP_SETTINGS, roadmap)
+    routed = control.control_episode(params, cfg, start, goal, np.random.default_rng(0),
+                                   control.ROADMAP_SETTINGS, roadmap)
     assert routed["ends_in_goal"] and np.abs(np.diff(routed["path"], axis=0)).max() <= 3
-    assert routed["score"] >= 0.9 * mse2c.oracle_episode(start, goal)["score"]
+    assert routed["score"] >= 0.9 * control.oracle_episode(start, goal)["score"]

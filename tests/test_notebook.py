@@ -23,3 +23,14 @@ def test_tutorial_executes_in_quick_mode_without_error(monkeypatch):
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "quick mode" in text and "checks, worst error" in text
+
+
+def test_committed_notebook_has_no_errors_warnings_or_timestamps():
+    nb = nbformat.read(ROOT / "tutorial.ipynb", as_version=4)
+    code = [cell for cell in nb.cells if cell.cell_type == "code"]
+    assert code and all(cell.outputs for cell in code if cell.source.strip())  # a full run
+    for i, cell in enumerate(nb.cells):
+        assert "execution" not in cell.metadata, f"cell {i} stores execution timestamps"
+    outputs = [o for cell in code for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert not [o for o in outputs if o.output_type == "stream" and o.name == "stderr"]

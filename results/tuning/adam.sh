@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The defaults again once Adam keeps a step count per parameter (so the transition's first
-# steps after the freeze are lr-sized): ms-E2C(5) and E2C, 5000 steps, seed 0, two at once
-# with one BLAS thread each; compare with the "defaults" rows of run.sh and k1.sh, made
-# with a single step count. Run from anywhere: ./results/tuning/adam.sh
+# The defaults with Adam's step count per parameter (mse2c.adam_step: the transition's
+# first steps after the freeze are lr-sized): ms-E2C(5) and E2C, 5000 steps, seed 0, two
+# at a time with one BLAS thread each. The "defaults" run of run.sh and e2c-lambda-40 of
+# k1.sh are the same models with one step count shared by every parameter
+# (docs/training.md, "Adam's step count").
+# Run from anywhere: ./results/tuning/adam.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OPENBLAS_NUM_THREADS=1

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Why Global E2C's map tears in some seeds (README, "Table 1"): Global E2C runs of 5000
-# steps on the Planar data set (seed 0) with the Table 1 settings (K = 1, lambda_1 = 40, no
-# stability term), one at a time with one BLAS thread; metrics in
-# results/tuning/<name>/metrics.json. global-lambda-40 (k1.sh) is seed 0 of the same.
-# Made at commit b96e75e, into /work/runs/<name> (the output folder changes no number).
+# Why Global E2C's map tears in some seeds (docs/training.md, "Global E2C's torn map"):
+# Global E2C runs of 5000 steps on the Planar data set (seed 0) with Table 1's K = 1
+# settings (no stability term), one at a time with one BLAS thread, Adam's step count per
+# parameter; metrics in results/tuning/<name>/metrics.json. global-lambda-40 (k1.sh) is
+# seed 0 at lambda_1 = 40.
 # Run from anywhere: ./results/tuning/global.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."

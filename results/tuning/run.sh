@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# The measurements behind the training defaults (README, "The defaults, and how they were
-# chosen"). Each line trains one model on the Planar data set (seed 0) for 5000 steps and
-# writes results/tuning/<name>/metrics.json; two at a time, one BLAS thread each, about
-# 25 minutes on 2 cores. Run from anywhere: ./results/tuning/run.sh
+# The measurements behind the training defaults (docs/training.md, "ms-E2C(5): the
+# freeze, the start, lambda_1, the stability term"). Each line trains one model on the
+# Planar data set (seed 0) for 5000 steps and writes results/tuning/<name>/metrics.json;
+# two at a time, one BLAS thread each, about 30 minutes on 2 cores. The committed numbers
+# come from Adam with one step count shared by every parameter, a variant of
+# mse2c.adam_step's per-parameter count; with adam_step, adam.sh shows the difference.
+# Run from anywhere: ./results/tuning/run.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OPENBLAS_NUM_THREADS=1
@@ -14,9 +17,9 @@ gershgorin --K 5 --stability gershgorin
 gershgorin-no-freeze --K 5 --stability gershgorin --freeze-transition 0
 lambda-0.25 --K 5 --lambda-consistency 0.25
 small-init --K 5 --transition-init small
-previous-recipe --K 5 --transition-init small --lambda-consistency 0.25 --stability gershgorin --freeze-transition 0
+recipe-small-start --K 5 --transition-init small --lambda-consistency 0.25 --stability gershgorin --freeze-transition 0
 clip-5000 --K 5 --clip-norm 5000
 reference --K 5 --reference
 e2c-lambda-8 --K 1 --stability none --lambda-consistency 8
-e2c-previous-recipe --K 1 --stability none --transition-init small --lambda-consistency 0.25 --freeze-transition 0
+e2c-recipe-small-start --K 1 --stability none --transition-init small --lambda-consistency 0.25 --freeze-transition 0
 RUNS

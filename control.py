@@ -1,0 +1,413 @@
+"""control: planning in the latent space of a trained mse2c model.
+
+What E2C is for. Receding-horizon iLQR (Li and Todorov, 2004) with the model's transition:
+encode the goal image once; at every environment step encode the current image, plan
+`horizon` actions against
+
+    J = sum_{t=1..T} (z_t - r_t)^T Q (z_t - r_t) + sum_{t=0..T-1} a_t^T R a_t,
+
+execute the first action, and plan again from the next image. The reference r_t is the
+encoded goal at every t (plain iLQR, the protocol's planner), or, with a roadmap, the next
+T nodes of the shortest route through the moves the data showed, then the goal (see
+`Roadmap`). The linearisation is the model's own: A_t, B_t for the locally-linear and
+global transitions (as E2C's controller uses them), the Jacobians of f for the non-linear
+one. Actions are clamped to the box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not
+solved as a box QP.
+
+    iLQR                  ControlSettings, latent_step, ilqr_backward, ilqr
+    the roadmap           Roadmap, latent_roadmap, moves_to, route
+    the task protocol     control_tasks, control_episode, oracle_episode, control_report
+    a perfect model       exact_planar_model
+    curvature             transition_jacobians, curvature
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+import planar
+from mse2c import (Config, _as_float, _as_positive_int, _matvec, _outer, encode, init_params,
+                   latent_map, nonlinear_step_backward, nonlinear_step_forward,
+                   transition_backward, transition_forward)
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """iLQR and the task protocol: PCC's on Planar (docs/reference.md, "Control")."""
+
+    horizon: int = 10                   # T, actions per plan
+    iterations: int = 4                 # iLQR iterations per plan
+    Q: float = 10.0                     # state cost weight, Q = 10 I
+    R: float = 1.0                      # action cost weight, R = 1 I
+    random_plans: int = 4               # initial plans drawn uniform in the box, besides
+                                        # the previous plan shifted, zero, and the 4 extremes
+    steps: int = 40                     # environment steps per task
+    goal_radius: float = 2.0            # "in the goal": within this distance, in pixels
+
+    def __post_init__(self):
+        for name in ("horizon", "iterations", "steps"):
+            object.__setattr__(self, name, _as_positive_int(name, getattr(self, name)))
+        if isinstance(self.random_plans, bool) or not isinstance(self.random_plans, int) \
+                or self.random_plans < 0:
+            raise ValueError(f"random_plans: expected a non-negative int, got {self.random_plans!r}")
+        for name, zero_ok in (("Q", False), ("R", False), ("goal_radius", True)):
+            object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
+
+
+# The roadmap planner tracks a route of observed moves, each one whole action. A larger R
+# shortens them, and near a wall the shortened move can be blocked where the full one is
+# not: with the exact model, the agent stuck at a corner at R = 1, and on one data set of
+# the test at R = 0.1; at 0.01 the moves come out whole.
+ROADMAP_SETTINGS = ControlSettings(R=0.01)
+
+
+def latent_step(params, cfg, z, a):
+    """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
+    F_z (P, Z, Z), F_a (P, Z, U). locally_linear, global: z' = A_t z + B_t a + o_t with
+    F_z = A_t, F_a = B_t, A_t, B_t, o_t at z; nonlinear: z' = f(z, a) and its Jacobians,
+    one backward pass of f per output."""
+    if cfg.transition != "nonlinear":
+        A, B, o, _ = transition_forward(params, cfg, z)
+        return _matvec(A, z) + _matvec(B, a) + o, A, B
+    out, cache = nonlinear_step_forward(params, cfg, z, a)
+    Fz, Fa = [], []
+    for i in range(cfg.z_dim):
+        unit = np.zeros_like(out)
+        unit[:, i] = 1.0
+        dz, da = nonlinear_step_backward(unit, cache, cfg, {})          # d f_i / d z, d a
+        Fz.append(dz)
+        Fa.append(da)
+    return out, np.stack(Fz, axis=1), np.stack(Fa, axis=1)
+
+
+def _plan_cost(z, a, goal, settings):
+    """J of each plan: z (P, T+1, Z) from z_0, a (P, T, U), goal (Z,) or the reference
+    path r_1..r_T (T, Z) -> (P,)."""
+    d = z[:, 1:] - goal
+    return settings.Q * np.sum(d * d, axis=(1, 2)) + settings.R * np.sum(a * a, axis=(1, 2))
+
+
+def _rollout(step, z0, a, bound, k=None, K=None, z_ref=None, alpha=1.0):
+    """Run the plans a (P, T, U) from z0 (P, Z); with the gains k (P, T, U), K (P, T, U, Z)
+    of a backward pass, a_t + alpha k_t + K_t (z_t - z_ref_t) instead. Actions are clamped
+    to [-bound, bound]. -> z (P, T+1, Z), a (P, T, U), F_z (P, T, Z, Z), F_a (P, T, Z, U)."""
+    z, actions, Fz, Fa = [z0], [], [], []
+    for t in range(a.shape[1]):
+        at = a[:, t] if k is None else a[:, t] + alpha * k[:, t] + _matvec(K[:, t], z[-1] - z_ref[:, t])
+        at = np.clip(at, -bound, bound)
+        nxt, fz, fa = step(z[-1], at)
+        z.append(nxt)
+        actions.append(at)
+        Fz.append(fz)
+        Fa.append(fa)
+    return (np.stack(z, axis=1), np.stack(actions, axis=1), np.stack(Fz, axis=1),
+            np.stack(Fa, axis=1))
+
+
+def ilqr_backward(z, a, Fz, Fa, goal, settings):
+    """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
+    plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
+    (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I.
+    -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
+    a gain, not the horizon)."""
+    P, T, U = a.shape
+    Z = z.shape[-1]
+    r = np.broadcast_to(goal, (T, Z))                                   # r_1..r_T
+    eye_z, eye_u = np.eye(Z), np.eye(U)
+    Vx = 2 * settings.Q * (z[:, T] - r[T - 1])                          # (P, Z)
+    Vxx = np.broadcast_to(2 * settings.Q * eye_z, (P, Z, Z))
+    k, K = np.zeros((P, T, U)), np.zeros((P, T, U, Z))
+    for t in reversed(range(T)):
+        fz, fa = Fz[:, t], Fa[:, t]
+        fzT, faT = np.swapaxes(fz, 1, 2), np.swapaxes(fa, 1, 2)
+        Qx, Qu = _matvec(fzT, Vx), 2 * settings.R * a[:, t] + _matvec(faT, Vx)
+        Qxx, Qux = fzT @ Vxx @ fz, faT @ Vxx @ fz
+        Quu = 2 * settings.R * eye_u + faT @ Vxx @ fa + 1e-6 * eye_u
+        k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
+        K[:, t] = -np.linalg.solve(Quu, Qux)
+        KT, QuxT = np.swapaxes(K[:, t], 1, 2), np.swapaxes(Qux, 1, 2)
+        Vx = Qx + _matvec(KT, _matvec(Quu, k[:, t])) + _matvec(KT, Qu) + _matvec(QuxT, k[:, t])
+        Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + QuxT @ K[:, t]
+        Vxx = 0.5 * (Vxx + np.swapaxes(Vxx, 1, 2))
+        if t > 0:                                                       # the cost of z_t
+            Vx = Vx + 2 * settings.Q * (z[:, t] - r[t - 1])
+            Vxx = Vxx + 2 * settings.Q * eye_z
+    return k, K
+
+
+LINE_SEARCH = (1.0, 0.5, 0.25, 0.125)
+
+
+def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND):
+    """iLQR from z0 (Z,) towards goal (Z,), or along a reference path (T, Z), from each
+    initial plan (P, T, U) at once.
+
+    step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: the
+    backward pass (`ilqr_backward`), then forward passes with the step sizes LINE_SEARCH,
+    all from the same plan, keeping, plan by plan, the one with the lowest J if it is lower
+    than before. A plan that runs away costs inf. -> the best plan a (T, U), its latent
+    path z (T+1, Z), its J (inf if every plan ran away)."""
+    settings = ControlSettings() if settings is None else settings
+    T = plans.shape[1]
+    z, a, Fz, Fa = _rollout(step, np.repeat(z0[None], len(plans), axis=0), plans, bound)
+    cost = _finite(_plan_cost(z, a, goal, settings))
+    for _ in range(settings.iterations):
+        k, K = ilqr_backward(z, a, Fz, Fa, goal, settings)
+        base = tuple(x.copy() for x in (z, a))                  # every step size from here
+        for alpha in LINE_SEARCH:
+            trial = _rollout(step, base[0][:, 0], base[1], bound, k, K, base[0][:, :T], alpha)
+            trial_cost = _finite(_plan_cost(trial[0], trial[1], goal, settings))
+            better = trial_cost < cost                              # the best so far, per plan
+            for mine, theirs in zip((z, a, Fz, Fa), trial):
+                mine[better] = theirs[better]
+            cost = np.where(better, trial_cost, cost)
+    best = int(np.argmin(cost))
+    return a[best], z[best], float(cost[best])
+
+
+def _finite(cost):
+    """A plan whose rollout ran away (inf or nan) costs inf, so that it never wins."""
+    return np.where(np.isfinite(cost), cost, np.inf)
+
+
+def _initial_plans(previous, settings, rng, bound=planar.ACTION_BOUND):
+    """The plans iLQR starts from: the previous plan shifted by a step, zero, the four
+    extreme constant actions (+-bound, +-bound), and random ones in the box. -> (P, T, U)."""
+    T, U = previous.shape
+    shifted = np.concatenate([previous[1:], previous[-1:]])
+    corners = [np.full((T, U), [sx, sy]) * bound for sx in (-1, 1) for sy in (-1, 1)]
+    random = rng.uniform(-bound, bound, (settings.random_plans, T, U))
+    return np.concatenate([shifted[None], np.zeros((1, T, U)), np.stack(corners), random])
+
+
+# --- the roadmap ---------------------------------------------------------------
+#
+# A quadratic cost pulls the plan straight at the goal, and in a latent space that copies
+# the world a straight line runs into the walls: the model has never seen a blocked move
+# (the data hold valid moves only), so no cost it defines knows where the walls are. The
+# data do know which moves exist. The roadmap places them in the latent space: one node per
+# distinct training image at its encoded mean, one edge per transition the data showed
+# (as in semi-parametric topological memory, Savinov et al. 2018). The route is then the
+# fewest observed moves to the goal's node, and iLQR tracks its next T nodes with the
+# learned transition. The route comes from the data, not from the model: what the model
+# adds is the space the nodes sit in (where the agent and the goal are) and the actions
+# that make each move.
+
+@dataclass(frozen=True)
+class Roadmap:
+    """The moves of the training data in a latent space.
+
+    nodes (M, Z): the encoded means of the M distinct training images.
+    moves (M, M) bool: True where the data go from image i to image j in one step (i != j).
+    """
+
+    nodes: np.ndarray
+    moves: np.ndarray
+
+
+def latent_roadmap(params, cfg, x):
+    """The roadmap of the training trajectories x (N, T+1, D) in the model's latent space:
+    images are told apart by their bytes, so a position seen twice is one node."""
+    N, T1, D = x.shape
+    frames = np.ascontiguousarray(x.reshape(N * T1, D))
+    keys = frames.view(np.dtype((np.void, D * frames.itemsize)))[:, 0]   # one per image
+    _, first, index = np.unique(keys, return_index=True, return_inverse=True)
+    index = index.reshape(N, T1)
+    moves = np.zeros((len(first), len(first)), bool)
+    moves[index[:, :-1].ravel(), index[:, 1:].ravel()] = True
+    np.fill_diagonal(moves, False)                        # a move that stays leads nowhere
+    return Roadmap(encode(params, cfg, frames[first])[0].astype(np.float64), moves)
+
+
+def _nearest(roadmap, z):
+    """The node nearest to z (Z,) in the latent space."""
+    return int(np.argmin(np.sum((roadmap.nodes - z) ** 2, axis=1)))
+
+
+def moves_to(roadmap, goal):
+    """The fewest observed moves from every node to node `goal`, by breadth-first search
+    backwards from it. -> (M,) float, inf where no route leads there."""
+    hops = np.full(len(roadmap.nodes), np.inf)
+    frontier = np.zeros(len(hops), bool)
+    frontier[goal], hops[goal], n = True, 0.0, 0
+    while frontier.any():
+        n += 1
+        frontier = roadmap.moves[:, frontier].any(axis=1) & np.isinf(hops)
+        hops[frontier] = n
+    return hops
+
+
+def route(roadmap, hops, node, T):
+    """Up to T nodes after `node` down the hop counts `hops` (from `moves_to`): fewer when
+    the goal comes sooner, none when no route leads there. Of the successors one move
+    nearer the goal, the nearest in the latent space: a move at the edge of the action box
+    asks iLQR for a clamped action, and one that comes out short can be blocked by a wall.
+    -> list of node indices."""
+    path = []
+    while len(path) < T and 0 < hops[node] < np.inf:
+        successors = np.flatnonzero(roadmap.moves[node])
+        nearer = successors[hops[successors] == hops[successors].min()]
+        step = np.sum((roadmap.nodes[nearer] - roadmap.nodes[node]) ** 2, axis=1)
+        node = int(nearer[np.argmin(step)])
+        path.append(node)
+    return path
+
+
+def control_tasks(n, rng):
+    """n tasks of the protocol: start uniform in [3, 7]^2, goal one of (37, 37), (37, 3),
+    (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
+    draws = rng.integers([3, 3, 0], [8, 8, 3], size=(n, 3))        # task by task: the first
+    goals = np.array([(37, 37), (37, 3), (3, 37)])[draws[:, 2]]    # k tasks of any n agree
+    return draws[:, :2], goals
+
+
+def _score(path, goal, settings):
+    """The protocol's numbers of one episode: path (steps+1, 2) positions from the start."""
+    distance = np.linalg.norm(path[1:] - goal, axis=1)
+    return {"score": float(np.mean(distance <= settings.goal_radius)),
+            "final_distance": float(distance[-1]),
+            "ends_in_goal": bool(distance[-1] <= settings.goal_radius)}
+
+
+def control_episode(params, cfg, start, goal, rng, settings=None, roadmap=None):
+    """One task: receding-horizon iLQR from the image of `start` to the image of `goal`;
+    with a `Roadmap`, along its route (the reference r_t: the route's next nodes, then the
+    goal). -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent"
+    (steps+1, Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent
+    path."""
+    settings = ControlSettings() if settings is None else settings
+
+    def encoded(p):                                    # the mean of the image at p, (Z,)
+        return encode(params, cfg, planar.render(p, cfg.dtype).reshape(1, -1))[0][0]
+
+    def step(z, a):                                    # the model, in its own dtype
+        return latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))
+
+    z_goal = encoded(goal).astype(np.float64)
+    if roadmap is not None:
+        hops = moves_to(roadmap, _nearest(roadmap, z_goal))
+    T = settings.horizon
+    plan, pos, path, latent, first = np.zeros((T, cfg.u_dim)), start, [start], [], None
+    for _ in range(settings.steps):
+        z = encoded(pos).astype(np.float64)
+        reference = z_goal
+        if roadmap is not None:
+            ahead = roadmap.nodes[route(roadmap, hops, _nearest(roadmap, z), T)]
+            reference = np.concatenate([ahead, np.repeat(z_goal[None], T - len(ahead), axis=0)])
+        with np.errstate(over="ignore", invalid="ignore"):
+            plan, planned, cost = ilqr(step, z, reference, _initial_plans(plan, settings, rng),
+                                       settings)
+        if not np.isfinite(cost):                      # every plan ran away: stand still
+            plan = np.zeros_like(plan)
+        first = planned if first is None else first
+        pos, _ = planar.step(pos, np.clip(plan[0], -planar.ACTION_BOUND, planar.ACTION_BOUND))
+        path.append(pos)
+        latent.append(z)
+    latent.append(encoded(pos))
+    path = np.array(path)
+    return {**_score(path, goal, settings), "path": path, "latent": np.array(latent),
+            "plan": first}
+
+
+def oracle_episode(start, goal, settings=None):
+    """The ceiling: the fewest moves on the true grid into the goal's disc, then onto the
+    goal (`planar.shortest_path` with the goal radius), one move per step, then standing
+    there. -> the protocol's numbers and "path"."""
+    settings = ControlSettings() if settings is None else settings
+    route = planar.shortest_path(start, goal, radius=settings.goal_radius)
+    path = np.concatenate([route, np.repeat(route[-1:], max(0, settings.steps + 1 - len(route)), axis=0)])
+    path = path[:settings.steps + 1]
+    return {**_score(path, goal, settings), "path": path}
+
+
+def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0, roadmap=None):
+    """The protocol for one model: n_tasks tasks drawn from `seed` (the same for every
+    model), iLQR (with a `Roadmap`, along its routes) against the oracle on each. Settings
+    default to ControlSettings(), with a roadmap to ROADMAP_SETTINGS. -> {"model": {"score",
+    "final_distance", "ends_in_goal"}: mean over tasks, "oracle": the same, "episodes": the
+    first `keep` episodes with their paths}."""
+    if settings is None:
+        settings = ControlSettings() if roadmap is None else ROADMAP_SETTINGS
+    starts, goals = control_tasks(n_tasks, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    model = [control_episode(params, cfg, s, g, rng, settings, roadmap)
+             for s, g in zip(starts, goals)]
+    oracle = [oracle_episode(s, g, settings) for s, g in zip(starts, goals)]
+    def mean(episodes):
+        return {key: float(np.mean([e[key] for e in episodes]))
+                for key in ("score", "final_distance", "ends_in_goal")}
+
+    return {"model": mean(model), "oracle": mean(oracle), "episodes": model[:keep],
+            "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
+
+
+def exact_planar_model():
+    """A Global E2C whose parameters are written down to be exact on Planar: what a perfect model gives a planner.
+
+    The encoder reads the agent's centroid off the image (a linear map once the obstacles
+    are subtracted; the ReLU passes it, as x, y > 0): mu = 0.15 (x, y), variance e^-8. The
+    transition z' = z + 0.15 a is then true for every unblocked move of an integer action.
+    -> params, cfg (float64)."""
+    cfg = Config(K=1, transition="global", encoder_hidden=(2,), dtype="float64")
+    params = init_params(cfg, np.random.default_rng(0))    # the decoder stays random
+    ys, xs = np.divmod(np.arange(planar.PIXELS), planar.IMAGE_SIZE)
+    W = np.stack([xs, ys], axis=1) / 9.0                   # the agent's 9 pixels -> (x, y)
+    params["enc.0.W"] = W
+    params["enc.0.b"] = -(planar.obstacle_image().reshape(-1) @ W)
+    params["enc.1.W"] = np.array([[cfg.B_init, 0, 0, 0], [0, cfg.B_init, 0, 0]])
+    params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
+    return params, cfg
+
+
+# --- curvature ---------------------------------------------------------------------
+
+def transition_jacobians(params, cfg, z, a):
+    """The exact Jacobians of the one-step mean f(z, a) (for locally_linear, of
+    A(z) z + B(z) a + o(z), through the network that makes A, B, o): z (P, Z), a (P, U) ->
+    f (P, Z), J_z (P, Z, Z), J_a (P, Z, U)."""
+    if cfg.transition != "locally_linear":
+        return latent_step(params, cfg, z, a)          # linear in z (global) or f's
+    A, B, o, cache = transition_forward(params, cfg, z)
+    f = _matvec(A, z) + _matvec(B, a) + o
+    rows = []
+    for i in range(cfg.z_dim):
+        unit = np.zeros_like(f)
+        unit[:, i] = 1.0
+        through = transition_backward(_outer(unit, z), _outer(unit, a), unit, cache, cfg, {})
+        rows.append(A[:, i] + through)                 # d f_i / dz: A's row, and A, B, o's
+    return f, np.stack(rows, axis=1), B                # dependence on z
+
+
+def curvature(params, cfg, rng, relative_step=0.05, samples=4):
+    """How far the one-step mean map is from linear, on the encoded valid Planar states.
+
+    "taylor_error": PCC's local curvature made scale-free, E ||f(z + dz, a + da) - f(z, a)
+    - J_z dz - J_a da||^2 / E ||J_z dz + J_a da||^2, with dz ~ N(0, (s relative_step)^2 I),
+    s the RMS spread of the encoded states, da ~ N(0, (3 relative_step)^2 I), a uniform in
+    the action box: 0 for a linear map. "A_spread": the RMS distance of A_t from its mean
+    over the states, relative to the mean's norm: 0 when the dynamics are the same
+    everywhere. -> {"taylor_error": float, "A_spread": float}."""
+    pos, mu = latent_map(params, cfg)
+    z = np.repeat(mu.astype(np.float64), samples, axis=0)
+    a = rng.uniform(-planar.ACTION_BOUND, planar.ACTION_BOUND, (len(z), cfg.u_dim))
+    p64 = {k: v.astype(np.float64) for k, v in params.items()}
+    cfg64 = dataclasses.replace(cfg, dtype="float64")
+    spread = np.sqrt(np.mean(np.sum((mu - mu.mean(axis=0)) ** 2, axis=1)))
+    dz = rng.standard_normal(z.shape) * spread * relative_step
+    da = rng.standard_normal(a.shape) * planar.ACTION_BOUND * relative_step
+    f, Jz, Ja = transition_jacobians(p64, cfg64, z, a)
+    f_moved = transition_jacobians(p64, cfg64, z + dz, a + da)[0]
+    linear = _matvec(Jz, dz) + _matvec(Ja, da)
+    error = np.sum((f_moved - f - linear) ** 2, axis=1)
+    result = {"taylor_error": float(np.mean(error) / np.mean(np.sum(linear ** 2, axis=1)))}
+    if cfg.transition == "nonlinear":
+        result["A_spread"] = None
+    else:
+        A = transition_forward(p64, cfg64, mu.astype(np.float64))[0]
+        mean_A = A.mean(axis=0)
+        result["A_spread"] = float(np.sqrt(np.mean(np.sum((A - mean_A) ** 2, axis=(1, 2))))
+                                   / np.linalg.norm(mean_A))
+    return result

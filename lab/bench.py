@@ -1,0 +1,63 @@
+"""lab.bench: the speed of `loss_and_grads`, in milliseconds per call and GFLOP/s."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from mse2c import DECODERS, Config, adam_init, adam_step, init_params, loss_and_grads, param_specs, sample_noise
+
+def _matmul_flops(cfg, N):
+    """2 x the multiply-adds of the dense and conv layers in one loss_and_grads call, the
+    dominant cost: each weight is used once forward and twice backward (dx and dW)."""
+    M, side = N * (cfg.K + 1), math.isqrt(cfg.x_dim)
+    transition_rows = N * (cfg.K if cfg.transition == "nonlinear" else 1)
+    flops = 0
+    for name, (shape, _) in param_specs(cfg).items():
+        if not name.endswith(".W"):
+            continue
+        uses = transition_rows if name.startswith("trans") else M
+        if name.startswith("enc.conv"):       # every output pixel of conv i
+            uses *= (side // 2 ** (int(name[8:].split(".")[0]) + 1)) ** 2
+        elif name.startswith("dec.deconv"):   # every input pixel of transposed conv i
+            n = len(cfg.deconv_channels)
+            uses *= (side // 2 ** (n - int(name[10:].split(".")[0]))) ** 2
+        # The first encoder layer reads data: its backward computes dW only.
+        first = name == ("enc.conv0.W" if cfg.encoder == "conv" else "enc.0.W")
+        flops += (2 if first else 3) * 2 * uses * math.prod(shape)
+    return flops
+
+
+def _best_seconds(f, repeats):
+    f()                                                               # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
+    """Milliseconds per loss_and_grads call, and per step with Adam, float32, for both
+    decoders; prints a table. decode_chunk: Config.decode_chunk (None: its default)."""
+    rng = np.random.default_rng(seed)
+    chunk = "default" if decode_chunk is None else decode_chunk
+    print(f"loss_and_grads, N={N}, K={K}, float32, decode_chunk={chunk}, "
+          f"best of {repeats} calls")
+    print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
+    for decoder in DECODERS:
+        cfg = Config(K=K, decoder=decoder, decode_chunk=decode_chunk)
+        params = init_params(cfg, rng)
+        x = (rng.random((N, K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
+        u = rng.uniform(-1, 1, (N, K, cfg.u_dim)).astype(np.float32)
+        noise = sample_noise(cfg, N, rng)
+        best = _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)
+        state = adam_init(params)
+        # a small learning rate keeps the parameters, and so the timing, where they were
+        step = _best_seconds(lambda: adam_step(params, loss_and_grads(
+            params, cfg, x, u, noise)[1], state, lr=1e-6), repeats)
+        print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f} "
+              f"{step * 1e3:9.1f}")

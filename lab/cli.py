@@ -1,0 +1,291 @@
+"""lab.cli: the command line, `python mse2c.py [command]`.
+
+    python mse2c.py              the main job: E2C and ms-E2C(5) on Planar (`main`)
+    python mse2c.py train ...    one model: checkpoint, metrics, command
+    python mse2c.py evaluate CHECKPOINT
+    python mse2c.py control CHECKPOINT
+    python mse2c.py table1 ...   Table 1, the stability ablation, control, figures
+    python mse2c.py bench        the speed of loss_and_grads
+
+Every folder a command writes holds the command that made it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import mse2c
+import planar
+from control import curvature
+from lab.bench import bench
+from lab.figures import _figure_control
+from lab.runs import (MAIN_STEPS, _control_analysis, _model_metrics, _write_json,
+                      command_main, command_table1, load_planar)
+from mse2c import (A_FORMS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
+                   SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
+                   TrainSettings, load, reference_settings, save, train)
+
+def _config_from_args(args):
+    return Config(K=args.K, transition=args.transition, A_form=args.A_form,
+                  decoder=args.decoder, stability=args.stability, dtype=args.dtype,
+                  lambda_consistency=args.lambda_consistency,
+                  lambda_stability=args.lambda_stability, transition_init=args.transition_init,
+                  B_init=args.B_init, sigma_w=args.sigma_w)
+
+
+def _settings_from_args(args):
+    if args.reference:
+        return reference_settings()
+    return TrainSettings(batch=args.batch, lr=args.lr, schedule=args.schedule,
+                         lr_final=args.lr_final, warmup=args.warmup,
+                         weight_decay=args.weight_decay, clip_norm=args.clip_norm,
+                         freeze_transition=args.freeze_transition)
+
+
+def command_train(args, argv):
+    """Train one model into args.out: checkpoint.npz, metrics.json, command.txt."""
+    out = Path(args.out)
+    path = out / "checkpoint.npz"
+    if args.resume and path.exists():
+        ckpt = load(path)
+        cfg, settings, steps, state = ckpt.cfg, ckpt.settings, ckpt.steps, ckpt.state
+        info = ckpt.info
+        args.data_n, args.data_seed = info["data_n"], info["data_seed"]   # its own data
+        if not args.quiet:
+            print(f"resuming {path} at step {state.step} of {steps}", flush=True)
+    else:
+        cfg, settings, steps, state = _config_from_args(args), _settings_from_args(args), args.steps, None
+        info = {"command": "python mse2c.py " + " ".join(argv), "seed": args.seed,
+                "data_n": args.data_n, "data_seed": args.data_seed, "cores": os.cpu_count()}
+    data = load_planar(args.data_n, args.data_seed, args.data_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "command.txt").write_text(info["command"] + "\n")
+    started = time.perf_counter()
+    if state is None or (state.step < steps and state.diverged is None):
+        state = train(cfg, data, steps, None if state else np.random.default_rng(args.seed),
+                      settings, state=state, eval_data=data.test, verbose=not args.quiet,
+                      checkpoint=path, info=info)
+        info["seconds"] = info.get("seconds", 0.0) + time.perf_counter() - started
+        save(path, cfg, state, settings, steps, info)
+    metrics = _model_metrics(load(path), data)
+    metrics["seconds"] = info.get("seconds")
+    _write_json(out / "metrics.json", metrics)
+    if not args.quiet:
+        print(_metrics_line(metrics))
+    return metrics
+
+
+def _metrics_line(metrics):
+    s, n = metrics["state_loss"], metrics["next_state_loss"]
+    line = (f"state loss {s['mean']:.2f} ± {s['std']:.2f}   next state loss "
+            f"{n['mean']:.2f} ± {n['std']:.2f}")
+    if "unfolded" in metrics:
+        line += f"   map: unfolded {metrics['unfolded']:.3f}, affine R² {metrics['affine_r2']:.3f}"
+    if metrics.get("diverged"):
+        line += f"   DIVERGED at {metrics['diverged']}"
+    return line
+
+
+def command_evaluate(args):
+    """Evaluate a checkpoint on the test split of the data it was trained on."""
+    ckpt = load(args.checkpoint)
+    data = load_planar(ckpt.info.get("data_n", planar.DATA_N), ckpt.info.get("data_seed", planar.DATA_SEED),
+                       args.data_dir)
+    metrics = _model_metrics(ckpt, data)
+    print(json.dumps(metrics, indent=1) if args.json else _metrics_line(metrics))
+    return metrics
+
+
+def command_control(args):
+    """Run the control protocol on a checkpoint with both planners (iLQR, and iLQR along the
+    roadmap of its training data), beside the oracle on the same tasks."""
+    ckpt = load(args.checkpoint)
+    params, cfg = ckpt.state.params, ckpt.cfg
+    data = load_planar(ckpt.info.get("data_n", planar.DATA_N), ckpt.info.get("data_seed", planar.DATA_SEED),
+                       args.data_dir)                  # its own data; a saved model: ours
+    analysis = _control_analysis(params, cfg, data, args.tasks, seed=args.seed)
+    report = {"model": analysis["control"], "roadmap": analysis["roadmap"],
+              "oracle": analysis["oracle"], "tasks": analysis["tasks"],
+              "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        for who, name in (("model", "iLQR"), ("roadmap", "roadmap + iLQR"), ("oracle", "oracle")):
+            r = report[who]
+            print(f"{name:>14}: score {r['score']:.3f}, final distance {r['final_distance']:.2f}, "
+                  f"ends in the goal {r['ends_in_goal']:.2f}  ({args.tasks} tasks)")
+        c = report["curvature"]
+        print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
+              + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
+    if args.figure:
+        _figure_control({"model": [ckpt]}, Path(args.figure), data, methods=("model",))
+    return report
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit status 2, no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"mse2c: error: {message}\n")
+
+
+def _positive_int(text):
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _add_data_options(p, size=False):
+    p.add_argument("--data-dir", default="data",
+                   help="folder of the Planar data cache (default: data)")
+    if size:
+        p.add_argument("--data-n", type=_positive_int, default=planar.DATA_N,
+                       help=f"trajectories in the data set, 75%% for training (default {planar.DATA_N})")
+
+
+def _build_parser():
+    parser = _Parser(prog="python mse2c.py", description=mse2c.__doc__.split("\n")[0] + " With no "
+                     "command: the main job (train E2C and ms-E2C(5), write results/main/).")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+    t = sub.add_parser("train", help="train one model; write OUT/checkpoint.npz, metrics.json",
+                       description="Train one model on the Planar data set and evaluate it. "
+                       "Writes OUT/checkpoint.npz (model, Adam, generator, curves), "
+                       "OUT/metrics.json and OUT/command.txt.")
+    m = t.add_argument_group("model")
+    model_defaults = Config()
+    m.add_argument("--K", type=_positive_int, default=5, help="prediction horizon; 1 is E2C (default 5)")
+    m.add_argument("--transition", choices=TRANSITIONS, default="locally_linear",
+                   help="locally_linear (E2C), global (Global E2C) or nonlinear (Non-linear E2C)")
+    m.add_argument("--A-form", choices=A_FORMS, default="full",
+                   help="locally_linear only: full Z x Z A_t, or rank1 (A = I + v r^T)")
+    m.add_argument("--decoder", choices=DECODERS, default="mlp",
+                   help="mlp (2-200-200-1600, the public code's) or deconv (the paper's)")
+    m.add_argument("--stability", choices=STABILITIES, default=model_defaults.stability,
+                   help="discrete (spectral radius < 1, the default), gershgorin (the paper's "
+                   "formula: every eigenvalue in Re < 0) or none")
+    m.add_argument("--lambda-consistency", type=float, default=None,
+                   help=f"lambda_1, the consistency KL's weight (default "
+                        f"{LAMBDA_CONSISTENCY:g}, or {LAMBDA_CONSISTENCY_K1:g} at K = 1)")
+    m.add_argument("--lambda-stability", type=float, default=model_defaults.lambda_stability,
+                   help=f"lambda_2, the stability term's weight (default {model_defaults.lambda_stability})")
+    m.add_argument("--transition-init", choices=TRANSITION_INITS, default=model_defaults.transition_init,
+                   help="identity: start at z' = z + B_init a; small: A, B, o near 0 (E2C's)")
+    m.add_argument("--B-init", type=float, default=model_defaults.B_init,
+                   help=f"latent move per unit action at the start (default {model_defaults.B_init})")
+    m.add_argument("--sigma-w", type=float, default=model_defaults.sigma_w,
+                   help=f"transition noise, Sigma_W = sigma_w^2 I (default {model_defaults.sigma_w})")
+    m.add_argument("--dtype", choices=DTYPES, default="float32")
+    o = t.add_argument_group("training")
+    o.add_argument("--steps", type=_positive_int, default=20000, help="Adam steps (default 20000)")
+    o.add_argument("--seed", type=int, default=0, help="seed of the run's generator (default 0)")
+    defaults = TrainSettings()
+    o.add_argument("--lr", type=float, default=defaults.lr, help=f"peak learning rate (default {defaults.lr})")
+    o.add_argument("--batch", type=_positive_int, default=defaults.batch, help="windows per step")
+    o.add_argument("--schedule", choices=SCHEDULES, default=defaults.schedule,
+                   help="learning-rate schedule (default cosine)")
+    o.add_argument("--lr-final", type=float, default=defaults.lr_final, help="end of the cosine")
+    o.add_argument("--warmup", type=int, default=defaults.warmup, help="steps of linear warm-up")
+    o.add_argument("--weight-decay", type=float, default=defaults.weight_decay,
+                   help="L2 added to the gradient, as PyTorch's Adam (reference: 1e-3)")
+    o.add_argument("--clip-norm", type=float, default=defaults.clip_norm,
+                   help="clip the global gradient norm to this (0: off)")
+    o.add_argument("--freeze-transition", type=int, default=defaults.freeze_transition,
+                   help="first steps in which the transition keeps its starting point "
+                   f"(default {defaults.freeze_transition}; 0: off)")
+    o.add_argument("--reference", action="store_true",
+                   help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
+    t.add_argument("--data-seed", type=int, default=planar.DATA_SEED, help="seed of the data set")
+    _add_data_options(t, size=True)
+    t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
+    t.add_argument("--resume", action="store_true",
+                   help="go on from OUT/checkpoint.npz if it exists, with its own config, "
+                   "settings and steps (a finished run is only re-evaluated)")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    e = sub.add_parser("evaluate", help="evaluate a checkpoint on its test split",
+                       description="State loss, next state loss, j-step losses and the "
+                       "latent map's quality of a checkpoint, on the test split of the data "
+                       "it was trained on.")
+    e.add_argument("checkpoint", help="a checkpoint.npz written by train")
+    e.add_argument("--json", action="store_true", help="print every metric as JSON")
+    _add_data_options(e)
+
+    c = sub.add_parser("control", help="control with a checkpoint's latent model",
+                       description="Receding-horizon iLQR in the latent space of a checkpoint "
+                       "on the control protocol (start in [3, 7]^2, goal (37, 37), (37, 3) or "
+                       "(3, 37), 40 steps), with two planners: iLQR towards the goal, and iLQR "
+                       "along the roadmap of the training data's moves (the data the model was "
+                       "trained on, from the cache). Beside them the oracle on the same tasks, "
+                       "and the model's curvature.")
+    c.add_argument("checkpoint", help="a checkpoint.npz written by train")
+    c.add_argument("--tasks", type=_positive_int, default=10, help="tasks (default 10)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
+    c.add_argument("--figure", help="also draw the paths of the first 3 tasks into this PNG")
+    c.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    _add_data_options(c)
+
+    r = sub.add_parser("table1", help="reproduce Table 1 and the stability ablation",
+                       description="Train every row of the paper's Table 1 (and ms-E2C(7) "
+                       "with the paper's Gershgorin term and with none) for each seed, in parallel "
+                       "processes, and write OUT/table1.md and the figures. Resumable: "
+                       "models already trained in OUT are loaded, not retrained.")
+    r.add_argument("--seeds", type=_positive_int, default=3, help="seeds per method (default 3)")
+    r.add_argument("--steps", type=_positive_int, default=9000, help="steps per model (default 9000)")
+    r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
+    r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="models trained at once, one BLAS thread each (default: the cores)")
+    r.add_argument("--no-ablation", action="store_true", help="only the six rows of Table 1")
+    r.add_argument("--control-tasks", type=_positive_int, default=10,
+                   help="control tasks per model (default 10)")
+    _add_data_options(r, size=True)
+
+    q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",
+                       description="Train E2C, then ms-E2C(5), print the two metrics, "
+                       "write metrics, curves, latent maps and predicted frames.")
+    q.add_argument("--steps", type=_positive_int, default=MAIN_STEPS,
+                   help=f"steps per model (default {MAIN_STEPS})")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--out", default="results/main", help="output folder (default results/main)")
+    _add_data_options(q, size=True)
+
+    b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
+    b.add_argument("--N", type=_positive_int, default=128)
+    b.add_argument("--K", type=_positive_int, default=5)
+    b.add_argument("--repeats", type=_positive_int, default=20)
+    b.add_argument("--decode-chunk", type=_positive_int, default=None,
+                   help="images per decoder pass (default: 64 for deconv, all for mlp)")
+    return parser
+
+
+def main(argv=None):
+    """The command line. Bad options and bad values give one line on stderr and exit 2."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = _build_parser()
+    args, rest = parser.parse_known_args(argv or ["main"])
+    if args.command == "table1":
+        args.train_args = rest                 # passed on to every `train`, e.g. --lr 3e-4
+    elif rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    try:
+        if args.command == "train":
+            command_train(args, argv)
+        elif args.command == "evaluate":
+            command_evaluate(args)
+        elif args.command == "control":
+            command_control(args)
+        elif args.command == "table1":
+            command_table1(args, argv)
+        elif args.command == "main":
+            command_main(args, argv)
+        else:
+            bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
+    except (ValueError, RuntimeError) as error:
+        parser.exit(1, f"mse2c: error: {error}\n")

@@ -1,0 +1,148 @@
+"""lab.figures: the figures of the main job and of Table 1, as PNG files.
+
+matplotlib is imported when a figure is drawn, not when the module is: a `train` process
+never draws one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import planar
+from control import control_report, latent_roadmap
+from mse2c import decoder_forward, encode, latent_map, predict_means
+
+def _figure_latent_maps(maps, path, columns=4):
+    """One panel per method: the latent means of every valid position, coloured by x."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = -(-len(maps) // columns)
+    fig, axes = plt.subplots(rows, min(columns, len(maps)), squeeze=False,
+                             figsize=(2.6 * min(columns, len(maps)), 2.8 * rows))
+    for ax in axes.flat[len(maps):]:
+        ax.axis("off")
+    for ax, (name, (pos, mu, quality)) in zip(axes.flat, maps.items()):
+        ax.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=4, linewidths=0)
+        ax.set_title(f"{name}\nunfolded {quality['unfolded']:.2f}, R² {quality['affine_r2']:.2f}",
+                     fontsize=8)
+        ax.set(xticks=[], yticks=[])
+        ax.set_aspect("equal", adjustable="datalim")        # panels of one size, true shape
+        ax.set_xlabel("z1", fontsize=7)
+        ax.set_ylabel("z2", fontsize=7)
+    fig.suptitle("Latent means of every valid position, coloured by the agent's x", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _figure_curves(curves, path):
+    """Training curves (each term, smoothed) and the test losses measured during training."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+    fig, axes = plt.subplots(1, len(names) + 1, figsize=(16, 3))
+    for label, (train_curves, evals) in curves.items():
+        for ax, name in zip(axes, names):
+            values = np.asarray(train_curves[name])
+            width = max(1, len(values) // 100)
+            smooth = values[:len(values) // width * width].reshape(-1, width).mean(axis=1)
+            ax.plot(np.arange(len(smooth)) * width + width, smooth, label=label, lw=1)
+        if evals:
+            line, = axes[-1].plot(evals["step"], evals["next_state_loss"], lw=1, label=label)
+            axes[-1].plot(evals["step"], evals["state_loss"], lw=1, ls="--", color=line.get_color())
+    for ax, name in zip(axes, names + ("test: state (--), next state (-)",)):
+        ax.set(title=name, xlabel="step")
+        ax.set_yscale("log")
+    axes[0].set_ylabel("nats per sample (training batches)")
+    axes[-1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _figure_jstep(table, path):
+    """The j-step prediction loss, held and re-evaluated, one curve per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for name, entry in table.items():
+        for ax, key in zip(axes, ("jstep_held", "jstep_reevaluated")):
+            ax.plot(np.arange(1, len(entry[key]) + 1), entry[key], marker="o", ms=3, label=name)
+    axes[0].set(title="A_t, B_t, o_t held at z_t (ms-E2C's rollout)", xlabel="steps ahead j",
+                ylabel="test NLL of s_{t+j}, nats")
+    axes[1].set(title="re-evaluated at each predicted mean (a controller's)", xlabel="steps ahead j")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks=3):
+    """For a few methods (seed 0), with each planner: the agent's path on the world for a
+    few tasks, and on the latent map the path of its encodings and the first plan."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    methods = [m for m in methods if m in checkpoints]
+    fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
+                             squeeze=False)
+    for m, name in enumerate(methods):
+        ckpt = checkpoints[name][0]
+        params, cfg = ckpt.state.params, ckpt.cfg
+        pos, mu = latent_map(params, cfg)
+        for p, roadmap in enumerate((None, latent_roadmap(params, cfg, data.train.x))):
+            report = control_report(params, cfg, n_tasks=tasks, seed=0, keep=tasks,
+                                    roadmap=roadmap)
+            world, latent = axes[0, 2 * m + p], axes[1, 2 * m + p]
+            planar.plot_world(world)
+            latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
+            for k, (episode, goal) in enumerate(zip(report["episodes"], report["tasks"]["goals"])):
+                colour = f"C{k}"
+                world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
+                           color=colour, lw=1.5)
+                world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
+                latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2,
+                            color=colour)
+                latent.plot(episode["plan"][:, 0], episode["plan"][:, 1], ":", color=colour, lw=2)
+            planner = "iLQR" if roadmap is None else "roadmap + iLQR"
+            world.set_title(f"{name}, {planner}: the agent's paths\n(score "
+                            f"{report['model']['score']:.2f} on these {tasks})", fontsize=8)
+            latent.set_title("the encoded path (solid) and the first plan (dotted)", fontsize=8)
+            latent.set_aspect("equal", adjustable="datalim")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _figure_predictions(models, data, path, index=0, horizon=10):
+    """A test trajectory's true frames above each model's reconstruction of s_0 and its
+    predicted frames j = 1..horizon (the held mean rollout, decoded)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    x, u = data.x[index:index + 1], data.u[index:index + 1, :horizon]
+    J = u.shape[1]
+    fig, axes = plt.subplots(1 + len(models), J + 1, figsize=(1.1 * (J + 1), 1.25 * (1 + len(models))))
+    rows = [("true", x[0, :J + 1])]
+    for name, (params, cfg) in models.items():
+        mu = encode(params, cfg, x[0, :1])[0]
+        z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
+        logits, _ = decoder_forward(params, cfg, z)
+        rows.append((name, 0.5 + 0.5 * np.tanh(0.5 * logits)))                # sigmoid
+    side = math.isqrt(data.x.shape[-1])
+    for r, (name, frames) in enumerate(rows):
+        for j in range(J + 1):
+            ax = axes[r, j]
+            ax.imshow(frames[j].reshape(side, side), cmap="gray", vmin=0, vmax=1)
+            ax.set(xticks=[], yticks=[])
+            if r == 0:
+                ax.set_title(f"t+{j}", fontsize=7)
+        axes[r, 0].set_ylabel(name, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

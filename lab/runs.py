@@ -1,0 +1,392 @@
+"""lab.runs: the multi-model runs, the main job and Table 1, and their reports.
+
+A command that trains several models runs each as a process of `python mse2c.py train`,
+`jobs` at a time with the cores' BLAS threads shared out between them, each in a folder of
+its own with its log, its command and its metrics. A model already trained in its folder
+is loaded, not trained again, so a stopped run goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import mse2c
+import planar
+from control import control_report, curvature, exact_planar_model, latent_roadmap
+from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
+                         _figure_predictions)
+from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, CheckpointError, Config, evaluate, latent_map,
+                   load, map_quality)
+
+MAIN_STEPS = 8000                           # per model in the main job
+
+
+TABLE1_ROWS = (                             # name, Config overrides; the paper's Table 1
+    ("Non-linear E2C", dict(K=1, transition="nonlinear", stability="none")),
+    ("Global E2C", dict(K=1, transition="global", stability="none",
+                        lambda_consistency=LAMBDA_CONSISTENCY_GLOBAL)),
+    ("E2C", dict(K=1, stability="none")),
+    ("ms-E2C(3)", dict(K=3)),               # stability "discrete", the Config default
+    ("ms-E2C(5)", dict(K=5)),
+    ("ms-E2C(7)", dict(K=7)),
+)
+
+
+PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)), "Global E2C": ((7.6, 5.7), (10.6, 5.2)),
+                "E2C": ((7.6, 2.3), (10.1, 2.7)), "ms-E2C(3)": ((7.3, 1.7), (8.7, 1.9)),
+                "ms-E2C(5)": ((7.6, 2.1), (7.5, 1.6)), "ms-E2C(7)": ((7.7, 2.0), (6.3, 0.9))}
+
+
+ABLATION_ROWS = tuple((f"ms-E2C(7), {kind}", dict(K=7, stability=kind)) for kind in ("gershgorin", "none"))
+
+
+def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data"):
+    """The Planar data set every command uses: n trajectories of planar.DATA_T steps, 75 % train."""
+    return planar.load_dataset(n, planar.DATA_T, seed, cache_dir=cache_dir)
+
+
+def _slug(name):
+    """A folder name for a method: "ms-E2C(7), none" -> "ms-e2c-7-none"."""
+    return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
+
+
+def _model_metrics(checkpoint, data):
+    """Everything reported of a trained model: evaluate() on the test split, the latent
+    map's quality, and how the run ended."""
+    cfg, state = checkpoint.cfg, checkpoint.state
+    metrics = evaluate(state.params, cfg, data.test)
+    pos, mu = latent_map(state.params, cfg)
+    metrics.update(map_quality(pos, mu) if cfg.z_dim == 2 else {})
+    metrics.update(steps=state.step, planned_steps=checkpoint.steps, diverged=state.diverged)
+    return metrics
+
+
+def _write_json(path, value):
+    """JSON with a trailing newline, written atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(value, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _train_argv(overrides, seed, steps, out, settings_args=()):
+    """The `python mse2c.py train` arguments of one model."""
+    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
+    for key, value in overrides.items():
+        argv += ["--" + key.replace("_", "-"), str(value)]
+    return argv + list(settings_args)
+
+
+def _run_parallel(runs, jobs, stream=sys.stdout):
+    """Run `python mse2c.py train` for each (name, folder, argv) in runs, `jobs` processes
+    at a time, sharing the cores' BLAS threads, each with its progress in <folder>/train.log; a run
+    already complete in its folder only reloads (train --resume). Every 30 seconds, a line
+    with each running model's last progress (of this run: the log may hold earlier ones).
+    Raises if a run fails."""
+    threads = str(max(1, (os.cpu_count() or 1) // jobs))     # the cores, shared out
+    env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
+               MKL_NUM_THREADS=threads)
+    pending, running, started, last = list(runs), {}, time.perf_counter(), 0.0
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                name, folder, argv = pending.pop(0)
+                Path(folder).mkdir(parents=True, exist_ok=True)
+                log = open(Path(folder) / "train.log", "a")
+                process = subprocess.Popen([sys.executable, str(Path(mse2c.__file__).resolve())] + argv,
+                                           env=env, stdout=log, stderr=subprocess.STDOUT)
+                running[process] = (name, folder, log, log.tell())   # where this run's log starts
+            for process in [p for p in running if p.poll() is not None]:
+                name, folder, log, _ = running.pop(process)
+                log.close()
+                if process.returncode != 0:
+                    raise RuntimeError(f"training {name} failed; see {folder}/train.log:\n"
+                                       + (Path(folder) / "train.log").read_text()[-2000:])
+                print(f"[{time.perf_counter() - started:6.0f} s] {name}: done", file=stream,
+                      flush=True)
+            now = time.perf_counter()
+            if running and now - last > 30:
+                last = now
+                for name, folder, _, start in running.values():
+                    with open(Path(folder) / "train.log", "rb") as f:
+                        f.seek(start)
+                        lines = f.read().decode(errors="replace").splitlines()
+                    print(f"[{now - started:6.0f} s] {name}: {lines[-1] if lines else 'starting'}",
+                          file=stream, flush=True)
+            time.sleep(0.2)
+    finally:
+        for process, (_, _, log, _) in running.items():
+            process.kill()
+            log.close()
+
+
+def _aggregate(rows, folders):
+    """Per method: the metrics of its seeds pooled. Mean over seeds of each model's mean;
+    "std" the test-sample spread (root mean square of the models' stds); "seed_std" the
+    spread of the models' means across seeds. -> name -> dict."""
+    table = {}
+    for name, _ in rows:
+        runs = [json.loads((f / "metrics.json").read_text()) for f in folders[name]]
+        entry = {"runs": len(runs), "diverged": sum(bool(r["diverged"]) for r in runs)}
+        for key in ("state_loss", "next_state_loss"):
+            means = [r[key]["mean"] for r in runs]
+            entry[key] = {"mean": float(np.mean(means)), "seed_std": float(np.std(means)),
+                          "std": float(np.sqrt(np.mean([r[key]["std"] ** 2 for r in runs])))}
+        for key in ("jstep_held", "jstep_reevaluated"):
+            entry[key] = np.mean([r[key]["mean"] for r in runs], axis=0).tolist()
+        for key in ("unfolded", "affine_r2"):
+            values = [r[key] for r in runs]
+            entry[key] = {"mean": float(np.mean(values)), "seed_std": float(np.std(values))}
+        entry["right_maps"] = sum(r["unfolded"] > 0.95 and r["affine_r2"] > 0.95 for r in runs)
+        entry["seeds"] = [{key: r[key] for key in ("state_loss", "next_state_loss", "unfolded",
+                                                   "affine_r2", "diverged")} for r in runs]
+        table[name] = entry
+    return table
+
+
+def _markdown_table(table, paper=True):
+    """The table of `_aggregate` as Markdown, beside the paper's numbers."""
+    head = "| method | state loss | next state loss | map unfolded | map affine R² | right maps |"
+    rule = "|---|---|---|---|---|---|"
+    if paper:
+        head += " paper: state loss | paper: next state loss |"
+        rule += "---|---|"
+    lines = [head, rule]
+    for name, e in table.items():
+        cells = [name + (f" ({e['diverged']} of {e['runs']} diverged)" if e["diverged"] else "")]
+        for key in ("state_loss", "next_state_loss"):
+            cells.append(f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f} (± {e[key]['seed_std']:.2f})")
+        for key in ("unfolded", "affine_r2"):
+            cells.append(f"{e[key]['mean']:.3f} (± {e[key]['seed_std']:.3f})")
+        cells.append(f"{e['right_maps']} of {e['runs']}")
+        if paper:
+            theirs = PAPER_TABLE1.get(name)
+            cells += [f"{m} ± {sd}" for m, sd in theirs] if theirs else ["-", "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _markdown_runs(table):
+    """Every model of `_aggregate`, one row each."""
+    lines = ["| method | seed | state loss | next state loss | unfolded | affine R² | diverged |",
+             "|---|---|---|---|---|---|---|"]
+    for name, e in table.items():
+        for seed, r in enumerate(e["seeds"]):
+            lines.append(f"| {name} | {seed} | {r['state_loss']['mean']:.2f} | "
+                         f"{r['next_state_loss']['mean']:.2f} | {r['unfolded']:.3f} | "
+                         f"{r['affine_r2']:.3f} | {r['diverged'] or '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
+    """Train every (row, seed) in out/<method>-seed<s>/, `jobs` at a time; a model already
+    trained there is loaded, not retrained. args: data_n, data_dir, train_args (passed on
+    to every `train`). -> (table of `_aggregate`, the checkpoints, how many were trained)."""
+    folders = {name: [out / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
+    passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
+    runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, passed_on))
+            for name, overrides in rows for s, folder in zip(seeds, folders[name])]
+    if jobs > 1:                                   # the largest K first, for the load balance
+        horizon = {folder: overrides.get("K", Config.K)
+                   for name, overrides in rows for folder in folders[name]}
+        runs.sort(key=lambda run: -horizon[run[1]])
+    trained = sum(not _finished(folder) for _, folder, _ in runs)
+    _run_parallel(runs, jobs, stream)
+    checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
+    return _aggregate(rows, folders), checkpoints, trained
+
+
+def _finished(folder):
+    """Whether folder holds a model whose run is over (all its steps, or diverged)."""
+    try:
+        ckpt = load(Path(folder) / "checkpoint.npz")
+    except CheckpointError:
+        return False
+    return (Path(folder) / "metrics.json").exists() and (
+        ckpt.state.step >= ckpt.steps or ckpt.state.diverged is not None)
+
+
+def _fingerprint(params):
+    """A short hash of a model's parameters: whether a cached analysis is of this model."""
+    digest = hashlib.sha256()
+    for name in sorted(params):
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(params[name]).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def _analysis(folder, ckpt, data, n_tasks=10):
+    """Control with both planners (the protocol's tasks, seed 0: the same for every model)
+    and curvature of a trained model, cached in folder/analysis.json with the model's
+    fingerprint and the number of tasks, and made again when either differs or a part is
+    missing (an analysis made before the roadmap has no "roadmap")."""
+    params, cfg = ckpt.state.params, ckpt.cfg
+    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": n_tasks}
+    try:
+        cached = json.loads(path.read_text())
+        if cached.get("of") == key and {"control", "roadmap", "oracle", "curvature"} <= set(cached):
+            return cached
+    except (OSError, ValueError):
+        pass
+    control = _control_analysis(params, cfg, data, n_tasks)   # (its tasks: the same for all)
+    result = {"of": key, **{part: control[part] for part in ("control", "roadmap", "oracle")},
+              "curvature": curvature(params, cfg, np.random.default_rng(0))}
+    _write_json(path, result)
+    return result
+
+
+def _control_analysis(params, cfg, data, n_tasks, seed=0):
+    """Both planners on the protocol's tasks drawn from `seed`: {"control": iLQR's numbers,
+    "roadmap": iLQR along the roadmap of data.train, "oracle", "tasks"}."""
+    report = control_report(params, cfg, n_tasks=n_tasks, seed=seed)
+    roadmap = latent_roadmap(params, cfg, data.train.x)
+    return {"control": report["model"], "oracle": report["oracle"], "tasks": report["tasks"],
+            "roadmap": control_report(params, cfg, n_tasks=n_tasks, seed=seed,
+                                      roadmap=roadmap)["model"]}
+
+
+def _markdown_control(rows, analyses, exact):
+    """Control with both planners and curvature per method, mean ± std across its models,
+    then the exact model made by hand (`exact`, one analysis), the oracle and the papers."""
+    numbers = ("score", "final_distance", "ends_in_goal")
+    lines = ["| method | iLQR: score | final distance | ends in goal | roadmap + iLQR: score | "
+             "final distance | ends in goal | Taylor error | A_t spread |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    def stat(values):
+        if any(v is None for v in values):                       # no A_t: nonlinear
+            return "-"
+        return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+
+    for name, _ in rows:
+        a = analyses[name]
+        lines.append(f"| {name} | " + " | ".join(
+            [stat([x[planner][k] for x in a]) for planner in ("control", "roadmap") for k in numbers]
+            + [stat([x["curvature"][k] for x in a]) for k in ("taylor_error", "A_spread")]) + " |")
+    lines.append("| exact model, made by hand (`exact_planar_model`) | " + " | ".join(
+        f"{exact[planner][k]:.3f}" for planner in ("control", "roadmap") for k in numbers)
+        + " | 0 | 0 |")
+    oracle = exact["oracle"]
+    lines.append("| oracle (shortest path on the true grid) | " + " | ".join(
+        f"{oracle[k]:.3f}" for k in numbers) + " | - | - | - | - | - |")
+    lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - | - | - | - |",
+              "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - | - | - | - |"]
+    return "\n".join(lines) + "\n"
+
+
+def _write_figures(out, table, checkpoints, data):
+    """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png."""
+    maps, curves, models = {}, {}, {}
+    for name, ckpts in checkpoints.items():
+        first = ckpts[0]
+        pos, mu = latent_map(first.state.params, first.cfg)
+        maps[name] = (pos, mu, map_quality(pos, mu))
+        curves[name] = (first.state.curves, first.state.evals)
+        models[name] = (first.state.params, first.cfg)
+    _figure_latent_maps(maps, out / "latent_maps.png")
+    _figure_curves(curves, out / "curves.png")
+    _figure_jstep(table, out / "jstep.png")
+    _figure_predictions(models, data.test, out / "predictions.png")
+
+
+def _run_record(out, argv, started, trained, models, **settings):
+    """out/run.json: the command, its settings, the machine, and every invocation of it
+    (a stopped run resumed by the same command adds one), with the wall time summed. An
+    invocation that trained all `models` starts the record again: the models of the
+    earlier ones are gone."""
+    path, command = out / "run.json", " ".join(["python mse2c.py"] + list(argv))
+    data_n = settings.pop("data_n")
+    try:
+        previous = json.loads(path.read_text())
+    except (OSError, ValueError):
+        previous = {}
+    same = previous.get("command") == command and trained < models
+    invocations = previous.get("invocations", []) if same else []
+    invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
+                        "wall_seconds": round(time.perf_counter() - started, 1)})
+    record = {"command": command, **settings, "cores": os.cpu_count(),
+              "data": {"n": data_n, "T": planar.DATA_T, "seed": planar.DATA_SEED},
+              "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1),
+              "invocations": invocations}
+    _write_json(path, record)
+    return record
+
+
+def _protocol_note(record):
+    runs = len(record["invocations"])
+    return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
+            f"{record['seeds']}, {record['steps']} steps each. Map columns: see the README, "
+            f"\"How the maps are judged\"; a map is right when both are above 0.95. Made by "
+            f"`{record['command']}` in {record['wall_seconds'] / 60:.1f} min on "
+            f"{record['cores']} cores" + (f" ({runs} invocations)" if runs > 1 else "") + ".\n")
+
+
+def _report(out, name, title, sections, table, checkpoints, data, record):
+    """Write out/<name>.md and .json, the figures, and print the tables."""
+    text = [f"# {title}\n"] + sections + [_protocol_note(record)]
+    (out / f"{name}.md").write_text("\n".join(text))
+    _write_json(out / f"{name}.json", table)
+    print("\n".join(text))
+    print(f"wrote {out}/{name}.md, {name}.json, latent_maps.png, curves.png, jstep.png, "
+          f"predictions.png, run.json and one folder per model")
+
+
+def command_table1(args, argv):
+    """All six rows of Table 1 and the stability ablation, `args.seeds` seeds each."""
+    started, out = time.perf_counter(), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
+    rows = TABLE1_ROWS + (() if args.no_ablation else ABLATION_ROWS)
+    seeds = list(range(args.seeds))
+    table, checkpoints, trained = _compare(rows, seeds, args.steps, out, args.jobs, args)
+    sections = [_markdown_table({name: table[name] for name, _ in TABLE1_ROWS})]
+    if not args.no_ablation:
+        ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
+        sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
+                     _markdown_table({name: table[name] for name in ablation}, paper=False)]
+    folders = {name: [out / f"{_slug(name)}-seed{seed}" for seed in seeds] for name, _ in rows}
+    analyses = {name: [_analysis(f, c, data, args.control_tasks)
+                       for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
+    exact = _control_analysis(*exact_planar_model(), data, args.control_tasks)
+    sections += ["\n## Control in the latent space, and curvature\n",
+                 _markdown_control(rows, analyses, exact),
+                 f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
+                 "(start in [3, 7]^2, goal (37, 37), (37, 3) or (3, 37), 40 steps); score = "
+                 "share of steps within 2 pixels of the goal. iLQR: the cost pulls towards the "
+                 "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the "
+                 "shortest route through the training data's moves, then the goal (R = 0.01). "
+                 "Taylor error: the one-step mean map's relative second-order error; A_t "
+                 "spread: A_t's relative spread over the valid states (README, \"Control\").\n",
+                 "\n## Every model\n", _markdown_runs(table)]
+    _write_figures(out, table, checkpoints, data)
+    _figure_control(checkpoints, out / "control.png", data, tasks=min(3, args.control_tasks))
+    record = _run_record(out, argv, started, trained, len(rows) * len(seeds), seeds=seeds,
+                         steps=args.steps, jobs=args.jobs, train_args=args.train_args,
+                         data_n=args.data_n)
+    _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
+
+
+def command_main(args, argv):
+    """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
+    started, out = time.perf_counter(), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_planar(args.data_n, cache_dir=args.data_dir)
+    rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
+    jobs = min(2, os.cpu_count() or 1)
+    print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for {args.steps} steps "
+          f"each; progress every 30 s, output in {out}/", flush=True)
+    args.train_args = []
+    table, checkpoints, trained = _compare(rows, [args.seed], args.steps, out, jobs, args)
+    _write_figures(out, table, checkpoints, data)
+    record = _run_record(out, argv, started, trained, len(rows), seeds=[args.seed],
+                         steps=args.steps, jobs=jobs, train_args=[], data_n=args.data_n)
+    _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
+            [_markdown_table(table)], table, checkpoints, data, record)

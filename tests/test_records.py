@@ -1,0 +1,87 @@
+"""The documents and the committed results: every command they give still parses, every
+link points to a file of the repository, and no tracked file tells the history of the work."""
+
+import re
+import shlex
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from lab.cli import _build_parser
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCUMENTS = [ROOT / "README.md", ROOT / "results" / "README.md",
+             *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def tracked_files():
+    listed = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout")
+    return [ROOT / name for name in listed.stdout.split()]
+
+
+def parses(command):
+    """Whether `python mse2c.py ...` is a command line the parser accepts."""
+    words = shlex.split(command)
+    assert words[:2] == ["python", "mse2c.py"], command
+    try:
+        _build_parser().parse_args(words[2:])
+    except SystemExit as stop:
+        return stop.code == 0
+    return True
+
+
+def test_parses_refuses_an_option_that_does_not_exist(capsys):
+    assert parses("python mse2c.py train --K 5 --steps 10")
+    assert not parses("python mse2c.py train --K 5 --no-such-option 1")
+    assert not parses("python mse2c.py train --K 0")
+
+
+def test_every_committed_command_still_parses():
+    commands = sorted(ROOT.glob("results/**/command.txt"))
+    assert len(commands) >= 20
+    for path in commands:
+        lines = path.read_text().splitlines()
+        assert len(lines) == 1, f"{path}: one command, nothing else"
+        assert parses(lines[0]), f"{path}: {lines[0]}"
+
+
+def test_every_command_the_documents_give_still_parses():
+    found = 0
+    for path in DOCUMENTS:
+        for line in path.read_text().splitlines():
+            match = re.search(r"(python mse2c\.py(?: [^`#|\[>]*)?)", line)
+            if match and "<" not in match.group(1) and "..." not in match.group(1):
+                found += 1
+                assert parses(match.group(1).strip()), f"{path.name}: {match.group(1)}"
+    assert found >= 10
+
+
+def test_every_link_and_cited_document_exists():
+    for path in DOCUMENTS:
+        for target in re.findall(r"\]\(([^)#\s]+)", path.read_text()):
+            if not target.startswith("http"):
+                assert (path.parent / target).exists(), f"{path.name} links to {target}"
+    for path in [ROOT / "mse2c.py", ROOT / "control.py", ROOT / "planar.py",
+                 *sorted((ROOT / "lab").glob("*.py")), ROOT / "tutorial.ipynb", *DOCUMENTS]:
+        for cited in re.findall(r"\b((?:docs|results)/[\w./-]+\.(?:md|png|json|sh))", path.read_text()):
+            assert (ROOT / cited).exists(), f"{path.name} cites {cited}"
+        assert "REFERENCE.md" not in path.read_text(), f"{path.name} cites a file outside"
+
+
+HISTORY = re.compile(r"\bissues? #?\d+|\bcommit [0-9a-f]{7}|\bby hand\b|\b20\d\d-\d\d-\d\d\b"
+                     r"|\bsessions?\b|\bsitting\b|\bthe first Table 1\b", re.IGNORECASE)
+
+
+def test_no_tracked_file_tells_the_history_of_the_work():
+    here = Path(__file__).resolve()
+    for path in tracked_files():
+        if path == here or not path.is_file() or path.suffix in (".png", ".npz"):
+            continue
+        text = path.read_text(errors="replace")
+        if path.suffix == ".ipynb":      # prose and code, not the outputs' pictures
+            text = "\n".join(line for line in text.splitlines() if "image/png" not in line)
+        hit = HISTORY.search(text)
+        assert hit is None, f"{path.relative_to(ROOT)}: {text[max(0, hit.start() - 60):hit.end() + 60]!r}"

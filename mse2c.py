@@ -40,10 +40,9 @@ The equations the backward passes undo, numbered as in the tutorial notebook:
              = 1/2 [tr(V0^-1 S1) + (m1 - m0)^T V0^-1 (m1 - m0) - Z + log det V0 - log det S1]
     (8)  Gersh(X) = sum_i max(0, X_ii + sum_{j != i} |X_ij| + eps)
 
-`A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K.
-(2) and (3) propagate the encoder's Gaussian through that linear map; were `A, B, o`
-constants (the global transition), the sample (4) would have exactly the law
-N(mu^j, Sigma^j). With K = 1 and stability="none" the loss is E2C's, exactly.
+`A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K; (2) and
+(3) carry the encoder's Gaussian through that linear map: the exact law of (4), were `A, B, o`
+constants (the global transition). With K = 1 and stability="none" the loss is E2C's, exactly.
 """
 
 from __future__ import annotations
@@ -76,9 +75,8 @@ DTYPES = ("float32", "float64")
 TRANSITION_INITS = ("identity", "small")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
 # lambda_1 by default: 8 per rollout step for K > 1; 40 (ms-E2C(5)'s K lambda_1) at K = 1,
-# where one consistency term must hold the map's pieces in place against the prior KL, which
-# pulls them together. Global E2C's row of Table 1 uses 100: at 40 its map tears for some
-# seeds (a local minimum), at 100 it does not (docs/training.md).
+# where one consistency term must hold the map's pieces against the prior KL's pull. Global
+# E2C's row of Table 1 uses 100: at 40 its map tears for some seeds (docs/training.md).
 LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
 LAMBDA_CONSISTENCY_GLOBAL = 100.0
 
@@ -88,8 +86,7 @@ CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 
 @dataclass(frozen=True)
 class Config:
-    """Everything that defines a model. Hyper-parameters are Python floats on purpose:
-    NumPy 2 keeps `float32_array * python_float` in float32."""
+    """Everything that defines a model; its floats are Python floats, so float32 stays float32."""
 
     K: int = 5                              # prediction horizon; K = 1 (no stability) is E2C
     transition: str = "locally_linear"      # "locally_linear" (E2C), "global", "nonlinear"
@@ -104,8 +101,7 @@ class Config:
     decoder_hidden: tuple = (200, 200)      # mlp decoder only
     transition_hidden: tuple = (100, 100)   # trunk of locally_linear, body of nonlinear
     conv_channels: tuple = (16, 32, 32)     # conv encoder: channels after each stride-2 conv
-    deconv_channels: tuple = (32, 16, 8)    # deconv decoder: each transposed conv's input
-                                            # channels; the last outputs 1
+    deconv_channels: tuple = (32, 16, 8)    # deconv: input channels of each transposed conv
     transition_init: str = "identity"       # "identity": start at z' = z + B_init a (nonlinear:
                                             # a fixed skip); "small": A, B, o near 0, E2C's
     B_init: float = 0.15                    # latent move per unit action at the start
@@ -122,8 +118,7 @@ class Config:
 
 
 class DivergenceError(ArithmeticError):
-    """A rollout covariance (3) that is not positive definite: the numbers have left the
-    domain of the maths. Training catches it and records a divergence."""
+    """A rollout covariance (3) not positive definite; training records it as a divergence."""
 
 
 def _map_side(x_dim, n_halvings, who="the model"):
@@ -170,8 +165,7 @@ def relu_backward(dy, cache):
 # M contiguous numbers, not a row of H_out numbers at one call overhead each.
 
 def _pad(x, padding):
-    """x (C, H, W, M) with `padding` zeros around each map: -> (C, H + 2p, W + 2p, M).
-    The same as np.pad, without its per-call overhead, which shows at small batches."""
+    """x (C, H, W, M) -> (C, H + 2p, W + 2p, M), zero-padded: np.pad without its overhead."""
     C, H, W, M = x.shape
     xp = np.zeros((C, H + 2 * padding, W + 2 * padding, M), dtype=x.dtype)
     xp[:, padding:padding + H, padding:padding + W] = x
@@ -179,16 +173,14 @@ def _pad(x, padding):
 
 
 def _im2col(x, k, stride, H_out, W_out):
-    """Every k x k window at the given stride, copied out of x through sliding_window_view.
-    x (C, H, W, M) -> cols (C, k, k, H_out, W_out, M)."""
+    """Every k x k window at the given stride: x (C, H, W, M) -> (C, k, k, H_out, W_out, M)."""
     windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::stride, ::stride]
     return np.ascontiguousarray(windows[:, :H_out, :W_out].transpose(0, 4, 5, 1, 2, 3))
 
 
 def _span(i, stride, padding, n_windows, n):
-    """Along one axis, window r's kernel offset i sits on pixel r * stride + i - padding of
-    the unpadded map, whose side is n; there are n_windows windows.
-    -> the slice of windows whose offset i lands inside 0:n (empty if none does)."""
+    """Window r's kernel offset i sits on pixel r * stride + i - padding of an axis of n
+    pixels: -> the slice (maybe empty) of the n_windows windows whose offset i is inside."""
     r0 = max(0, -((i - padding) // stride))
     r1 = min(n_windows, (n - 1 - i + padding) // stride + 1)
     return slice(r0, r1) if r0 < r1 else slice(0, 0)
@@ -198,12 +190,11 @@ def _col2im(cols, stride, padding, H, W, start):
     """The adjoint of `_im2col` of the zero-padded map: add every window back where it came
     from, dropping what falls on the padding. cols (k, k, C, h, w, M), offsets first,
     overwritten; start: a bias (C,) or 0 -> out (C, H, W, M), the unpadded map.
-
     Offset i puts window r on pixel r s + i - p = s (r + di) + phase_i, (di, phase_i) =
     divmod(i - p, s): an offset's windows all land in one phase of the map, di windows on
-    (dj across). With the map stored phase by phase, each offset is one add of two
-    contiguous runs, (di w + dj) M numbers apart, several times faster than many short
-    strided rows. Only windows on the padding would wrap; they are zeroed first."""
+    (dj across). Stored phase by phase, each offset is one add of two contiguous runs,
+    (di w + dj) M numbers apart, several times faster than many short strided rows. Only
+    windows on the padding would wrap; they are zeroed first."""
     k, _, C, h, w, M = cols.shape
     s = stride
     row_windows = [_span(i, s, padding, h, H) for i in range(k)]   # those inside
@@ -212,8 +203,7 @@ def _col2im(cols, stride, padding, H, W, start):
         cols[i, :, :, :windows.start] = cols[i, :, :, windows.stop:] = 0
     for j, windows in enumerate(column_windows):
         cols[:, j, :, :, :windows.start] = cols[:, j, :, :, windows.stop:] = 0
-    # A phase holds ceil(H / s) x ceil(W / s) pixels; where there are fewer windows,
-    # zero windows are appended so that a block of windows and a phase have one shape.
+    # A phase holds ceil(H / s) x ceil(W / s) pixels: zero windows pad a block to that shape.
     h_phase, w_phase = max(h, -(-H // s)), max(w, -(-W // s))
     if (h_phase, w_phase) != (h, w):
         cols = np.pad(cols, ((0, 0),) * 3 + ((0, h_phase - h), (0, w_phase - w), (0, 0)))
@@ -238,7 +228,6 @@ def _col2im(cols, stride, padding, H, W, start):
 
 def conv2d_forward(x, W, b, stride=1, padding=0):
     """Cross-correlation, as deep-learning libraries define convolution.
-
     x (C_in, H, W, M), W (C_out, C_in, k, k), b (C_out,)
     -> y (C_out, (H + 2p - k) // s + 1, (W + 2p - k) // s + 1, M)."""
     C_in, H, Wd, M = x.shape
@@ -269,7 +258,6 @@ def conv2d_backward(dy, cache, need_dx=True):
 
 def conv_transpose2d_forward(x, W, b, stride=1, padding=0):
     """The adjoint of conv2d in x: every input pixel paints a k x k patch, scaled by W.
-
     x (C_in, H, W, M), W (C_in, C_out, k, k), b (C_out,)
     -> y (C_out, (H - 1) s + k - 2p, (W - 1) s + k - 2p, M)."""
     C_in, H, Wd, M = x.shape
@@ -298,9 +286,8 @@ def conv_transpose2d_backward(dy, cache):
 # =============================================================================
 
 def bernoulli_nll(logits, x):
-    """(5) summed over the last axis, from logits: logits, x (..., D) -> nll (...),
-    dlogits (..., D). softplus(l) = max(l, 0) + log1p(exp(-|l|)) never overflows and
-    sigmoid(l) through tanh never divides by zero: any finite logit gives finite values.
+    """(5) summed over the last axis: logits, x (..., D) -> nll (...), dlogits (..., D), finite
+    for any finite logit (softplus(l) = max(l, 0) + log1p(exp(-|l|)), sigmoid through tanh).
     Temporaries are updated in place: this is the largest elementwise cost of a step."""
     abs_logits = np.abs(logits)
     # sum max(l, 0) = (sum l + sum |l|) / 2: no array for max(l, 0).
@@ -320,7 +307,6 @@ def bernoulli_nll(logits, x):
 
 def kl_gaussian_diag(m1, logvar1, m0, logvar0):
     """(6) KL(N(m1, diag exp(logvar1)) || N(m0, diag exp(logvar0))), per sample.
-
     All inputs (N, Z) -> kl (N,), and the gradients (dm1, dlogvar1, dm0, dlogvar0).
     With m0 = logvar0 = 0 it is the prior term KL(Q_phi || N(0, I))."""
     ratio = np.exp(logvar1 - logvar0)                 # v1 / v0
@@ -334,11 +320,9 @@ def kl_gaussian_diag(m1, logvar1, m0, logvar0):
 
 def kl_gaussian_full_diag(m1, S1, m0, logvar0):
     """(7) KL(N(m1, S1) || N(m0, diag exp(logvar0))), per sample: the consistency KL.
-
-    m1 (N, Z), S1 (N, Z, Z) symmetric positive definite, m0 and logvar0 (N, Z)
-    -> kl (N,), and the gradients (dm1 (N, Z), dS1 (N, Z, Z), dm0, dlogvar0).
-    log det S1 comes from a Cholesky factor; the diagonal target needs no inverse. An S1
-    that is not finite or not positive definite raises DivergenceError."""
+    m1 (N, Z), S1 (N, Z, Z) symmetric positive definite, m0 and logvar0 (N, Z) -> kl (N,),
+    and the gradients (dm1 (N, Z), dS1 (N, Z, Z), dm0, dlogvar0). log det S1 comes from a
+    Cholesky factor; an S1 that is not finite or not positive definite raises DivergenceError."""
     Z = m1.shape[-1]
     try:
         if not np.all(np.isfinite(S1)):
@@ -365,23 +349,18 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
 
 def stability_loss(X, kind, eps):
     """(8) and its discrete-time twin, per sample, with their subgradients.
-
     kind "gershgorin": sum_i max(0, X_ii + sum_{j!=i} |X_ij| + eps). Zero means every
         Gershgorin disc, and so every eigenvalue, lies in Re < 0 (continuous-time stable).
     kind "discrete":   sum_i max(0, |X_ii| + sum_{j!=i} |X_ij| - 1 + eps). Zero means
         every disc lies inside the unit circle: spectral radius < 1.
-    X (N, n, n) -> loss (N,), dX (N, n, n). Ties (a row exactly at 0, an entry exactly
-    0) get subgradient 0."""
+    X (N, n, n) -> loss (N,), dX (N, n, n); ties (a row or an entry exactly 0) get 0."""
     if kind not in ("gershgorin", "discrete"):
         raise ValueError(f"kind: expected 'gershgorin' or 'discrete', got {kind!r}")
     eps = _as_float("eps", eps)
     n = X.shape[-1]
     diag = np.diagonal(X, axis1=-2, axis2=-1)
     off_diag = np.sum(np.abs(X) * (1 - np.eye(n, dtype=X.dtype)), axis=-1)  # sum_{j!=i} |X_ij|
-    if kind == "gershgorin":
-        rows = diag + off_diag + eps
-    else:
-        rows = np.abs(diag) + off_diag - 1.0 + eps
+    rows = diag + off_diag + eps if kind == "gershgorin" else np.abs(diag) + off_diag - 1.0 + eps
     active = rows > 0                                             # (N, n)
     loss = np.sum(np.where(active, rows, 0), axis=-1)
     dX = np.sign(X) * active[..., :, None]                        # d|X_ij| = sign, active rows
@@ -394,11 +373,11 @@ def stability_loss(X, kind, eps):
 # 4. The model
 # =============================================================================
 #
-# Parameters live in one flat dict, name -> array. A network is a prefix: "enc", "dec",
-# "trans". Dense layer i of a network is "<net>.<i>.W" (I, O) and "<net>.<i>.b" (O,);
-# conv layer i is "<net>.conv<i>.W" and ".b"; the transition heads are "trans.A", "trans.B",
-# "trans.o" (or "trans.v", "trans.r" for A = I + v r^T), each with ".W" and ".b"; the
-# global transition's free matrices are plain "trans.A" (Z, Z), "trans.B" (Z, U), "trans.o" (Z,).
+# Parameters live in one flat dict, name -> array, prefixed by network: "enc", "dec", "trans".
+# Dense layer i is "<net>.<i>.W" (I, O) and "<net>.<i>.b" (O,); conv layers "enc.conv<i>.W"
+# and ".b", transposed ones "dec.deconv<i>.W" and ".b"; the transition's heads "trans.A.W",
+# "trans.A.b", likewise B and o (v and r for A = I + v r^T); the global transition's free
+# matrices are plain "trans.A" (Z, Z), "trans.B" (Z, U), "trans.o" (Z,).
 
 def _dense_sizes(cfg):
     """Layer widths of every dense stack, input first."""
@@ -464,19 +443,15 @@ def param_specs(cfg):
             specs[f"trans.{head}.b"] = ((size,), 0.0)
     elif cfg.transition == "global":
         std = 0.0 if cfg.transition_init == "identity" else 0.1     # exactly at the start
-        specs["trans.A"] = ((Z, Z), std)
-        specs["trans.B"] = ((Z, U), std)
-        specs["trans.o"] = ((Z,), 0.0)
+        specs.update({"trans.A": ((Z, Z), std), "trans.B": ((Z, U), std), "trans.o": ((Z,), 0.0)})
     return specs
 
 
 def _init_means(cfg):
     """name -> the value a parameter starts around, where it is not 0.
-
-    transition_init="identity": z' = z + B_init a, the state persisting and an action moving
-    it (A_t's bias at I, B_t's at B_init I; the global A and B exactly there); "small": A, B,
-    o near 0, as E2C's heads. A = I + v r^T starts near I either way; the nonlinear
-    transition gets there by its skip (`nonlinear_step_forward`)."""
+    transition_init="identity": z' = z + B_init a (A_t's bias at I, B_t's at B_init I; the
+    global A and B exactly there); "small": A, B, o near 0, as E2C's heads. A = I + v r^T
+    starts near I either way; nonlinear gets there by its skip (`nonlinear_step_forward`)."""
     Z, U = cfg.z_dim, cfg.u_dim
     if cfg.transition_init == "small" or cfg.transition == "nonlinear":
         return {}
@@ -490,9 +465,8 @@ def _init_means(cfg):
 
 
 def init_params(cfg, rng):
-    """Draw a fresh parameter dict (name -> array of cfg.dtype) from `rng`, a
-    numpy.random.Generator. Weights are Gaussian (He before ReLUs), biases zero, but
-    for the transition's starting point (`_init_means`)."""
+    """A fresh parameter dict, name -> array of cfg.dtype, drawn from rng (a Generator):
+    Gaussian weights (He before ReLUs), zero biases but the transition's (`_init_means`)."""
     _check_config(cfg)
     _check_rng(rng)
     params = {name: rng.standard_normal(shape) * std
@@ -515,21 +489,17 @@ def sample_noise(cfg, n, rng):
 # --- networks -----------------------------------------------------------------
 
 def mlp_forward(params, net, h, n_layers, relu_last=False):
-    """Dense layers "<net>.0" .. "<net>.<n_layers-1>" with ReLUs between them.
-    h (M, I) -> (M, O)."""
+    """Dense layers "<net>.0" .. "<net>.<n_layers-1>", ReLUs between: h (M, I) -> (M, O)."""
     caches = []
     for i in range(n_layers):
         h, linear = linear_forward(h, params[f"{net}.{i}.W"], params[f"{net}.{i}.b"])
-        relu = None
-        if i < n_layers - 1 or relu_last:
-            h, relu = relu_forward(h)
+        h, relu = relu_forward(h) if i < n_layers - 1 or relu_last else (h, None)
         caches.append((linear, relu))
     return h, caches
 
 
 def mlp_backward(dh, caches, net, grads, need_dx=True):
-    """dh (M, O) -> dh (M, I) at the input, None if not needed; writes "<net>.<i>.W/b"
-    into grads."""
+    """dh (M, O) -> dh (M, I), or None if not needed; writes "<net>.<i>.W/b" into grads."""
     for i in reversed(range(len(caches))):
         linear, relu = caches[i]
         if relu is not None:
@@ -557,8 +527,7 @@ def encoder_forward(params, cfg, x):
 
 
 def encoder_backward(dmu, dlogvar, cache, cfg, grads):
-    """dmu, dlogvar (M, Z) -> None; writes the encoder's gradients into grads. x is data:
-    no gradient for it."""
+    """dmu, dlogvar (M, Z) -> None (x is data); writes the encoder's gradients into grads."""
     mlp_caches, conv_caches = cache
     dout = np.concatenate([dmu, dlogvar], axis=1)                 # undoes the split
     dh = mlp_backward(dout, mlp_caches, "enc", grads, need_dx=bool(conv_caches))
@@ -583,9 +552,7 @@ def decoder_forward(params, cfg, z):
     for i in range(n):
         h, deconv = conv_transpose2d_forward(h, params[f"dec.deconv{i}.W"],
                                              params[f"dec.deconv{i}.b"], CONV_STRIDE, CONV_PADDING)
-        relu = None
-        if i < n - 1:
-            h, relu = relu_forward(h)
+        h, relu = relu_forward(h) if i < n - 1 else (h, None)
         deconv_caches.append((deconv, relu))
     return np.ascontiguousarray(h.reshape(cfg.x_dim, M).T), (caches, deconv_caches)
 
@@ -608,8 +575,7 @@ def decoder_backward(dlogits, cache, cfg, grads):
 
 
 def _add_gradients(grads, more):
-    """grads += more, key by key, for a network used several times (over chunks of
-    images, over the K steps); a key seen first is taken as it is."""
+    """grads += more, key by key, for a network used several times (chunks, K steps)."""
     for name, g in more.items():
         if name in grads:
             grads[name] += g
@@ -621,12 +587,9 @@ def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
     """The Bernoulli term (5) of every image and, given `grads`, its backward pass through
     the decoder, cfg.decode_chunk images at a time so that a chunk's activations are still
     in cache for its backward (None: 64 for deconv, fastest at N = 128, K = 5; all for mlp).
-
     z (M, Z), x (M, D); dnll (M,), needed with grads: d loss / d (each image's term)
     -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
-    chunk = cfg.decode_chunk
-    if chunk is None:
-        chunk = 64 if cfg.decoder == "deconv" else z.shape[0]
+    chunk = cfg.decode_chunk or (64 if cfg.decoder == "deconv" else z.shape[0])
     nll = np.empty(z.shape[0], dtype=z.dtype)
     dz = None if grads is None else np.empty_like(z)
     for start in range(0, z.shape[0], chunk):
@@ -644,10 +607,8 @@ def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
 
 def transition_forward(params, cfg, z):
     """Q_psi's matrices at z_t: z (N, Z) -> A (N, Z, Z), B (N, Z, U), o (N, Z).
-
-    locally_linear: an MLP trunk on z_t and linear heads (the E2C transition);
-    global: the free parameters, the same for every sample (Global E2C).
-    The nonlinear transition has no A, B, o: see `nonlinear_rollout_forward`."""
+    locally_linear: an MLP trunk on z_t and linear heads (E2C's); global: free parameters,
+    the same for every sample (Global E2C). nonlinear has none (`nonlinear_rollout_forward`)."""
     N, Z, U = z.shape[0], cfg.z_dim, cfg.u_dim
     if cfg.transition == "global":
         # Copies, not views: an optimiser updating params in place must not change them.
@@ -657,8 +618,7 @@ def transition_forward(params, cfg, z):
     heads = {}
     for head in (("A",) if cfg.A_form == "full" else ("v", "r")) + ("B", "o"):
         heads[head] = linear_forward(h, params[f"trans.{head}.W"], params[f"trans.{head}.b"])
-    B = heads["B"][0].reshape(N, Z, U)
-    o = heads["o"][0]
+    B, o = heads["B"][0].reshape(N, Z, U), heads["o"][0]
     if cfg.A_form == "full":
         A = heads["A"][0].reshape(N, Z, Z)
     else:
@@ -704,7 +664,6 @@ def _outer(x, y):
 
 def linear_rollout_forward(A, B, o, mu, var, z, u, w, sigma_w):
     """The paper's K-step mean (2), covariance (3) and sampled (4) rollout.
-
     A (N, Z, Z), B (N, Z, U), o (N, Z): the transition at z_t, reused for every step;
     mu, var (N, Z): Q_phi(s_t)'s mean and diagonal variance; z (N, Z): the sample z_t;
     u (N, K, U) actions; w (N, K, Z) standard-normal noise; sigma_w a float.
@@ -718,9 +677,8 @@ def linear_rollout_forward(A, B, o, mu, var, z, u, w, sigma_w):
         means.append(_matvec(A, means[-1]) + drive)                 # (2)
         Sigmas.append(A @ Sigmas[-1] @ At + Sigma_W)                # (3)
         samples.append(_matvec(A, samples[-1]) + drive + sigma_w * w[:, j])  # (4)
-    out = (np.stack(means[1:], axis=1), np.stack(Sigmas[1:], axis=1),
-           np.stack(samples[1:], axis=1))
-    return out + ((A, u, means, Sigmas, samples),)
+    return (np.stack(means[1:], axis=1), np.stack(Sigmas[1:], axis=1),
+            np.stack(samples[1:], axis=1), (A, u, means, Sigmas, samples))
 
 
 def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
@@ -749,16 +707,14 @@ def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
 
 
 def _skip_B(cfg, dtype):
-    """B_init I (Z, U), the nonlinear transition's fixed skip from a, as `_init_means`'s
-    B: it pads a with zeros, or drops its last entries, when U != Z."""
+    """B_init I (Z, U), nonlinear's fixed skip from a: zero-padded or cut when U != Z."""
     return cfg.B_init * np.eye(cfg.z_dim, cfg.u_dim, dtype=dtype)
 
 
 def nonlinear_step_forward(params, cfg, z, a):
     """Non-linear E2C's mean f(z, a): z (N, Z), a (N, U) -> (f (N, Z), cache).
     transition_init="identity": f = z + B_init I a + g([z, a]), g an MLP with a small last
-    layer: the skip puts f's start where the linear transitions start, and leaves what f
-    can be; "small": f = g, E2C's."""
+    layer: the skip moves where f starts, not what f can be; "small": f = g, E2C's."""
     g, cache = mlp_forward(params, "trans", np.concatenate([z, a], axis=1),
                            len(cfg.transition_hidden) + 1)
     if cfg.transition_init == "small":
@@ -767,8 +723,7 @@ def nonlinear_step_forward(params, cfg, z, a):
 
 
 def nonlinear_step_backward(df, cache, cfg, grads):
-    """Reverse of `nonlinear_step_forward`: df (N, Z) -> (dz (N, Z), da (N, U)); writes
-    g's gradients into grads."""
+    """df (N, Z) -> (dz (N, Z), da (N, U)); writes g's gradients into grads."""
     dinput = mlp_backward(df, cache, "trans", grads)
     dz, da = dinput[:, :cfg.z_dim], dinput[:, cfg.z_dim:]     # undoes the concatenation
     if cfg.transition_init == "small":
@@ -792,8 +747,7 @@ def nonlinear_rollout_forward(params, cfg, z, u, w):
 
 
 def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
-    """Reverse of `nonlinear_rollout_forward`; f's gradients are summed over the K steps.
-    -> dz (N, Z), the gradient at z_t."""
+    """dmu_hat, dz_hat (N, K, Z) -> dz (N, Z) at z_t; f's gradients, summed over K, into grads."""
     dsample = np.zeros_like(dz_hat[:, -1])
     for j in reversed(range(len(caches))):
         dsample = dsample + dz_hat[:, j]
@@ -807,8 +761,7 @@ def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
 # --- forward and loss ---------------------------------------------------------
 
 def _forward(params, cfg, x, u, noise):
-    """Everything but the decoder (see `decoder_nll` and `forward`), keeping what
-    backward needs. Inputs are already checked."""
+    """Everything but the decoder, on checked inputs, keeping what backward needs."""
     N, K, Z, D = x.shape[0], cfg.K, cfg.z_dim, cfg.x_dim
     mu, logvar, enc_cache = encoder_forward(params, cfg, x.reshape(N * (K + 1), D))
     mu, logvar = mu.reshape(N, K + 1, Z), logvar.reshape(N, K + 1, Z)
@@ -834,11 +787,9 @@ def _decoded_latents(out):
 
 
 def forward(params, cfg, x, u, noise):
-    """Run the model and return its rollout.
-
-    x (N, K+1, D) images in [0, 1]; u (N, K, U) actions; noise from `sample_noise`.
-    -> dict: "mu", "logvar" (N, K+1, Z) the encoder on every frame; "z" (N, Z) the sample
-    z_t; "A" (N, Z, Z), "B" (N, Z, U), "o" (N, Z) the transition at z_t (None for
+    """Run the model: x (N, K+1, D) images in [0, 1], u (N, K, U) actions, noise from
+    `sample_noise` -> dict: "mu", "logvar" (N, K+1, Z) the encoder on every frame; "z" (N, Z)
+    the sample z_t; "A" (N, Z, Z), "B" (N, Z, U), "o" (N, Z) the transition at z_t (None for
     nonlinear); "mu_hat" (N, K, Z) and "Sigma_hat" (N, K, Z, Z) the laws Q^j of (2), (3);
     "z_hat" (N, K, Z) the samples (4); "logits" (N, K+1, D) the decoder at z_t, z^_{t+1..t+K}."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
@@ -888,8 +839,7 @@ def _loss_terms(cfg, out, bce, weight):
 
 
 def loss(params, cfg, x, u, noise, weights=None):
-    """The loss alone, without the backward pass through the networks:
-    -> (total, terms), as in `loss_and_grads`."""
+    """The loss alone, without the backward pass: -> (total, terms), as `loss_and_grads`."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     out = _forward(params, cfg, x, u, noise)[0]
     bce, _ = decoder_nll(params, cfg, _decoded_latents(out), x.reshape(-1, cfg.x_dim))
@@ -899,17 +849,15 @@ def loss(params, cfg, x, u, noise, weights=None):
 
 def loss_and_grads(params, cfg, x, u, noise, weights=None):
     """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and its
-    gradient for every parameter.
-
-    params from `init_params`; x (N, K+1, D) images in [0, 1]; u (N, K, U) actions; noise
-    from `sample_noise` (held fixed: the loss is a deterministic function); weights:
-    overrides of `default_weights(cfg)`, e.g. {"prediction": 0.0} to check a term alone.
-
+    gradient for every parameter:
     L_upper = BCE(s_t | z_t) + sum_j BCE(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I));
     L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})), gradients into both sides;
     L_stability = Gersh(A_t) + Gersh(B_t) ("discrete": the spectral-radius form), A_t's
     alone when B_t is not square, zero for the nonlinear transition.
 
+    params from `init_params`; x (N, K+1, D) images in [0, 1]; u (N, K, U) actions; noise
+    from `sample_noise` (held fixed: the loss is a deterministic function); weights:
+    overrides of `default_weights(cfg)`, e.g. {"prediction": 0.0} to check a term alone.
     -> loss (float), grads (params' keys and shapes), terms (floats: "reconstruction",
     "prediction", "kl_prior", "upper", "consistency", "stability", unweighted, and "total",
     the weighted sum)."""
@@ -959,12 +907,9 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
 
 def check_gradients(f, params, grads, h=1e-5, keys=None):
     """Compare analytic gradients with centred differences, entry by entry, in float64.
-
-    f: params -> float, the loss; params: dict of float64 arrays (perturbed in place and
-    restored); grads: the analytic gradients, same keys and shapes; h > 0: the step;
-    keys: the names to check (default: all).
+    f: params -> float, the loss; params: float64 arrays, perturbed in place and restored;
+    grads: the analytic gradients, same keys and shapes; h > 0, the step; keys: default all.
     -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
-
     Each entry's error is scaled by its tensor's largest gradient, not by itself: an entry
     near zero has a relative error of order round-off / h whatever the code."""
     h = _as_float("h", h)
@@ -998,8 +943,7 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
 # =============================================================================
 
 def adam_init(params):
-    """Adam's state for params: a step count per parameter, and first and second moments,
-    all at zero."""
+    """Adam's state for params: a step count t per parameter and moments m, v, all zero."""
     return {"t": {name: 0 for name in params},
             "m": {name: np.zeros_like(p) for name, p in params.items()},
             "v": {name: np.zeros_like(p) for name, p in params.items()}}
@@ -1017,8 +961,7 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
     released at t = 1, so its first steps are of size lr, not several times it.
     Hyper-parameters are Python floats, so float32 parameters stay float32."""
     lr, eps = _as_float("lr", lr), _as_float("eps", eps)
-    beta1 = _as_float("beta1", beta1, zero_ok=True)
-    beta2 = _as_float("beta2", beta2, zero_ok=True)
+    beta1, beta2 = _as_float("beta1", beta1, zero_ok=True), _as_float("beta2", beta2, zero_ok=True)
     for name, beta in (("beta1", beta1), ("beta2", beta2)):
         if beta >= 1:
             raise ValueError(f"{name}: expected a float in [0, 1), got {beta!r}")
@@ -1048,18 +991,16 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
 # 7. Training
 # =============================================================================
 #
-# One visible loop: draw a batch of windows, loss_and_grads, check, (weight decay, clip),
-# adam_step, log. Everything a run needs to go on (parameters, Adam's moments, the
-# generator, the step, the curves so far) is one TrainState, which a checkpoint holds whole.
+# One visible loop: draw a batch, loss_and_grads, check, (weight decay, clip), adam_step,
+# log. Everything a run needs to go on is one TrainState, which a checkpoint holds whole.
 
 SCHEDULES = ("constant", "cosine", "step")
 
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """The knobs of a training run, besides the model's Config and the number of steps.
-    The defaults are the ones measured to train best here (docs/training.md, "The defaults");
-    `reference_settings()` gives the public code's."""
+    """The knobs of a training run besides the Config and the steps. The defaults train best
+    here (docs/training.md, "The defaults"); `reference_settings()` gives the public code's."""
 
     batch: int = 128                    # windows of K + 1 frames per step
     lr: float = 1e-3                    # Adam's learning rate at its peak
@@ -1069,9 +1010,8 @@ class TrainSettings:
     warmup: int = 0                     # steps of linear warm-up from 0 to lr
     weight_decay: float = 0.0           # L2 added to the gradient, as PyTorch's Adam (1e-3)
     clip_norm: float = 0.0              # clip the global gradient norm to this; 0: off
-    freeze_transition: int = 2000       # steps the transition keeps its start (z' = z +
-                                        # B_init a) while the encoder and decoder learn a
-                                        # map that obeys it
+    freeze_transition: int = 2000       # steps the transition holds its start, z' = z +
+                                        # B_init a, while the encoder and decoder fit it
     eval_every: int = 1000              # steps between test-set evaluations (0: none)
 
     def __post_init__(self):
@@ -1099,13 +1039,10 @@ def learning_rate(settings, steps, step):
 
 @dataclass
 class TrainState:
-    """Everything a run needs to go on, bit for bit.
-
-    params, adam: the model and Adam's state (`adam_init`); rng: the run's generator, which
-    drew the parameters and draws every batch and every noise sample; step: steps done;
-    curves: name -> one float per step (each loss term, "lr", "grad_norm"); evals: name ->
-    one float per evaluation ("step", "state_loss", "next_state_loss" on the test split);
-    diverged: None, or the message that stopped the run."""
+    """Everything a run needs to go on, bit for bit: params, adam (`adam_init`); rng, which
+    drew the parameters and draws every batch and noise sample; step, steps done; curves:
+    name -> one float per step (each term, "lr", "grad_norm"); evals: name -> one float per
+    evaluation ("step", "state_loss", "next_state_loss"); diverged: None, or why it stopped."""
 
     params: dict
     adam: dict
@@ -1123,8 +1060,7 @@ def new_state(cfg, rng):
 
 
 def _windows(data):
-    """The arrays of a split: data is a planar.Dataset (its train split is used), or a
-    split itself with x (N, T+1, D) and u (N, T, U)."""
+    """x (N, T+1, D), u (N, T, U) of a split, or of a planar.Dataset's train split."""
     split = data.train if hasattr(data, "train") else data
     return split.x, split.u
 
@@ -1153,8 +1089,7 @@ def _first_non_finite(terms, grads, grad_norm, dtype):
 
 
 def _global_norm(grads):
-    """sqrt(sum of every squared gradient entry), summed in float64 so that it cannot
-    overflow where the float32 squares would."""
+    """sqrt(sum of every squared gradient entry), in float64: float32 squares can overflow."""
     return math.sqrt(sum(float(np.vdot(g, g)) if g.dtype == np.float64 else
                          float(np.sum(np.square(g, dtype=np.float64))) for g in grads.values()))
 
@@ -1162,7 +1097,6 @@ def _global_norm(grads):
 def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=None,
           verbose=True, callback=None, checkpoint=None, checkpoint_every=1000, info=None):
     """Train the model `cfg` for `steps` steps in all (a resumed run counts the steps done).
-
     data: a planar.Dataset (its train split) or a split with x (N, T+1, D), u (N, T, U),
     T >= K; rng: a numpy.random.Generator for a fresh run (it draws the parameters, every
     batch and every noise sample); state: a TrainState to resume instead (from `load`);
@@ -1171,10 +1105,9 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     5 seconds; callback(state, terms): called after every step; checkpoint: a path, written
     every `checkpoint_every` steps and at the end; info: a dict saved in the checkpoint.
 
-    A step whose loss or gradient is not finite (or would overflow Adam's second moment),
-    or whose rollout covariance is not positive definite, is not applied: the run stops,
-    `state.diverged` says at which step and in which term, and `state.params` are those
-    the failing step started from. -> the TrainState."""
+    A step whose loss or gradient is not finite (or would overflow Adam's second moment), or
+    whose covariance (3) is not positive definite, is not applied: the run stops, its params
+    those the step started from, `state.diverged` naming the step and term. -> the TrainState."""
     settings = TrainSettings() if settings is None else settings
     steps, checkpoint_every = _check_train_args(cfg, steps, rng, settings, state,
                                                 checkpoint, checkpoint_every)
@@ -1227,8 +1160,7 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
         if verbose and (now - last_line > 5.0 or step == steps):
             rate = (step - first_step) / (now - started)
             print(_progress_line(step, steps, since_line, len(since_line) * settings.batch
-                                 / (now - last_line), (steps - step) / rate),
-                  flush=True)
+                                 / (now - last_line), (steps - step) / rate), flush=True)
             last_line, since_line = now, []
         if checkpoint is not None and (step % checkpoint_every == 0 or step == steps):
             save(checkpoint, cfg, state, settings, steps, info)
@@ -1244,17 +1176,13 @@ def _progress_line(step, steps, recent, examples_per_second, seconds_left):
     means = "  ".join(f"{label} {np.mean([t[name] for t in recent]):.2f}"
                       for name, label in short.items())
     left = time.strftime("%H:%M:%S", time.gmtime(seconds_left))
-    return (f"step {step:>6}/{steps}  {means}  |  {examples_per_second:6.0f} ex/s  "
-            f"{left} left")
+    return f"step {step:>6}/{steps}  {means}  |  {examples_per_second:6.0f} ex/s  {left} left"
 
 
 # --- checkpoints ---------------------------------------------------------------
-#
 # A checkpoint is one .npz of plain arrays, read with allow_pickle=False: "param/<name>",
-# "adam_m/<name>", "adam_v/<name>", "curve/<name>", "eval/<name>", and "meta", a JSON
-# string holding the Config, the TrainSettings, the planned steps, the step, Adam's step
-# count per parameter ("adam_t"), the generator's state, the divergence message and the
-# caller's info.
+# "adam_m/<name>", "adam_v/<name>", "curve/<name>", "eval/<name>", and "meta", a JSON string
+# of the rest (Config, TrainSettings, step counts, generator state, divergence, info).
 
 CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "mse2c-checkpoint", 2
 
@@ -1275,8 +1203,7 @@ class Checkpoint:
 
 
 def save(path, cfg, state, settings=None, steps=None, info=None):
-    """Write cfg, the whole TrainState, the settings and the planned steps to `path`
-    (.npz), atomically: a temporary file in the same folder, then os.replace."""
+    """Write cfg, the TrainState, settings and planned steps to path (.npz), atomically."""
     path = Path(path)
     settings = TrainSettings() if settings is None else settings
     _check_checkpointable(state.rng)
@@ -1318,8 +1245,7 @@ def load(path):
             raise ValueError(f"written by an older mse2c (checkpoint version "
                              f"{meta.get('version')!r}; this one reads version "
                              f"{CHECKPOINT_VERSION}): delete it to train the model again")
-        cfg = Config(**meta["config"])
-        settings = TrainSettings(**meta["settings"])
+        cfg, settings = Config(**meta["config"]), TrainSettings(**meta["settings"])
         groups = {}
         for name, value in arrays.items():
             prefix, _, key = name.partition("/")
@@ -1339,8 +1265,7 @@ def load(path):
         rng.bit_generator.state = meta["rng"]
         state = TrainState(params=groups["param"], rng=rng, step=int(meta["step"]),
                            adam={"t": _step_counts(meta["adam_t"], specs, int(meta["step"])),
-                                 "m": groups["adam_m"], "v": groups["adam_v"]},
-                           curves=curves,
+                                 "m": groups["adam_m"], "v": groups["adam_v"]}, curves=curves,
                            evals={k: v.tolist() for k, v in groups.get("eval", {}).items()},
                            diverged=meta["diverged"])
         return Checkpoint(cfg=cfg, state=state, settings=settings, steps=int(meta["steps"]),
@@ -1367,7 +1292,6 @@ def encode(params, cfg, x, chunk=2048):
 
 def predict_means(params, cfg, z, u, hold=True):
     """The transition's mean rollout from z (N, Z) under actions u (N, J, U) -> (N, J, Z).
-
     hold=True: A_t, B_t, o_t evaluated once at z and held, as ms-E2C's rollout (2) does;
     hold=False: re-evaluated at each predicted mean, as a controller uses the model (the
     same for global and nonlinear). A runaway overflows quietly; `_nll` scores it inf."""
@@ -1387,8 +1311,7 @@ def predict_means(params, cfg, z, u, hold=True):
 
 
 def _nll(params, cfg, z, x):
-    """The Bernoulli term (5) of each image x (M, D) decoded from z (M, Z) -> (M,); inf
-    where z is not finite (a rollout that has run away)."""
+    """Term (5) of each x (M, D) decoded from z (M, Z) -> (M,); inf where z is not finite."""
     with np.errstate(invalid="ignore", over="ignore"):
         nll = decoder_nll(params, cfg, np.nan_to_num(z, nan=0.0, posinf=0.0, neginf=0.0), x)[0]
     nll[~np.all(np.isfinite(z), axis=1) | ~np.isfinite(nll)] = np.inf
@@ -1409,26 +1332,22 @@ def _mean_std(values, axis=None):
 
 
 def evaluate(params, cfg, data, horizon=10):
-    """The paper's two metrics and the j-step prediction loss, on a split of trajectories.
-
-    data: a split with x (N, T+1, D), u (N, T, U) (e.g. planar's test split), T >= 1.
+    """The paper's two metrics and the j-step prediction loss, in nats summed over the D
+    pixels, on a split x (N, T+1, D), u (N, T, U), T >= 1 (e.g. planar's test split).
     state loss: -log P(s_t | mu_phi(s_t)), every frame s_t, t < T, of every trajectory;
     next state loss: -log P(s_{t+1} | mu^1), one step of the transition's mean from
     mu_phi(s_t) under a_t, every t < T; j-step loss, j = 1..min(horizon, T): from s_0,
     j steps of the mean, held ("held", the paper's rollout) or re-evaluated ("reevaluated").
-    Each is the Bernoulli NLL summed over the D pixels, in nats.
     -> {"state_loss": {"mean", "std"}, "next_state_loss": {...}, "jstep_held": {"mean": [J],
     "std": [J]}, "jstep_reevaluated": {...}}, mean and std over test samples."""
     x, u = _windows(data)
     N, T, D = x.shape[0], x.shape[1] - 1, cfg.x_dim
     mu = encode(params, cfg, x.reshape(-1, D))[0].reshape(N, T + 1, -1)
-    frames = x[:, :T].reshape(-1, D)
-    state = _nll(params, cfg, mu[:, :T].reshape(-1, cfg.z_dim), frames)
+    state = _nll(params, cfg, mu[:, :T].reshape(-1, cfg.z_dim), x[:, :T].reshape(-1, D))
     one_step = predict_means(params, cfg, mu[:, :T].reshape(N * T, -1),
                              u.reshape(N * T, 1, -1))[:, 0]
-    following = x[:, 1:].reshape(-1, D)
     result = {"state_loss": _mean_std(state),
-              "next_state_loss": _mean_std(_nll(params, cfg, one_step, following))}
+              "next_state_loss": _mean_std(_nll(params, cfg, one_step, x[:, 1:].reshape(-1, D)))}
     J = min(horizon, T)
     for hold, name in ((True, "jstep_held"), (False, "jstep_reevaluated")):
         means = predict_means(params, cfg, mu[:, 0], u[:, :J], hold=hold)
@@ -1446,8 +1365,7 @@ def _quick_eval(params, cfg, data, n=300):
 
 
 def latent_map(params, cfg):
-    """The paper's Fig 2: every valid Planar position encoded to its mean.
-    -> pos (M, 2) int (x, y), mu (M, Z)."""
+    """The paper's Fig 2: every valid Planar position's mean -> pos (M, 2) int, mu (M, Z)."""
     pos = planar.valid_positions()
     images = planar.render(pos, cfg.dtype).reshape(len(pos), -1)
     return pos, encode(params, cfg, images)[0]
@@ -1456,7 +1374,6 @@ def latent_map(params, cfg):
 def map_quality(pos, mu):
     """How well a 2-D latent map shows the world: two numbers in [0, 1], 1 at best.
     pos (M, 2) int valid positions, mu (M, 2) -> {"unfolded": float, "affine_r2": float}.
-
     "unfolded": of the grid's unit triangles (p, p + (1, 0), p + (0, 1)) with all corners
     valid, the share keeping the majority's orientation in latent space (a fold or a tear
     flips those on one side of it). "affine_r2": the share of the positions' variance that
@@ -1470,8 +1387,7 @@ def map_quality(pos, mu):
     index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
     right, down = index[pos[:, 0] + 1, pos[:, 1]], index[pos[:, 0], pos[:, 1] + 1]
     corner = (right >= 0) & (down >= 0)
-    e1 = mu[right[corner]] - mu[corner]
-    e2 = mu[down[corner]] - mu[corner]
+    e1, e2 = mu[right[corner]] - mu[corner], mu[down[corner]] - mu[corner]
     orientation = np.sign(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
     unfolded = max(np.mean(orientation > 0), np.mean(orientation < 0))
     design = np.column_stack([mu, np.ones(len(mu))])
@@ -1489,11 +1405,9 @@ def map_quality(pos, mu):
 # given. The checks live here, apart, so that the maths above reads without them.
 
 def _check_config_fields(cfg):
-    """Config's fields, each checked and cast (ints to int, floats to Python floats);
-    lambda_consistency=None resolved to its default for K."""
-    for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS),
-                          ("encoder", ENCODERS), ("decoder", DECODERS),
-                          ("stability", STABILITIES), ("dtype", DTYPES),
+    """Config's fields, checked and cast (to int, to Python float); lambda_1's None resolved."""
+    for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS), ("encoder", ENCODERS),
+                          ("decoder", DECODERS), ("stability", STABILITIES), ("dtype", DTYPES),
                           ("transition_init", TRANSITION_INITS)):
         value = getattr(cfg, name)
         if value not in allowed:
@@ -1576,8 +1490,7 @@ def _check_rng(rng):
 
 
 def _as_finite(name, value, shape, dtype, what="values", bounds=None):
-    """`value` as a finite array of `dtype` (within `bounds`, if given), or a ValueError
-    naming the argument."""
+    """value as a finite array of dtype (within bounds, if given), or a ValueError naming it."""
     expected = "(" + ", ".join(str(s) for s in shape) + ")"
     try:
         arr = np.asarray(value)
@@ -1643,8 +1556,7 @@ def _check_weights(weights):
         return {}
     if not isinstance(weights, dict):
         raise ValueError(f"weights: expected a dict of term -> float, got {type(weights).__name__}")
-    unknown = set(weights) - set(LOSS_TERMS)
-    if unknown:
+    if unknown := set(weights) - set(LOSS_TERMS):
         raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
     for name, value in weights.items():
         if not (isinstance(value, (int, float, np.integer, np.floating))

@@ -1,9 +1,32 @@
 """Hand-written gradients against centred differences, float64.
 
-Tolerances (max error relative to the tensor's largest gradient, see check_gradients):
-primitives 1e-7, the whole model 1e-6."""
+Two kinds of check, each with its tolerance:
 
+* entry by entry (`mse2c.check_gradients`): the largest error of a tensor's entries,
+  relative to its largest gradient, <= 1e-7 for the layers and <= 1e-6 for one small
+  model of each transition;
+* directional: for a unit direction v, the centred difference (L(p + h v) - L(p - h v)) / 2h
+  against <g, v>, g the analytic gradient. The scale is |g_S|, g restricted to the
+  direction's support (all parameters, or one tensor): the largest slope any unit
+  direction there can have, as check_gradients measures an entry against its tensor's
+  largest gradient.
+  The whole model, h = 1e-5: |error| <= 1e-6 |g_S| + 1e-15 |L| / h, the second term the
+  round-off of two loss values that are good to about 5 float64 eps (it matters only where
+  L is large: one configuration below has L = 8e4). The worst error seen on the seeds
+  used here is under 5 % of that tolerance.
+  The layers, h = 1: |error| <= 1e-12 |g_S|. Their scalar sum(forward * dout) is quadratic
+  in the inputs jointly, so a centred difference of any step is exact but for round-off
+  (the worst seen over 600 random geometries is 5e-15).
+
+The model sweep (transition x K x decoder x stability, each term alone, A_form, U, encoder,
+transition_init) is directional: three directions over all parameters at once and one on
+each tensor alone, two loss calls each. `mse2c.loss` returns every term, so one pair of
+calls gives the slope of the total and of each term; the checks of one term alone reuse
+them (`numeric_slopes` is cached per configuration)."""
+
+import functools
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -13,8 +36,13 @@ from hypothesis import strategies as st
 import mse2c
 from helpers import generic_problem, small_config
 
-PRIMITIVE_TOL = 1e-7
-MODEL_TOL = 1e-6
+PRIMITIVE_TOL = 1e-7            # entry by entry, the layers
+MODEL_TOL = 1e-6                # entry by entry, the whole model
+PRIMITIVE_DIRECTIONAL_TOL = 1e-12  # directional, the layers, at step 1
+DIRECTIONAL_TOL = 1e-6          # directional, the whole model, at step H
+H = 1e-5
+ROUNDOFF = 1e-15                # relative round-off of a loss value, about 5 float64 eps
+N_JOINT = 3                     # directions over all parameters at once, per configuration
 
 
 def check_primitive(forward, backward, inputs, rng):
@@ -27,6 +55,55 @@ def check_primitive(forward, backward, inputs, rng):
 
     analytic = dict(zip(inputs, backward(dout, forward(**inputs)[1])))
     return mse2c.check_gradients(f, inputs, analytic)
+
+
+def unit_directions(arrays, rng, n_joint):
+    """(label, {name: array}) pairs, each of norm 1: `n_joint` Gaussian directions over
+    every array at once, then one on each array alone (labelled by its name)."""
+    directions = []
+    for i in range(n_joint):
+        v = {name: rng.standard_normal(np.shape(a)) for name, a in arrays.items()}
+        norm = math.sqrt(sum(float(np.vdot(d, d)) for d in v.values()))
+        directions.append((f"joint{i}", {name: d / norm for name, d in v.items()}))
+    for name, a in arrays.items():
+        d = rng.standard_normal(np.shape(a))
+        directions.append((name, {name: d / np.linalg.norm(d)}))
+    return directions
+
+
+def moved(arrays, v, step):
+    """arrays + step v, v on some of the keys."""
+    return {name: a + step * v[name] if name in v else a for name, a in arrays.items()}
+
+
+def relative_error(numeric, grads, v, floor=0.0):
+    """|numeric - <grads, v>| / (|grads on v's support| + floor): 0 if all vanish, inf
+    if only the error does not."""
+    analytic = sum(float(np.vdot(grads[name], d)) for name, d in v.items())
+    scale = math.sqrt(sum(float(np.vdot(grads[name], grads[name])) for name in v)) + floor
+    error = abs(numeric - analytic)
+    if scale == 0:
+        return 0.0 if error == 0 else math.inf
+    return error / scale
+
+
+def primitive_directional_errors(forward, backward, inputs, rng, n=3):
+    """The layer's scalar f = sum(forward(**inputs) * dout) along n directions over all
+    inputs at once and n on each input alone: -> {label: relative error}. f is quadratic
+    in the inputs jointly, so the centred difference at step 1 is exact but for round-off."""
+    out, cache = forward(**inputs)
+    dout = rng.standard_normal(out.shape)
+    analytic = dict(zip(inputs, backward(dout, cache)))
+
+    def f(p):
+        return float(np.sum(forward(**p)[0] * dout))
+
+    errors = {}
+    for repeat in range(n):
+        for label, v in unit_directions(inputs, rng, n_joint=1):
+            numeric = (f(moved(inputs, v, 1.0)) - f(moved(inputs, v, -1.0))) / 2.0
+            errors[f"{label}.{repeat}"] = relative_error(numeric, analytic, v)
+    return errors
 
 
 def test_linear_gradients_match_differences():
@@ -108,7 +185,8 @@ def test_input_gradient_is_the_adjoint_of_the_forward_pass_on_every_small_geomet
         y, cache = forward(x, kernel, np.zeros(2), stride, padding)
         dy = rng.standard_normal(y.shape)
         dx = backward(dy, cache)[0]
-        assert np.isclose(np.sum(y * dy), np.sum(x * dx), rtol=1e-12, atol=1e-12), \
+        forward_side, backward_side = float(np.vdot(y, dy)), float(np.vdot(x, dx))
+        assert abs(forward_side - backward_side) <= 1e-12 * (1 + abs(backward_side)), \
             (H, W, k, stride, padding)
         checked += 1
     assert checked > 1000
@@ -121,15 +199,17 @@ def test_input_gradient_is_the_adjoint_of_the_forward_pass_on_every_small_geomet
 def test_convolution_gradients_hold_for_random_small_geometries(layer, H, W, k, stride,
                                                                 padding, seed):
     """Tiny maps, big padding, strides wider than the kernel: kernel offsets that cover
-    no pixel, or only padding, are where slice arithmetic goes wrong."""
+    no pixel, or only padding, are where slice arithmetic goes wrong. Directional: three
+    directions on x, W and b each, and three on all of them at once (CONV_CASES above are
+    checked entry by entry)."""
     forward, backward, kernel_shape = CONVOLUTIONS[layer]
     assume(min(output_sides(layer, H, W, k, stride, padding)) >= 1)
     rng = np.random.default_rng(seed)
     inputs = {"x": rng.standard_normal((2, H, W, 2)),
               "W": rng.standard_normal(kernel_shape(2, 3, k)), "b": rng.standard_normal(3)}
-    errors = check_primitive(lambda x, W, b: forward(x, W, b, stride, padding), backward,
-                             inputs, rng)
-    assert max(errors.values()) <= PRIMITIVE_TOL, errors
+    errors = primitive_directional_errors(lambda x, W, b: forward(x, W, b, stride, padding),
+                                          backward, inputs, rng)
+    assert max(errors.values()) <= PRIMITIVE_DIRECTIONAL_TOL, errors
 
 
 def naive_conv2d(x, W, b, stride, padding):
@@ -177,40 +257,77 @@ def test_conv_transpose2d_is_the_adjoint_of_conv2d(C_in, C_out, H, W, k, stride,
 
 # --- the whole model ---------------------------------------------------------------
 
-def model_errors(cfg, weights=None, seed=0):
-    params, x, u, noise = generic_problem(cfg, seed=seed)
-    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise, weights)
-    errors = mse2c.check_gradients(
-        lambda p: mse2c.loss(p, cfg, x, u, noise, weights)[0], params, grads)
-    return errors, grads
-
-
-GRID = list(itertools.product(mse2c.TRANSITIONS, (1, 2, 4), mse2c.DECODERS))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("stability", mse2c.STABILITIES)
-@pytest.mark.parametrize("transition, K, decoder", GRID)
-def test_total_loss_gradient_matches_differences(transition, K, decoder, stability):
-    # The deconv runs pair with the conv encoder, so every layer type is in some run.
-    cfg = small_config(K=K, transition=transition, decoder=decoder, stability=stability,
-                       encoder="conv" if decoder == "deconv" else "mlp")
-    errors, _ = model_errors(cfg)
-    assert max(errors.values()) <= MODEL_TOL, errors
+TERMS = ("total",) + mse2c.LOSS_TERMS
 
 
 def alone(term):
     return {name: float(name == term) for name in mse2c.LOSS_TERMS}
 
 
-@pytest.mark.slow
+def conv_pairing(decoder):
+    """The deconv runs pair with the conv encoder, so every layer type is in some run."""
+    return "conv" if decoder == "deconv" else "mlp"
+
+
+@functools.cache
+def numeric_slopes(cfg, seed=0):
+    """Centred differences of every term along N_JOINT + (number of tensors) unit
+    directions, at generic_problem(cfg, seed): -> directions, {term: one slope per
+    direction}, "total" at the default weights. Cached: the checks of each term alone
+    share one configuration's loss calls."""
+    params, x, u, noise = generic_problem(cfg, seed=seed)
+    directions = unit_directions(params, np.random.default_rng(seed + 1), N_JOINT)
+    slopes, sizes = {term: [] for term in TERMS}, {term: [] for term in TERMS}
+    for _, v in directions:
+        up, down = (mse2c.loss(moved(params, v, step), cfg, x, u, noise)[1] for step in (H, -H))
+        for term in TERMS:
+            slopes[term].append((up[term] - down[term]) / (2 * H))
+            sizes[term].append(max(abs(up[term]), abs(down[term])))
+    return directions, slopes, sizes
+
+
+def analytic_gradient(cfg, term="total", seed=0):
+    """loss_and_grads' gradient of the total (default weights) or of one term alone."""
+    params, x, u, noise = generic_problem(cfg, seed=seed)
+    return mse2c.loss_and_grads(params, cfg, x, u, noise,
+                                None if term == "total" else alone(term))[1]
+
+
+def directional_errors(cfg, term="total", seed=0, grads=None):
+    """{direction: |numeric - analytic| / |g_S|} for `term`, see the module docstring."""
+    grads = analytic_gradient(cfg, term, seed) if grads is None else grads
+    directions, slopes, sizes = numeric_slopes(cfg, seed)
+    return {label: relative_error(numeric, grads, v, ROUNDOFF * size / H / DIRECTIONAL_TOL)
+            for (label, v), numeric, size in zip(directions, slopes[term], sizes[term])}
+
+
+def assert_directional(cfg, term="total", seed=0):
+    """Every direction of `cfg` within DIRECTIONAL_TOL, for `term`; -> the gradient."""
+    grads = analytic_gradient(cfg, term, seed)
+    errors = directional_errors(cfg, term, seed, grads)
+    worst = sorted(errors.items(), key=lambda item: -item[1])[:3]
+    assert worst[0][1] <= DIRECTIONAL_TOL, (term, worst)
+    return grads
+
+
+GRID = list(itertools.product(mse2c.TRANSITIONS, (1, 2, 4), mse2c.DECODERS))
+
+
+@pytest.mark.parametrize("stability", mse2c.STABILITIES)
+@pytest.mark.parametrize("transition, K, decoder", GRID)
+def test_total_loss_gradient_matches_directional_differences(transition, K, decoder,
+                                                             stability):
+    cfg = small_config(K=K, transition=transition, decoder=decoder, stability=stability,
+                       encoder=conv_pairing(decoder))
+    assert_directional(cfg)
+
+
 @pytest.mark.parametrize("term", ["reconstruction", "prediction", "kl_prior", "consistency"])
 @pytest.mark.parametrize("transition, K, decoder", GRID)
-def test_each_term_alone_matches_differences(transition, K, decoder, term):
+def test_each_term_alone_matches_directional_differences(transition, K, decoder, term):
     cfg = small_config(K=K, transition=transition, decoder=decoder,
-                       encoder="conv" if decoder == "deconv" else "mlp")
-    errors, _ = model_errors(cfg, alone(term))
-    assert max(errors.values()) <= MODEL_TOL, errors
+                       encoder=conv_pairing(decoder))
+    assert_directional(cfg, term)
 
 
 @pytest.mark.parametrize("stability", ["gershgorin", "discrete"])
@@ -218,44 +335,95 @@ def test_each_term_alone_matches_differences(transition, K, decoder, term):
                          [("locally_linear", "full"), ("locally_linear", "rank1"),
                           ("global", "full")])
 @pytest.mark.parametrize("K", [1, 4])
-def test_stability_term_alone_matches_differences(transition, A_form, K, stability):
+def test_stability_term_alone_matches_directional_differences(transition, A_form, K,
+                                                              stability):
     cfg = small_config(K=K, transition=transition, A_form=A_form, stability=stability,
                        gersh_eps=0.5)
-    errors, grads = model_errors(cfg, alone("stability"))
-    assert max(errors.values()) <= MODEL_TOL, errors
+    grads = assert_directional(cfg, "stability")
     trans = [k for k in grads if k.startswith("trans")]
     assert any(np.any(grads[k] != 0) for k in trans), "the check must exercise active rows"
 
 
 @pytest.mark.parametrize("K", [1, 3])
-def test_rank_one_transition_gradient_matches_differences(K):
-    cfg = small_config(K=K, A_form="rank1")
-    errors, _ = model_errors(cfg)
+def test_rank_one_transition_gradient_matches_directional_differences(K):
+    assert_directional(small_config(K=K, A_form="rank1"))
+
+
+@pytest.mark.parametrize("u_dim, encoder, decoder", [(1, "mlp", "mlp"), (3, "mlp", "deconv"),
+                                                    (2, "conv", "mlp")])
+def test_gradient_with_non_square_B_and_other_pairings_matches_directional_differences(
+        u_dim, encoder, decoder):
+    """B (Z x U) not square, so the stability term covers A alone; and the conv encoder
+    with the mlp decoder, which the grid above never pairs."""
+    assert_directional(small_config(K=3, u_dim=u_dim, encoder=encoder, decoder=decoder,
+                                    gersh_eps=0.5))
+
+
+@pytest.mark.parametrize("transition_init", mse2c.TRANSITION_INITS)
+@pytest.mark.parametrize("u_dim", [1, 2, 3])
+def test_nonlinear_transition_gradient_with_and_without_its_skip(transition_init, u_dim):
+    """f = z + B_init a + g (identity start, B_init I not square when U != Z) and f = g."""
+    assert_directional(small_config(K=3, transition="nonlinear",
+                                    transition_init=transition_init, u_dim=u_dim))
+
+
+# Entry by entry, one small model of each transition: the directional checks above see
+# a wrong gradient through a few projections; these see every entry. K = 2, so the rollout's
+# backward runs over more than one step, and every term is on (gersh_eps = 0.5 makes the
+# stability rows active).
+ENTRYWISE_MODELS = {
+    "locally_linear": dict(),
+    "global": dict(encoder="conv", decoder="deconv"),
+    "nonlinear": dict(u_dim=3),
+}
+
+
+def tiny_config(**overrides):
+    """2 x 2 images; one stride-2 layer in the conv encoder and the deconv decoder."""
+    return small_config(**{"K": 2, "x_dim": 4, "encoder_hidden": (3,), "decoder_hidden": (3,),
+                           "transition_hidden": (3,), "conv_channels": (2,),
+                           "deconv_channels": (2,), "stability": "gershgorin",
+                           "gersh_eps": 0.5, **overrides})
+
+
+@pytest.mark.parametrize("transition", mse2c.TRANSITIONS)
+def test_every_gradient_entry_matches_differences(transition):
+    cfg = tiny_config(transition=transition, **ENTRYWISE_MODELS[transition])
+    params, x, u, noise = generic_problem(cfg)
+    _, grads, terms = mse2c.loss_and_grads(params, cfg, x, u, noise)
+    errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params,
+                                   grads)
     assert max(errors.values()) <= MODEL_TOL, errors
+    on = [name for name in mse2c.LOSS_TERMS if terms[name] > 0]
+    assert on == list(mse2c.LOSS_TERMS[:-1 if transition == "nonlinear" else None]), terms
+
+
+def wrong_gradient(cfg, name="trans.A.W"):
+    """The total's gradient with the largest entry of `name` off by 1 %."""
+    grads = analytic_gradient(cfg)
+    flat = grads[name].reshape(-1)
+    flat[np.argmax(np.abs(flat))] *= 1.01
+    return grads
 
 
 def test_gradient_check_detects_a_wrong_gradient():
     """The checker itself: a gradient off by 1 % in one entry must fail the tolerance."""
     cfg = small_config(K=2)
     params, x, u, noise = generic_problem(cfg)
-    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
     name = "trans.A.W"
-    flat = grads[name].reshape(-1)
-    flat[np.argmax(np.abs(flat))] *= 1.01
     errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params,
-                                   grads, keys=[name])
+                                   wrong_gradient(cfg, name), keys=[name])
     assert errors[name] > 1e-3
 
 
-@pytest.mark.parametrize("u_dim, encoder, decoder", [(1, "mlp", "mlp"), (3, "mlp", "deconv"),
-                                                    (2, "conv", "mlp")])
-def test_gradient_with_non_square_B_and_other_pairings_matches_differences(u_dim, encoder,
-                                                                           decoder):
-    """B (Z x U) not square, so the stability term covers A alone; and the conv encoder
-    with the mlp decoder, which the grid above never pairs."""
-    cfg = small_config(K=3, u_dim=u_dim, encoder=encoder, decoder=decoder, gersh_eps=0.5)
-    errors, _ = model_errors(cfg)
-    assert max(errors.values()) <= MODEL_TOL, errors
+def test_directional_check_detects_a_wrong_gradient():
+    """The same 1 % error in one entry of one tensor fails the directional check by orders
+    of magnitude, on that tensor's direction and on every joint one."""
+    cfg = small_config(K=2)
+    errors = directional_errors(cfg, grads=wrong_gradient(cfg, "trans.A.W"))
+    assert errors["trans.A.W"] > 100 * DIRECTIONAL_TOL, errors
+    assert all(errors[f"joint{i}"] > 10 * DIRECTIONAL_TOL for i in range(N_JOINT)), errors
+    assert max(directional_errors(cfg).values()) <= DIRECTIONAL_TOL
 
 
 def test_conv2d_backward_can_skip_the_input_gradient():
@@ -268,13 +436,3 @@ def test_conv2d_backward_can_skip_the_input_gradient():
     assert dx is None and full[0].shape == x.shape
     np.testing.assert_array_equal(dW, full[1])
     np.testing.assert_array_equal(db, full[2])
-
-
-@pytest.mark.parametrize("transition_init", mse2c.TRANSITION_INITS)
-@pytest.mark.parametrize("u_dim", [1, 2, 3])
-def test_nonlinear_transition_gradient_with_and_without_its_skip(transition_init, u_dim):
-    """f = z + B_init a + g (identity start, B_init I not square when U != Z) and f = g."""
-    cfg = small_config(K=3, transition="nonlinear", transition_init=transition_init,
-                       u_dim=u_dim)
-    errors, _ = model_errors(cfg)
-    assert max(errors.values()) <= MODEL_TOL, errors

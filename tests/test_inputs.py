@@ -220,9 +220,15 @@ def test_bad_config_raises_value_error_naming_the_field(overrides, message):
 @pytest.mark.parametrize("overrides", [dict(A_form="rank1"),
                                        dict(decoder="deconv", x_dim=64, deconv_channels=(8, 4)),
                                        dict(decoder="deconv", x_dim=36, deconv_channels=(4,))])
-def test_near_miss_configs_are_accepted(overrides):
+def test_near_miss_configs_build_a_model_that_runs(overrides):
+    """Just inside what the checks allow: the config is accepted, and its model decodes
+    images of its own size, with a finite loss and finite gradients."""
     cfg = small_config(**overrides)
-    assert all(getattr(cfg, k) == v for k, v in overrides.items())
+    args = valid_call(cfg)
+    out = mse2c.forward(cfg=cfg, **args)
+    assert out["logits"].shape == (N, cfg.K + 1, cfg.x_dim)
+    loss, grads, _ = mse2c.loss_and_grads(cfg=cfg, **args)
+    assert math.isfinite(loss) and all(np.all(np.isfinite(g)) for g in grads.values())
 
 
 @pytest.mark.parametrize("rng", [np.random.RandomState(0), 0, None],

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
-from scipy import integrate, special, stats
+from scipy import integrate, special
 
 import mse2c
 
@@ -92,12 +92,26 @@ def test_kl_diag_is_nonnegative_and_zero_for_identical_arguments(args, same):
         assert np.all(np.abs(kl) < 1e-10)
 
 
+def normal_logpdf(t, m, var):
+    """log N(t; m, var), elementwise, written out: for numbers (scipy's frozen pdf costs
+    ~100 us a call, too slow for the thousands of points an adaptive quadrature asks for)
+    and for arrays."""
+    return -0.5 * ((t - m) ** 2 / var + np.log(2.0 * np.pi * var))
+
+
 def monte_carlo_kl(m1, S1, m0, logvar0, n, rng):
     """E_{x ~ N(m1, S1)}[log p1(x) - log p0(x)] for one sample, and its standard error,
-    with the densities from scipy rather than from mse2c's formula."""
-    x = rng.multivariate_normal(m1, S1, size=n, method="cholesky")
-    log_ratio = (stats.multivariate_normal(m1, S1).logpdf(x)
-                 - stats.multivariate_normal(m0, np.diag(np.exp(logvar0))).logpdf(x))
+    with the log densities written out (`normal_logpdf`) rather than taken from mse2c's
+    formula.
+
+    x = m1 + L e, e standard normal and S1 = L L^T, so that log p1(x) = sum_i log phi(e_i)
+    - log det L (the change of variables); p0 is diagonal, a product of univariate normals."""
+    L = np.linalg.cholesky(S1)
+    e = rng.standard_normal((len(m1), n))          # samples in columns: (Z, n)
+    x = m1[:, None] + L @ e
+    log_p1 = normal_logpdf(e, 0.0, 1.0).sum(axis=0) - np.sum(np.log(np.diag(L)))
+    log_p0 = normal_logpdf(x, m0[:, None], np.exp(logvar0)[:, None]).sum(axis=0)
+    log_ratio = log_p1 - log_p0
     return log_ratio.mean(), log_ratio.std(ddof=1) / math.sqrt(n)
 
 
@@ -124,10 +138,12 @@ def test_kl_diag_matches_monte_carlo_within_six_standard_errors(args):
 def quadrature_kl(m1, var1, m0, var0):
     """1-D KL(N(m1, var1) || N(m0, var0)) = int p1 log(p1 / p0), by adaptive quadrature
     over m1 +- 30 standard deviations (the rest weighs less than e^-450)."""
-    p1, p0 = stats.norm(m1, math.sqrt(var1)), stats.norm(m0, math.sqrt(var0))
+    def integrand(t):
+        log_p1 = normal_logpdf(t, m1, var1)
+        return math.exp(log_p1) * (log_p1 - normal_logpdf(t, m0, var0))
+
     half = 30.0 * math.sqrt(var1)
-    value, err = integrate.quad(lambda t: p1.pdf(t) * (p1.logpdf(t) - p0.logpdf(t)),
-                                m1 - half, m1 + half, points=[m1], limit=400,
+    value, err = integrate.quad(integrand, m1 - half, m1 + half, points=[m1], limit=400,
                                 epsabs=1e-14, epsrel=1e-11)
     return value, err
 
@@ -319,14 +335,24 @@ def square_stacks(draw, lo=-1e3, hi=1e3):
 @settings(max_examples=100, deadline=None)
 @given(st.integers(1, 3), st.integers(1, 4), st.data(), st.sampled_from(KINDS),
        floats(1e-8, 1.0))
-def test_stability_is_nonnegative_for_any_finite_matrix(N, n, data, kind, eps):
+def test_stability_equals_loop_reference_anywhere_in_the_float_range(N, n, data, kind, eps):
+    """Entries up to +-1.8e308: a row whose sum overflows is +inf in the module and in the
+    Python-float loop alike, every other value agrees to round-off, and every subgradient
+    is finite and the loop's on the rows clear of their kink (so the loss is >= 0 and never
+    NaN)."""
     X = data.draw(arrays(F64, (N, n, n),
                          elements=st.floats(allow_nan=False, allow_infinity=False)))
     with np.errstate(over="ignore"):                # huge entries may overflow to +inf
         loss, dX = mse2c.stability_loss(X, kind, eps)
-    assert loss.shape == (N,) and dX.shape == X.shape
-    assert np.all(loss >= 0)                        # also fails for NaN
-    assert np.all(np.isfinite(dX))
+        scale = 1.0 + np.sum(np.abs(X), axis=(-2, -1))   # inf where the sum overflows
+    ref_loss, rows = stability_reference(X, kind, eps)
+    assert loss.shape == (N,) and np.all(np.isfinite(dX))
+    np.testing.assert_array_equal(np.isinf(loss), np.isinf(ref_loss))
+    finite = np.isfinite(ref_loss)
+    assert np.all(np.abs(loss[finite] - ref_loss[finite]) <= 1e-12 * scale[finite])
+    clear = np.isinf(rows) | (np.abs(rows) > 1e-12 * scale[:, None])
+    ref_dX = stability_subgradient_reference(X, kind, rows)
+    np.testing.assert_array_equal(dX[clear], ref_dX[clear])
 
 
 @settings(max_examples=100, deadline=None)
@@ -376,27 +402,44 @@ def zero_loss_matrices(draw, kind):
     return X, eps, margin
 
 
+@pytest.mark.parametrize("kind", KINDS)
 @settings(max_examples=80, deadline=None)
-@given(zero_loss_matrices("gershgorin"))
-def test_gershgorin_zero_implies_eigenvalues_in_left_half_plane(case):
-    X, eps, margin = case
-    loss, dX = mse2c.stability_loss(X, "gershgorin", eps)
+@given(data=st.data())
+def test_stability_is_zero_with_zero_subgradient_when_every_row_clears_its_bound(kind, data):
+    X, eps, _ = data.draw(zero_loss_matrices(kind))
+    loss, dX = mse2c.stability_loss(X, kind, eps)
     assert np.all(loss == 0) and np.all(dX == 0)
-    real = np.linalg.eigvals(X).real
-    assert np.all(real < 0)
-    # Gershgorin's discs give more: every real part <= -(eps + margin), up to round-off.
-    assert np.all(real <= -(eps + margin) + 1e-9 * (1.0 + np.max(np.abs(X))))
 
 
+@st.composite
+def near_stable_matrices(draw, kind):
+    """Matrices near the loss's zero set, drawn without looking at their rows: a generic
+    matrix G shifted left ("gershgorin": G - d I) or shrunk ("discrete": s G). -> X, eps."""
+    N = draw(st.integers(1, 3))
+    n = draw(st.integers(1, 4))
+    G = draw(farray((N, n, n), -1.5, 1.5))
+    eps = draw(floats(1e-6, 0.3))
+    if kind == "gershgorin":
+        return G - draw(floats(0.0, 6.0)) * np.eye(n), eps
+    return draw(floats(0.0, 2.0)) * G, eps
+
+
+@pytest.mark.parametrize("kind", KINDS)
 @settings(max_examples=80, deadline=None)
-@given(zero_loss_matrices("discrete"))
-def test_discrete_zero_implies_spectral_radius_below_one(case):
-    X, eps, margin = case
-    loss, dX = mse2c.stability_loss(X, "discrete", eps)
-    assert np.all(loss == 0) and np.all(dX == 0)
-    radius = np.max(np.abs(np.linalg.eigvals(X)), axis=-1)
-    assert np.all(radius < 1.0)
-    assert np.all(radius <= 1.0 - eps - margin + 1e-9)
+@given(data=st.data())
+def test_zero_stability_loss_implies_its_eigenvalue_bound(kind, data):
+    """What the loss is for, by Gershgorin's circle theorem, checked on the module's own
+    verdict: where "gershgorin" is zero, every eigenvalue has Re <= -eps (continuous-time
+    stable); where "discrete" is zero, every |eigenvalue| <= 1 - eps. A loss whose zero set
+    were too large (a lost |.|, a sign, eps on the wrong side) would fail here."""
+    X, eps = data.draw(near_stable_matrices(kind))
+    loss, _ = mse2c.stability_loss(X, kind, eps)
+    eigenvalues = np.linalg.eigvals(X[loss == 0])
+    tol = 1e-9 * (1.0 + np.max(np.abs(X)))
+    if kind == "gershgorin":
+        assert np.all(eigenvalues.real <= -eps + tol)
+    else:
+        assert np.all(np.abs(eigenvalues) <= 1.0 - eps + tol)
 
 
 MARGIN = 1e-2

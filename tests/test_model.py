@@ -89,6 +89,12 @@ def naive_bce(logits, x):
     return -np.sum(x * np.log(p) + (1 - x) * np.log(1 - p), axis=-1)
 
 
+def logaddexp_bce(logits, x):
+    """(5) as -x log sigmoid(l) - (1 - x) log(1 - sigmoid(l)), each log through np.logaddexp:
+    the naive formula above, but finite where a long rollout drives |l| past 37."""
+    return np.sum(x * np.logaddexp(0, -logits) + (1 - x) * np.logaddexp(0, logits), axis=-1)
+
+
 def full_kl(m1, S1, m0, S0):
     """KL between full-covariance Gaussians by inverse and slogdet: another route to (7)."""
     S0_inv = np.linalg.inv(S0)
@@ -134,6 +140,96 @@ def test_K1_loss_is_the_E2C_loss(stability):
                                   + expected["kl_prior"] + 0.7 * expected["consistency"]
                                   + 0.3 * expected["stability"], rel=1e-10)
     assert (expected["stability"] > 0) == (stability != "none")
+
+
+def discrete_loop(X, eps):
+    """The spectral-radius twin of (8): sum_i max(0, |X_ii| + sum_{j != i} |X_ij| - 1 + eps)."""
+    return sum(max(0.0, abs(X[i, i]) + sum(abs(X[i, j]) for j in range(len(X)) if j != i)
+                   - 1.0 + eps) for i in range(len(X)))
+
+
+STABILITY_LOOPS = {"gershgorin": gersh_loop, "discrete": discrete_loop}
+
+
+def rebuilt_terms(params, cfg, x, u, noise):
+    """Every term of the loss written out from the paper's equations, one sample at a time,
+    from the module's network forward passes alone (the encoder, the transition network or
+    the nonlinear transition's MLP, the decoder): -> the batch mean of each term."""
+    K, Z, eye = cfg.K, cfg.z_dim, np.eye(cfg.z_dim)
+    Sigma_W = cfg.sigma_w ** 2 * eye
+    terms = {name: [] for name in mse2c.LOSS_TERMS}
+    for n in range(x.shape[0]):
+        mu, logvar, _ = mse2c.encoder_forward(params, cfg, x[n])      # Q_phi of every frame
+        var = np.exp(logvar)                                           # (K+1, Z)
+        z = mu[0] + np.sqrt(var[0]) * noise["eps"][n]                  # (1)
+        if cfg.transition != "nonlinear":
+            A, B, o = (m[0] for m in mse2c.transition_forward(params, cfg, z[None])[:3])
+        mean, Sigma, sample = mu[0], np.diag(var[0]), z
+        samples, consistency = [z], 0.0
+        for j in range(1, K + 1):
+            a, w = u[n, j - 1], noise["w"][n, j - 1]
+            if cfg.transition == "nonlinear":
+                # f(z, a) = z + B_init I a + g([z, a]) (identity start) or g (small start);
+                # Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W).
+                g = mse2c.mlp_forward(params, "trans", np.concatenate([sample, a])[None],
+                                      len(cfg.transition_hidden) + 1)[0][0]
+                skip = sample + cfg.B_init * np.eye(Z, cfg.u_dim) @ a
+                mean = g + (skip if cfg.transition_init == "identity" else 0.0)
+                Sigma, sample = Sigma_W, mean + cfg.sigma_w * w
+            else:
+                mean = A @ mean + B @ a + o                            # (2)
+                Sigma = A @ Sigma @ A.T + Sigma_W                      # (3)
+                sample = A @ sample + B @ a + o + cfg.sigma_w * w      # (4)
+            consistency += full_kl(mean, Sigma, mu[j], np.diag(var[j]))   # (7)
+            samples.append(sample)
+        logits = mse2c.decoder_forward(params, cfg, np.stack(samples))[0]  # (K+1, D)
+        terms["reconstruction"].append(logaddexp_bce(logits[0], x[n, 0]))     # (5)
+        terms["prediction"].append(sum(logaddexp_bce(logits[j], x[n, j])
+                                       for j in range(1, K + 1)))
+        terms["kl_prior"].append(full_kl(mu[0], np.diag(var[0]), np.zeros(Z), eye))  # (6)
+        terms["consistency"].append(consistency)
+        stability = 0.0
+        if cfg.stability != "none" and cfg.transition != "nonlinear":
+            loop = STABILITY_LOOPS[cfg.stability]                              # (8)
+            stability = loop(A, cfg.gersh_eps) + (loop(B, cfg.gersh_eps)
+                                                  if B.shape[0] == B.shape[1] else 0.0)
+        terms["stability"].append(stability)
+    return {name: float(np.mean(values)) for name, values in terms.items()}
+
+
+MULTI_STEP_CASES = [  # K, and the model's options besides the small defaults
+    (3, dict(stability="gershgorin")),
+    (3, dict(stability="discrete", u_dim=1)),               # B not square: A alone
+    (3, dict(A_form="rank1", stability="gershgorin")),
+    (3, dict(transition="global", stability="discrete", encoder="conv", decoder="deconv")),
+    (3, dict(transition="nonlinear", u_dim=3)),
+    (2, dict(stability="none", decoder="deconv")),
+    (2, dict(transition="nonlinear", transition_init="small")),
+]
+
+
+@pytest.mark.parametrize("K, options", MULTI_STEP_CASES,
+                         ids=["-".join(map(str, (K, *o.values()))) for K, o in MULTI_STEP_CASES])
+def test_multi_step_loss_is_the_papers_loss_written_out(K, options):
+    """The K-step loss rebuilt sample by sample: the mean and covariance rollouts (2), (3)
+    and the sampled one (4) as matrix products, a Bernoulli term (5) for z_t and every
+    z^_{t+j}, the prior KL (6) and a consistency KL (7) per step by inverse and slogdet,
+    the stability term (8) by loops on A_t (and B_t when square). Every term and the
+    weighted total agree with the module to 1e-10."""
+    cfg = small_config(K=K, lambda_consistency=0.7, lambda_stability=0.3, gersh_eps=0.2,
+                       **options)
+    params, x, u, noise = generic_problem(cfg, N=4)
+    total, terms = mse2c.loss(params, cfg, x, u, noise)
+    expected = rebuilt_terms(params, cfg, x, u, noise)
+    for name, value in expected.items():
+        assert terms[name] == pytest.approx(value, rel=1e-10, abs=1e-300), name
+    assert total == pytest.approx(expected["reconstruction"] + expected["prediction"]
+                                  + expected["kl_prior"] + 0.7 * expected["consistency"]
+                                  + 0.3 * expected["stability"], rel=1e-10)
+    # The comparison has power: every term the model has is on.
+    has_stability = cfg.stability != "none" and cfg.transition != "nonlinear"
+    assert all(value > 0 for name, value in expected.items() if name != "stability")
+    assert (expected["stability"] > 0) == has_stability
 
 
 @pytest.mark.parametrize("decoder", mse2c.DECODERS)
@@ -229,13 +325,23 @@ def test_stability_none_contributes_nothing():
     assert mse2c.loss(params, cfg, x, u, noise)[1]["stability"] == 0.0
 
 
-def test_same_seed_same_numbers_and_seeds_differ():
+def test_same_generator_same_numbers_and_the_global_rng_is_never_touched():
+    """Randomness is explicit: init_params and sample_noise draw from the Generator they are
+    given, the loss draws nothing, and numpy's global RNG keeps its state throughout."""
     cfg = small_config(K=2)
-    first = generic_problem(cfg, seed=3)
-    again = generic_problem(cfg, seed=3)
-    other = generic_problem(cfg, seed=4)
-    terms = [mse2c.loss(*[p[0], cfg, p[1], p[2], p[3]])[1]["total"] for p in (first, again, other)]
-    assert terms[0] == terms[1] != terms[2]
+    before = np.random.get_state()[1].copy()
+    runs = []
+    for seed in (3, 3, 4):
+        rng = np.random.default_rng(seed)
+        params = mse2c.init_params(cfg, rng)
+        noise = mse2c.sample_noise(cfg, 3, rng)
+        x = rng.random((3, cfg.K + 1, cfg.x_dim))
+        u = rng.uniform(-1, 1, (3, cfg.K, cfg.u_dim))
+        runs.append(mse2c.loss_and_grads(params, cfg, x, u, noise))
+    (total, grads, _), (again, grads_again, _), (other, _, _) = runs
+    assert total == again != other
+    assert all(np.array_equal(grads[k], grads_again[k]) for k in grads)
+    np.testing.assert_array_equal(np.random.get_state()[1], before)
 
 
 def test_import_has_no_side_effects():

@@ -38,21 +38,37 @@ def disc_pixels(cx, cy, radius):
     return np.stack([rows[keep], cols[keep]], axis=-1)
 
 
+def read_only(array):
+    array.flags.writeable = False
+    return array
+
+
+@functools.cache
 def agent_pixels(x, y):
-    return disc_pixels(x + 0.5, y + 0.5, planar.AGENT_RADIUS)
+    """Cached (each test asks for the same few thousand): read-only."""
+    return read_only(disc_pixels(x + 0.5, y + 0.5, planar.AGENT_RADIUS))
 
 
 @functools.cache
 def obstacle_pixels():
     """One (P, 2) (row, col) array per obstacle."""
-    return tuple(disc_pixels(cx, cy, planar.OBSTACLE_RADIUS) for cx, cy in E2C_CENTRES)
+    return tuple(read_only(disc_pixels(cx, cy, planar.OBSTACLE_RADIUS)) for cx, cy in E2C_CENTRES)
 
 
+@functools.cache
 def obstacle_mask():
     mask = np.zeros((S, S), bool)
     for pix in obstacle_pixels():
         mask[pix[:, 0], pix[:, 1]] = True
-    return mask
+    return read_only(mask)
+
+
+def reference_image(x, y):
+    """(S, S) float64: the obstacles and the agent at (x, y), from the pixel sets above."""
+    image = obstacle_mask().astype(np.float64)
+    pix = agent_pixels(x, y)
+    image[pix[:, 0], pix[:, 1]] = 1.0
+    return image
 
 
 def touches(agent, obstacle):
@@ -108,13 +124,11 @@ def test_render_is_binary_40x40_and_contains_every_obstacle():
 
 def test_agent_is_the_same_nine_pixel_disc_at_every_valid_position():
     pos = planar.valid_positions()
-    agent_only = planar.render(pos) - obstacle_mask()
+    images = planar.render(pos)
+    agent_only = images - obstacle_mask()
     assert (agent_only.reshape(len(pos), -1).sum(axis=1) == 9).all()
-    for (x, y), image in zip(pos, agent_only):
-        expected = np.zeros((S, S))
-        pix = agent_pixels(x, y)
-        expected[pix[:, 0], pix[:, 1]] = 1.0
-        np.testing.assert_array_equal(image, expected)
+    for (x, y), image in zip(pos.tolist(), images):
+        np.testing.assert_array_equal(image, reference_image(x, y))
 
 
 @settings(max_examples=50, deadline=None)
@@ -144,12 +158,13 @@ def test_render_draws_overlaps_but_rejects_agents_outside_the_image():
 # Validity
 # ---------------------------------------------------------------------------
 
-def test_there_are_1010_valid_positions_in_row_major_order():
+def test_the_1010_valid_positions_are_the_reference_ones_in_row_major_order():
     pos = planar.valid_positions()
     assert pos.shape == (VALID_COUNT, 2) and pos.dtype == np.int64
     flat = pos[:, 1] * S + pos[:, 0]
     assert (np.diff(flat) > 0).all()      # strictly increasing: row-major and no repeats
-    assert planar.is_valid(pos).all()
+    # The reference decides validity pixel by pixel; argwhere lists (y, x) row-major.
+    np.testing.assert_array_equal(pos, np.argwhere(reference_valid())[:, ::-1])
 
 
 def test_validity_equals_an_independent_pixel_level_touch_test():
@@ -305,9 +320,13 @@ def test_sampled_moves_follow_the_rounded_actions_and_stay_valid():
     np.testing.assert_array_equal(new, pos[:, 1:])
 
 
-def test_sampled_images_equal_render_of_positions_flattened_row_major():
+def test_sampled_images_are_the_reference_images_of_their_positions_flattened_row_major():
+    """Against images built here from pixel sets, not against planar.render, which the
+    sampler calls."""
     x, _, pos = planar.sample_trajectories(200, 5, np.random.default_rng(2), dtype=np.float64)
-    np.testing.assert_array_equal(x, planar.render(pos).reshape(200, 6, S * S))
+    expected = np.array([[reference_image(px, py).reshape(S * S) for px, py in trajectory]
+                         for trajectory in pos.tolist()])
+    np.testing.assert_array_equal(x, expected)
     # Row-major: the agent's centre pixel (y, x) is entry y*S + x.
     assert (x[np.arange(200), 0, pos[:, 0, 1] * S + pos[:, 0, 0]] == 1.0).all()
 
@@ -555,7 +574,7 @@ def test_plot_trajectory_draws_each_frame_and_each_action_as_an_arrow():
     assert len(fig.axes) == 5
     for k, ax in enumerate(fig.axes):
         shown = np.asarray(ax.images[0].get_array())
-        np.testing.assert_array_equal(shown, planar.render(pos[0, k]))
+        np.testing.assert_array_equal(shown, reference_image(*pos[0, k].tolist()))
         assert len(ax.patches) == (1 if k < 4 else 0)
         if k < 4:
             vertices = ax.patches[0].get_path().vertices

@@ -7,7 +7,9 @@ import time
 
 import numpy as np
 
-from mse2c import DECODERS, Config, adam_init, adam_step, init_params, loss_and_grads, param_specs, sample_noise
+from mse2c import (DECODERS, Config, adam_init, adam_step, init_params, loss_and_grads,
+                   param_specs, sample_noise)
+
 
 def _matmul_flops(cfg, N):
     """2 x the multiply-adds of the dense and conv layers in one loss_and_grads call, the
@@ -40,6 +42,27 @@ def _best_seconds(f, repeats):
     return min(times)
 
 
+def _problem(cfg, N, rng):
+    """The model cfg at its starting point and one batch of N windows of sparse images,
+    all drawn from rng: params, x (N, K+1, D), u (N, K, U), noise."""
+    params = init_params(cfg, rng)
+    x = (rng.random((N, cfg.K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
+    u = rng.uniform(-1, 1, (N, cfg.K, cfg.u_dim)).astype(np.float32)
+    return params, x, u, sample_noise(cfg, N, rng)
+
+
+SPEED_PROBE = "loss_and_grads of ms-E2C(5), mlp decoder, N = 128, float32, best of 5 calls"
+
+
+def speed_ms(repeats=5, seed=0):
+    """The machine's speed, as a run record states it: milliseconds per loss_and_grads call
+    of ms-E2C(5) with the mlp decoder on N = 128 windows, float32, the best of `repeats`
+    calls after a warm-up (SPEED_PROBE)."""
+    cfg = Config(K=5, decoder="mlp", dtype="float32")
+    params, x, u, noise = _problem(cfg, 128, np.random.default_rng(seed))
+    return 1e3 * _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)
+
+
 def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
     """Milliseconds per loss_and_grads call, and per step with Adam, float32, for both
     decoders; prints a table. decode_chunk: Config.decode_chunk (None: its default)."""
@@ -50,10 +73,7 @@ def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
     print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
     for decoder in DECODERS:
         cfg = Config(K=K, decoder=decoder, decode_chunk=decode_chunk)
-        params = init_params(cfg, rng)
-        x = (rng.random((N, K + 1, cfg.x_dim)) < 0.05).astype(np.float32)
-        u = rng.uniform(-1, 1, (N, K, cfg.u_dim)).astype(np.float32)
-        noise = sample_noise(cfg, N, rng)
+        params, x, u, noise = _problem(cfg, N, rng)
         best = _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)
         state = adam_init(params)
         # a small learning rate keeps the parameters, and so the timing, where they were

@@ -7,7 +7,8 @@
     python mse2c.py table1 ...   Table 1, the stability ablation, control, figures
     python mse2c.py bench        the speed of loss_and_grads
 
-Every folder a command writes holds the command that made it.
+Every folder a command writes holds the command that made it. Exit status: 0 done; 2 the
+command is wrong (found before any work); 1 the work failed (see `main`).
 """
 
 from __future__ import annotations
@@ -26,11 +27,12 @@ import planar
 from control import curvature
 from lab.bench import bench
 from lab.figures import _figure_control
-from lab.runs import (MAIN_STEPS, _control_analysis, _model_metrics, _write_json,
-                      command_main, command_table1, load_planar)
+from lab.runs import (MAIN_STEPS, _control_analysis, _model_metrics, _train_argv, _write_json,
+                      command_main, command_table1, load_planar, table1_rows)
 from mse2c import (A_FORMS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
                    SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
                    TrainSettings, load, reference_settings, save, train)
+
 
 def _config_from_args(args):
     return Config(K=args.K, transition=args.transition, A_form=args.A_form,
@@ -56,7 +58,14 @@ def command_train(args, argv):
     if args.resume and path.exists():
         ckpt = load(path)
         cfg, settings, steps, state = ckpt.cfg, ckpt.settings, ckpt.steps, ckpt.state
-        info = ckpt.info
+        info = dict(ckpt.info)                          # {} if not saved by this command
+        default = {"data_n": planar.DATA_N, "data_seed": planar.DATA_SEED}
+        unsaid = [key for key in default if key not in info]
+        if unsaid:                                      # the default data set, said so
+            info.update({key: default[key] for key in unsaid})
+            print(f"{path} does not record its data set: using the default one, "
+                  f"--data-n {info['data_n']} --data-seed {info['data_seed']}", flush=True)
+        info.setdefault("command", "python mse2c.py " + " ".join(argv))
         args.data_n, args.data_seed = info["data_n"], info["data_seed"]   # its own data
         if not args.quiet:
             print(f"resuming {path} at step {state.step} of {steps}", flush=True)
@@ -130,7 +139,11 @@ def command_control(args):
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse whose errors are one line on stderr and exit status 2, no usage dump."""
+    """argparse whose errors are one line on stderr and exit status 2, no usage dump, and
+    which takes no abbreviations: `table1 --seed 3` must not be read as --seeds 3."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, allow_abbrev=False, **kwargs)
 
     def error(self, message):
         self.exit(2, f"mse2c: error: {message}\n")
@@ -151,9 +164,24 @@ def _add_data_options(p, size=False):
                        help=f"trajectories in the data set, 75%% for training (default {planar.DATA_N})")
 
 
+# The options of train that table1 sets for each model itself, so that none is passed on:
+# those its rows set, and the seed, steps, folder and data set of every model.
+_ROW_OPTIONS = {"--" + key.replace("_", "-") for _, overrides in table1_rows() for key in overrides}
+_SET_BY_TABLE1 = {"--seed", "--steps", "--out", "--resume", "--data-n", "--data-dir",
+                  "--data-seed"} | _ROW_OPTIONS
+
+
+EXIT_STATUS = ("Exit status: 0 done; 2 the command is wrong (an unknown command or option, a "
+               "value its option does not take or the model's settings refuse), found before "
+               "any work; 1 the work failed (a checkpoint that cannot be read, a model whose "
+               "training failed, a file that cannot be written). Errors are one line on stderr.")
+
+
 def _build_parser():
+    """-> the parser; parser.commands holds each command's parser by name."""
     parser = _Parser(prog="python mse2c.py", description=mse2c.__doc__.split("\n")[0] + " With no "
-                     "command: the main job (train E2C and ms-E2C(5), write results/main/).")
+                     "command: the main job (train E2C and ms-E2C(5), write results/main/).",
+                     epilog=EXIT_STATUS)
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     t = sub.add_parser("train", help="train one model; write OUT/checkpoint.npz, metrics.json",
                        description="Train one model on the Planar data set and evaluate it. "
@@ -236,7 +264,10 @@ def _build_parser():
                        description="Train every row of the paper's Table 1 (and ms-E2C(7) "
                        "with the paper's Gershgorin term and with none) for each seed, in parallel "
                        "processes, and write OUT/table1.md and the figures. Resumable: "
-                       "models already trained in OUT are loaded, not retrained.")
+                       "models already trained in OUT are loaded, not retrained. Options of "
+                       "train, such as --lr 3e-4, are passed on to every model's train, but for "
+                       "those table1 sets itself (--seed, --resume, --data-seed and what the "
+                       "rows set: " + ", ".join(sorted(_ROW_OPTIONS)) + ").")
     r.add_argument("--seeds", type=_positive_int, default=3, help="seeds per method (default 3)")
     r.add_argument("--steps", type=_positive_int, default=9000, help="steps per model (default 9000)")
     r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
@@ -262,18 +293,63 @@ def _build_parser():
     b.add_argument("--repeats", type=_positive_int, default=20)
     b.add_argument("--decode-chunk", type=_positive_int, default=None,
                    help="images per decoder pass (default: 64 for deconv, all for mlp)")
+    parser.commands = {"train": t, "evaluate": e, "control": c, "table1": r, "main": q, "bench": b}
     return parser
 
 
+def _passed_on(train_parser, rest):
+    """The options table1 passes on to every `train` (rest, those it does not know itself),
+    checked before any work as `train` parses them: exit 2 on one that train does not know
+    either, or one that table1 sets for each model itself. -> rest."""
+    dests = vars(train_parser.parse_args([]))
+    unset = object()
+    given, unknown = train_parser.parse_known_args(
+        rest, namespace=argparse.Namespace(**{dest: unset for dest in dests}))
+    if unknown:
+        train_parser.error(f"unrecognized arguments: {' '.join(unknown)} (neither table1's "
+                           "options nor train's)")
+    for dest, value in vars(given).items():
+        option = "--" + dest.replace("_", "-")
+        if value is not unset and option in _SET_BY_TABLE1:
+            train_parser.error(f"argument {option}: table1 sets it for each model itself; "
+                               "it is not passed on to train")
+    return list(rest)
+
+
+def _check_values(parser, train_parser, args, rest):
+    """The values the model's own checks refuse (Config, TrainSettings), found before any
+    work: exit 2. For table1, those of every row's `train` with the options passed on."""
+    if args.command == "train":
+        namespaces = [args]
+    else:                                   # `python mse2c.py train ...` of each row, seed 0
+        namespaces = [train_parser.parse_args(_train_argv(row, 0, args.steps, args.out, rest)[1:])
+                      for _, row in table1_rows(not args.no_ablation)]
+    for ns in namespaces:
+        try:
+            _config_from_args(ns)
+            _settings_from_args(ns)
+        except ValueError as error:
+            parser.error(str(error))
+
+
 def main(argv=None):
-    """The command line. Bad options and bad values give one line on stderr and exit 2."""
+    """The command line: `python mse2c.py [command] [options]`, argv without the program
+    (default sys.argv[1:]; none: the main job). Every error is one line on stderr,
+    "mse2c: error: ...", and a non-zero exit (EXIT_STATUS, which --help prints):
+    2 when the command is wrong, found before any work: an unknown command or option, a
+    value its option does not take (argparse), or one the model's settings refuse
+    (Config, TrainSettings: `train --lr -1`, `table1 --sigma-w 0`); 1 when the work
+    failed: a checkpoint that cannot be read, a `table1` model whose training failed,
+    data that do not fit the model, a file that cannot be written."""
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = _build_parser()
     args, rest = parser.parse_known_args(argv or ["main"])
     if args.command == "table1":
-        args.train_args = rest                 # passed on to every `train`, e.g. --lr 3e-4
+        args.train_args = _passed_on(parser.commands["train"], rest)   # e.g. --lr 3e-4
     elif rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    if args.command in ("train", "table1"):
+        _check_values(parser, parser.commands["train"], args, rest)
     try:
         if args.command == "train":
             command_train(args, argv)
@@ -287,5 +363,5 @@ def main(argv=None):
             command_main(args, argv)
         else:
             bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
-    except (ValueError, RuntimeError) as error:
+    except (ValueError, RuntimeError, OSError) as error:
         parser.exit(1, f"mse2c: error: {error}\n")

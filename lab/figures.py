@@ -1,7 +1,8 @@
 """lab.figures: the figures of the main job and of Table 1, as PNG files.
 
 matplotlib is imported when a figure is drawn, not when the module is: a `train` process
-never draws one.
+never draws one. Each function saves its figure to `path` and returns it, closed (its axes
+and artists can still be read).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ def _figure_latent_maps(maps, path, columns=4):
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+    return fig
 
 
 def _figure_curves(curves, path):
@@ -62,6 +64,7 @@ def _figure_curves(curves, path):
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+    return fig
 
 
 def _figure_jstep(table, path):
@@ -80,6 +83,7 @@ def _figure_jstep(table, path):
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+    return fig
 
 
 def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks=3):
@@ -117,6 +121,7 @@ def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+    return fig
 
 
 def _figure_predictions(models, data, path, index=0, horizon=10):
@@ -146,3 +151,4 @@ def _figure_predictions(models, data, path, index=0, horizon=10):
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+    return fig

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -21,12 +22,14 @@ import numpy as np
 import mse2c
 import planar
 from control import control_report, curvature, exact_planar_model, latent_roadmap
+from lab.bench import SPEED_PROBE, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
                          _figure_predictions)
-from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, CheckpointError, Config, evaluate, latent_map,
-                   load, map_quality)
+from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, Config, evaluate, latent_map, load,
+                   map_quality)
 
-MAIN_STEPS = 8000                           # per model in the main job
+MAIN_STEPS, MAIN_BATCH = 8000, 64           # per model in the main job: both models in under
+                                            # 10 minutes on 2 cores (docs/training.md)
 
 
 TABLE1_ROWS = (                             # name, Config overrides; the paper's Table 1
@@ -46,6 +49,11 @@ PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)), "Global E2C": ((7.6
 
 
 ABLATION_ROWS = tuple((f"ms-E2C(7), {kind}", dict(K=7, stability=kind)) for kind in ("gershgorin", "none"))
+
+
+def table1_rows(ablation=True):
+    """The rows `table1` trains: Table 1's, then (ablation) the stability ablation's."""
+    return TABLE1_ROWS + (ABLATION_ROWS if ablation else ())
 
 
 def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data"):
@@ -86,46 +94,60 @@ def _train_argv(overrides, seed, steps, out, settings_args=()):
     return argv + list(settings_args)
 
 
-def _run_parallel(runs, jobs, stream=sys.stdout):
-    """Run `python mse2c.py train` for each (name, folder, argv) in runs, `jobs` processes
-    at a time, sharing the cores' BLAS threads, each with its progress in <folder>/train.log; a run
-    already complete in its folder only reloads (train --resume). Every 30 seconds, a line
-    with each running model's last progress (of this run: the log may hold earlier ones).
-    Raises if a run fails."""
+def _train_command(argv):
+    """The process that runs `python mse2c.py` with argv: this Python, this mse2c."""
+    return [sys.executable, str(Path(mse2c.__file__).resolve())] + list(argv)
+
+
+def _lines_since(path, start):
+    """The lines of the file at path from byte `start` on (this run's part of its log)."""
+    with open(path, "rb") as f:
+        f.seek(start)
+        return f.read().decode(errors="replace").splitlines()
+
+
+def _run_parallel(runs, jobs, stream=None, every=30.0):
+    """Run the process `command` for each (name, folder, command) in runs, `jobs` at a
+    time, sharing the cores' BLAS threads, each writing to <folder>/train.log (appended
+    to: the log may hold earlier runs). Every `every` seconds, a line per running model:
+    "[<seconds> s] <name>: <its last line of this run>", the first at the start. A run that
+    fails stops them all: the others are killed, and a RuntimeError of one line names it,
+    its last line and its log. stream: where the lines go (default sys.stdout)."""
+    stream = sys.stdout if stream is None else stream
     threads = str(max(1, (os.cpu_count() or 1) // jobs))     # the cores, shared out
     env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
                MKL_NUM_THREADS=threads)
-    pending, running, started, last = list(runs), {}, time.perf_counter(), 0.0
+    pending, running, started, last = list(runs), {}, time.perf_counter(), -math.inf
     try:
         while pending or running:
             while pending and len(running) < jobs:
-                name, folder, argv = pending.pop(0)
+                name, folder, command = pending.pop(0)
                 Path(folder).mkdir(parents=True, exist_ok=True)
                 log = open(Path(folder) / "train.log", "a")
-                process = subprocess.Popen([sys.executable, str(Path(mse2c.__file__).resolve())] + argv,
-                                           env=env, stdout=log, stderr=subprocess.STDOUT)
+                process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
                 running[process] = (name, folder, log, log.tell())   # where this run's log starts
             for process in [p for p in running if p.poll() is not None]:
-                name, folder, log, _ = running.pop(process)
+                name, folder, log, start = running.pop(process)
                 log.close()
                 if process.returncode != 0:
-                    raise RuntimeError(f"training {name} failed; see {folder}/train.log:\n"
-                                       + (Path(folder) / "train.log").read_text()[-2000:])
+                    lines = [line for line in _lines_since(log.name, start) if line.strip()]
+                    said = f": {lines[-1].strip()[:300]}" if lines else ""
+                    raise RuntimeError(f"training {name} failed (exit status "
+                                       f"{process.returncode}){said}; its log: {log.name}")
                 print(f"[{time.perf_counter() - started:6.0f} s] {name}: done", file=stream,
                       flush=True)
             now = time.perf_counter()
-            if running and now - last > 30:
+            if running and now - last >= every:
                 last = now
-                for name, folder, _, start in running.values():
-                    with open(Path(folder) / "train.log", "rb") as f:
-                        f.seek(start)
-                        lines = f.read().decode(errors="replace").splitlines()
+                for name, _, log, start in running.values():
+                    lines = _lines_since(log.name, start)
                     print(f"[{now - started:6.0f} s] {name}: {lines[-1] if lines else 'starting'}",
                           file=stream, flush=True)
-            time.sleep(0.2)
+            time.sleep(min(0.2, every))
     finally:
         for process, (_, _, log, _) in running.items():
             process.kill()
+            process.wait()
             log.close()
 
 
@@ -187,32 +209,34 @@ def _markdown_runs(table):
     return "\n".join(lines) + "\n"
 
 
-def _compare(rows, seeds, steps, out, jobs, args, stream=sys.stdout):
-    """Train every (row, seed) in out/<method>-seed<s>/, `jobs` at a time; a model already
-    trained there is loaded, not retrained. args: data_n, data_dir, train_args (passed on
-    to every `train`). -> (table of `_aggregate`, the checkpoints, how many were trained)."""
-    folders = {name: [out / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
+def _folders(rows, seeds, out):
+    """Where each model of a multi-model run lives: out/<method>-seed<s>. -> name -> [folder
+    of each seed]."""
+    return {name: [Path(out) / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
+
+
+def _resuming(folders):
+    """Whether a run goes on from an earlier one: some of its folders (of `_folders`) hold
+    a checkpoint already."""
+    return any((f / "checkpoint.npz").exists() for fs in folders.values() for f in fs)
+
+
+def _compare(rows, seeds, steps, out, jobs, args, stream=None):
+    """Train every (row, seed) in its folder of `_folders`, `jobs` at a time; a model
+    already trained there is loaded, not retrained. args: data_n, data_dir, train_args
+    (passed on to every `train`). -> (table of `_aggregate`, the checkpoints)."""
+    folders = _folders(rows, seeds, out)
     passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
-    runs = [(f"{name}, seed {s}", folder, _train_argv(overrides, s, steps, folder, passed_on))
+    runs = [(f"{name}, seed {s}", folder,
+             _train_command(_train_argv(overrides, s, steps, folder, passed_on)))
             for name, overrides in rows for s, folder in zip(seeds, folders[name])]
     if jobs > 1:                                   # the largest K first, for the load balance
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
-    trained = sum(not _finished(folder) for _, folder, _ in runs)
     _run_parallel(runs, jobs, stream)
     checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
-    return _aggregate(rows, folders), checkpoints, trained
-
-
-def _finished(folder):
-    """Whether folder holds a model whose run is over (all its steps, or diverged)."""
-    try:
-        ckpt = load(Path(folder) / "checkpoint.npz")
-    except CheckpointError:
-        return False
-    return (Path(folder) / "metrics.json").exists() and (
-        ckpt.state.step >= ckpt.steps or ckpt.state.diverged is not None)
+    return _aggregate(rows, folders), checkpoints
 
 
 def _fingerprint(params):
@@ -256,7 +280,8 @@ def _control_analysis(params, cfg, data, n_tasks, seed=0):
 
 def _markdown_control(rows, analyses, exact):
     """Control with both planners and curvature per method, mean ± std across its models,
-    then the exact model made by hand (`exact`, one analysis), the oracle and the papers."""
+    then the exact model (`exact`: the analysis of `exact_planar_model`), the oracle and
+    the papers."""
     numbers = ("score", "final_distance", "ends_in_goal")
     lines = ["| method | iLQR: score | final distance | ends in goal | roadmap + iLQR: score | "
              "final distance | ends in goal | Taylor error | A_t spread |",
@@ -271,7 +296,7 @@ def _markdown_control(rows, analyses, exact):
         lines.append(f"| {name} | " + " | ".join(
             [stat([x[planner][k] for x in a]) for planner in ("control", "roadmap") for k in numbers]
             + [stat([x["curvature"][k] for x in a]) for k in ("taylor_error", "A_spread")]) + " |")
-    lines.append("| exact model, made by hand (`exact_planar_model`) | " + " | ".join(
+    lines.append("| exact model (`exact_planar_model`) | " + " | ".join(
         f"{exact[planner][k]:.3f}" for planner in ("control", "roadmap") for k in numbers)
         + " | 0 | 0 |")
     oracle = exact["oracle"]
@@ -297,36 +322,42 @@ def _write_figures(out, table, checkpoints, data):
     _figure_predictions(models, data.test, out / "predictions.png")
 
 
-def _run_record(out, argv, started, trained, models, **settings):
-    """out/run.json: the command, its settings, the machine, and every invocation of it
-    (a stopped run resumed by the same command adds one), with the wall time summed. An
-    invocation that trained all `models` starts the record again: the models of the
-    earlier ones are gone."""
+def _machine():
+    """The machine a run is made on, measured before it trains: its cores, and its speed
+    (`lab.bench.speed_ms`, SPEED_PROBE)."""
+    return {"cores": os.cpu_count(),
+            "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}}
+
+
+def _run_record(out, argv, started, resuming, machine, **settings):
+    """Write out/run.json, what it takes to make the result again: the command, its
+    settings (seeds, steps, jobs, train_args; data_n, with the data set's T and seed), the
+    machine (`_machine`) and the wall time since `started` (a time.perf_counter()). A run
+    `resuming` the models of an earlier one (`_resuming`) whose record, in out, is of the
+    same command adds its wall time to the recorded one. -> the record."""
     path, command = out / "run.json", " ".join(["python mse2c.py"] + list(argv))
     data_n = settings.pop("data_n")
     try:
         previous = json.loads(path.read_text())
     except (OSError, ValueError):
         previous = {}
-    same = previous.get("command") == command and trained < models
-    invocations = previous.get("invocations", []) if same else []
-    invocations.append({"date": time.strftime("%Y-%m-%d %H:%M"), "models_trained": trained,
-                        "wall_seconds": round(time.perf_counter() - started, 1)})
-    record = {"command": command, **settings, "cores": os.cpu_count(),
+    earlier = previous.get("wall_seconds", 0.0) if (
+        resuming and previous.get("command") == command) else 0.0
+    record = {"command": command, **settings,
               "data": {"n": data_n, "T": planar.DATA_T, "seed": planar.DATA_SEED},
-              "wall_seconds": round(sum(i["wall_seconds"] for i in invocations), 1),
-              "invocations": invocations}
+              **machine, "wall_seconds": round(earlier + time.perf_counter() - started, 1)}
     _write_json(path, record)
     return record
 
 
 def _protocol_note(record):
-    runs = len(record["invocations"])
+    """The paragraph under a run's tables: how to read them, and how they were made."""
     return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
-            f"{record['seeds']}, {record['steps']} steps each. Map columns: see the README, "
-            f"\"How the maps are judged\"; a map is right when both are above 0.95. Made by "
-            f"`{record['command']}` in {record['wall_seconds'] / 60:.1f} min on "
-            f"{record['cores']} cores" + (f" ({runs} invocations)" if runs > 1 else "") + ".\n")
+            f"{record['seeds']}, {record['steps']} steps each. Map columns: see "
+            f"docs/evaluation.md, \"How the maps are judged\"; a map is right when both are "
+            f"above 0.95. Made by `{record['command']}` in {record['wall_seconds'] / 60:.1f} "
+            f"min on {record['cores']} cores, at {record['speed']['loss_and_grads_ms']:.1f} ms "
+            f"per {record['speed']['of']}.\n")
 
 
 def _report(out, name, title, sections, table, checkpoints, data, record):
@@ -343,34 +374,38 @@ def command_table1(args, argv):
     """All six rows of Table 1 and the stability ablation, `args.seeds` seeds each."""
     started, out = time.perf_counter(), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    machine = _machine()                         # before any worker runs
     data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
-    rows = TABLE1_ROWS + (() if args.no_ablation else ABLATION_ROWS)
+    rows = table1_rows(not args.no_ablation)
     seeds = list(range(args.seeds))
-    table, checkpoints, trained = _compare(rows, seeds, args.steps, out, args.jobs, args)
-    sections = [_markdown_table({name: table[name] for name, _ in TABLE1_ROWS})]
-    if not args.no_ablation:
-        ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
-        sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
-                     _markdown_table({name: table[name] for name in ablation}, paper=False)]
-    folders = {name: [out / f"{_slug(name)}-seed{seed}" for seed in seeds] for name, _ in rows}
-    analyses = {name: [_analysis(f, c, data, args.control_tasks)
-                       for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
-    exact = _control_analysis(*exact_planar_model(), data, args.control_tasks)
-    sections += ["\n## Control in the latent space, and curvature\n",
-                 _markdown_control(rows, analyses, exact),
-                 f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
-                 "(start in [3, 7]^2, goal (37, 37), (37, 3) or (3, 37), 40 steps); score = "
-                 "share of steps within 2 pixels of the goal. iLQR: the cost pulls towards the "
-                 "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the "
-                 "shortest route through the training data's moves, then the goal (R = 0.01). "
-                 "Taylor error: the one-step mean map's relative second-order error; A_t "
-                 "spread: A_t's relative spread over the valid states (README, \"Control\").\n",
-                 "\n## Every model\n", _markdown_runs(table)]
-    _write_figures(out, table, checkpoints, data)
-    _figure_control(checkpoints, out / "control.png", data, tasks=min(3, args.control_tasks))
-    record = _run_record(out, argv, started, trained, len(rows) * len(seeds), seeds=seeds,
-                         steps=args.steps, jobs=args.jobs, train_args=args.train_args,
-                         data_n=args.data_n)
+    folders = _folders(rows, seeds, out)
+    resuming = _resuming(folders)
+    try:
+        table, checkpoints = _compare(rows, seeds, args.steps, out, args.jobs, args)
+        sections = [_markdown_table({name: table[name] for name, _ in TABLE1_ROWS})]
+        if not args.no_ablation:
+            ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
+            sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
+                         _markdown_table({name: table[name] for name in ablation}, paper=False)]
+        analyses = {name: [_analysis(f, c, data, args.control_tasks)
+                           for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
+        exact = _control_analysis(*exact_planar_model(), data, args.control_tasks)
+        sections += ["\n## Control in the latent space, and curvature\n",
+                     _markdown_control(rows, analyses, exact),
+                     f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
+                     "(start in [3, 7]^2, goal (37, 37), (37, 3) or (3, 37), 40 steps); score = "
+                     "share of steps within 2 pixels of the goal. iLQR: the cost pulls towards the "
+                     "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the "
+                     "shortest route through the training data's moves, then the goal (R = 0.01). "
+                     "Taylor error: the one-step mean map's relative second-order error; A_t "
+                     "spread: A_t's relative spread over the valid states (docs/control.md).\n",
+                     "\n## Every model\n", _markdown_runs(table)]
+        _write_figures(out, table, checkpoints, data)
+        _figure_control(checkpoints, out / "control.png", data, tasks=min(3, args.control_tasks))
+    finally:                                     # a stopped run too: its resumption adds to it
+        record = _run_record(out, argv, started, resuming, machine, seeds=seeds,
+                             steps=args.steps, jobs=args.jobs, train_args=args.train_args,
+                             data_n=args.data_n)
     _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
 
 
@@ -378,15 +413,19 @@ def command_main(args, argv):
     """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
     started, out = time.perf_counter(), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    machine = _machine()                         # before any worker runs
     data = load_planar(args.data_n, cache_dir=args.data_dir)
     rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
     jobs = min(2, os.cpu_count() or 1)
     print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for {args.steps} steps "
-          f"each; progress every 30 s, output in {out}/", flush=True)
-    args.train_args = []
-    table, checkpoints, trained = _compare(rows, [args.seed], args.steps, out, jobs, args)
-    _write_figures(out, table, checkpoints, data)
-    record = _run_record(out, argv, started, trained, len(rows), seeds=[args.seed],
-                         steps=args.steps, jobs=jobs, train_args=[], data_n=args.data_n)
+          f"of {MAIN_BATCH} windows each; progress every 30 s, output in {out}/", flush=True)
+    args.train_args = ["--batch", str(MAIN_BATCH)]
+    resuming = _resuming(_folders(rows, [args.seed], out))
+    try:
+        table, checkpoints = _compare(rows, [args.seed], args.steps, out, jobs, args)
+        _write_figures(out, table, checkpoints, data)
+    finally:                                     # a stopped run too: its resumption adds to it
+        record = _run_record(out, argv, started, resuming, machine, seeds=[args.seed],
+                             steps=args.steps, jobs=jobs, train_args=args.train_args, data_n=args.data_n)
     _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
             [_markdown_table(table)], table, checkpoints, data, record)

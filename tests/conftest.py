@@ -4,9 +4,20 @@
 from a seed fixed by the test itself, on every run and machine, and no example database is
 read or written. "explore": fresh random examples on each run, to look for new failures:
 `python -m pytest --hypothesis-profile=explore`. Either way, each test bounds its own cost
-with settings(max_examples=..., deadline=None)."""
+with settings(max_examples=..., deadline=None).
 
-from hypothesis import settings
+One BLAS thread per process, as the multi-model runs use: at the tests' small sizes a second
+OpenBLAS thread costs more than it brings (ms-E2C(7), batch 32: 0.05 s a step with one
+thread, 0.18 s with two, on 2 cores; docs/speed.md). Set before NumPy is first imported;
+a value the caller set is kept. The notebook's kernel and the command-line subprocesses
+inherit it."""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from hypothesis import settings  # noqa: E402  (after the thread count is set)
 
 settings.register_profile("reproducible", derandomize=True, database=None, deadline=None)
 settings.register_profile("explore", derandomize=False, deadline=None)

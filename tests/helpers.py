@@ -6,8 +6,9 @@ import mse2c
 
 
 def small_config(**overrides):
-    """A model small enough that every parameter entry can be finite-differenced:
-    4x4 images, two stride-2 layers in the conv encoder and deconv decoder."""
+    """A model small enough for many loss calls (a few hundred parameters, a few
+    milliseconds a call): 4x4 images, two stride-2 layers in the conv encoder and deconv
+    decoder."""
     settings = dict(z_dim=2, u_dim=2, x_dim=16, encoder_hidden=(5,), decoder_hidden=(5,),
                     transition_hidden=(4,), conv_channels=(2, 3), deconv_channels=(3, 2),
                     sigma_w=0.3, dtype="float64")

@@ -1,192 +1,403 @@
-"""The command line, run as a user runs it: subprocesses of `python mse2c.py`."""
+"""The command line (lab/cli.py): its options, its exit statuses, each command on tiny
+inputs, and one end-to-end `table1` that resumes. Most commands run in-process through
+`lab.cli.main`; `python mse2c.py` itself runs as a subprocess where the hand-over from
+mse2c.py is what is checked."""
 
-import io
+import ast
+import dataclasses
 import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import control
 import mse2c
-from lab import runs
+import planar
+from lab import bench, cli, figures, runs
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def cli(*args, cwd=None, timeout=600):
+def cli_process(*args, cwd=None, timeout=120):
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     return subprocess.run([sys.executable, str(ROOT / "mse2c.py"), *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
+def run(capsys, *args):
+    """`python mse2c.py args`, in-process -> (exit status, stdout, stderr)."""
+    try:
+        cli.main(list(args))
+        code = 0
+    except SystemExit as stop:
+        code = stop.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    """Every test in a folder of its own: no default path (data/, runs/, results/) of the
+    repository is ever written."""
+    monkeypatch.chdir(tmp_path)
+
+
+# --- the options and the exit statuses -------------------------------------------------
+
 @pytest.mark.parametrize("command", [[], ["train"], ["evaluate"], ["control"], ["table1"],
                                      ["main"], ["bench"]])
-def test_help_explains_every_option(command):
-    result = cli(*command, "--help")
-    assert result.returncode == 0 and result.stderr == ""
-    assert "usage: python mse2c.py" in result.stdout
+def test_help_explains_every_option(command, capsys):
+    code, out, err = run(capsys, *command, "--help")
+    assert code == 0 and err == ""
+    assert out.startswith("usage: python mse2c.py")
+    if command == []:
+        assert "Exit status: 0 done; 2 the command is wrong" in " ".join(out.split())
     if command == ["train"]:
         for option in ("--K", "--transition", "--decoder", "--stability", "--steps", "--seed",
                        "--lr", "--out", "--resume", "--lambda-consistency", "--reference"):
-            assert option in result.stdout
+            assert option in out
+    if command == ["table1"]:
+        assert "--lr 3e-4, are passed on to every model's train" in " ".join(out.split())
 
 
-@pytest.mark.parametrize("args, message", [
-    (["train", "--K", "0"], "argument --K: expected a positive integer, got 0"),
-    (["train", "--transition", "linear"], "argument --transition: invalid choice: 'linear'"),
-    (["train", "--steps", "ten"], "argument --steps: invalid _positive_int value: 'ten'"),
-    (["train", "--lr", "-1", "--steps", "1", "--data-n", "8"], "lr: expected a positive finite float"),
-    (["train", "--sigma-w", "0", "--steps", "1", "--data-n", "8"], "sigma_w: expected a positive"),
-    (["train", "--bogus"], "unrecognized arguments: --bogus"),
-    (["evaluate", "no/such/file.npz"], "no/such/file.npz: no such checkpoint"),
-    (["control", "no/such/file.npz"], "no/such/file.npz: no such checkpoint"),
-    (["control", "x.npz", "--tasks", "0"], "argument --tasks: expected a positive integer"),
-    (["frobnicate"], "invalid choice: 'frobnicate'"),
-])
-def test_bad_options_give_one_line_and_a_non_zero_exit(args, message, tmp_path):
-    result = cli(*args, "--data-dir", str(tmp_path / "data"), cwd=tmp_path) \
-        if args[0] in ("train", "evaluate") else cli(*args, cwd=tmp_path)
-    assert result.returncode != 0
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("mse2c: error:"), result.stderr
-    assert message in lines[0]
-    assert "Traceback" not in result.stderr
+def test_the_documented_exit_statuses_agree_with_main():
+    """main's docstring, the --help epilog and the module header say the same: 2 for a
+    wrong command, found before any work; 1 for work that failed."""
+    doc = " ".join(cli.main.__doc__.split())
+    assert "2 when the command is wrong, found before any work" in doc
+    assert "1 when the work failed" in doc
+    assert cli.EXIT_STATUS.startswith("Exit status: 0 done; 2 the command is wrong")
+    assert "1 the work failed" in cli.EXIT_STATUS
+    assert "2 the command is wrong (found before any work); 1 the work failed" in " ".join(
+        cli.__doc__.split())
 
 
-def test_evaluate_of_a_damaged_file_is_one_line(tmp_path):
+def damaged(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"PK\x03\x04 not really a zip")
-    result = cli("evaluate", str(bad), cwd=tmp_path)
-    assert result.returncode == 1
-    assert result.stderr.startswith(f"mse2c: error: {bad}: not a readable mse2c checkpoint")
-    assert len(result.stderr.strip().splitlines()) == 1
+    return str(bad)
 
 
-@pytest.mark.slow
-def test_tiny_train_then_evaluate_then_resume(tmp_path):
+def a_file(tmp_path):
+    (tmp_path / "a-file").write_text("")
+    return str(tmp_path / "a-file" / "out")
+
+
+TINY = ["--steps", "1", "--data-n", "8", "--data-dir", "cache"]
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["train", "--K", "0"], 2, "argument --K: expected a positive integer, got 0"),
+    (["train", "--transition", "linear"], 2, "argument --transition: invalid choice: 'linear'"),
+    (["train", "--steps", "ten"], 2, "argument --steps: invalid _positive_int value: 'ten'"),
+    (["train", "--lr", "-1", *TINY], 2, "lr: expected a positive finite float, got -1.0"),
+    (["train", "--sigma-w", "0", *TINY], 2, "sigma_w: expected a positive finite float"),
+    (["train", "--bogus"], 2, "unrecognized arguments: --bogus"),
+    (["train", "--ste", "3"], 2, "unrecognized arguments: --ste 3"),        # no abbreviations
+    (["frobnicate"], 2, "invalid choice: 'frobnicate'"),
+    (["control", "x.npz", "--tasks", "0"], 2, "argument --tasks: expected a positive integer"),
+    (["table1", "--lrr", "3", *TINY[2:]], 2, "unrecognized arguments: --lrr 3 (neither table1's"),
+    (["table1", "--seed", "3"], 2, "argument --seed: table1 sets it for each model itself"),
+    (["table1", "--K", "3"], 2, "argument --K: table1 sets it for each model itself"),
+    (["table1", "--lr", "0"], 2, "lr: expected a positive finite float, got 0.0"),
+    (["evaluate", "no/such/file.npz"], 1, "no/such/file.npz: no such checkpoint"),
+    (["control", "no/such/file.npz"], 1, "no/such/file.npz: no such checkpoint"),
+    (["evaluate", damaged], 1, "bad.npz: not a readable mse2c checkpoint"),
+    (["train", "--K", "20", *TINY], 1, "data: expected trajectories x (N, T+1, D) with T >= K = 20"),
+    (["train", "--out", a_file, "--quiet", *TINY], 1, "Not a directory"),
+])
+def test_an_error_is_one_line_on_stderr_with_the_documented_exit_status(args, code, message,
+                                                                         tmp_path, capsys):
+    args = [a(tmp_path) if callable(a) else a for a in args]
+    status, _, err = run(capsys, *args)
+    assert status == code
+    assert err.endswith("\n") and err.count("\n") == 1, err
+    assert err.startswith("mse2c: error: ") and message in err
+    if code == 2:                                          # found before any work
+        assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_table1_refuses_an_unknown_option_before_any_work(tmp_path, capsys, monkeypatch):
+    """Not after making the data and starting every worker, each to fail on it."""
+    def no_data(*args, **kwargs):
+        raise AssertionError("the data were made")
+
+    monkeypatch.setattr(runs, "load_planar", no_data)
+    status, out, err = run(capsys, "table1", "--lrr", "3", "--out", "t1")
+    assert (status, out) == (2, "")
+    assert err == ("mse2c: error: unrecognized arguments: --lrr 3 (neither table1's options "
+                   "nor train's)\n")
+    assert not (tmp_path / "t1").exists()
+
+
+def test_table1_passes_train_options_on_to_every_model(capsys):
+    parser = cli._build_parser()
+    args, rest = parser.parse_known_args(["table1", "--lr", "3e-4", "--reference", "--dtype",
+                                          "float64"])
+    assert cli._passed_on(parser.commands["train"], rest) == ["--lr", "3e-4", "--reference", "--dtype",
+                                                       "float64"]
+
+
+def test_python_mse2c_py_hands_over_to_the_laboratory():
+    """As a user runs it: the exit status and the one line of an error come through."""
+    result = cli_process("train", "--bogus")
+    assert (result.returncode, result.stdout) == (2, "")
+    assert result.stderr == "mse2c: error: unrecognized arguments: --bogus\n"
+
+
+def test_imports_run_one_way_and_nothing_runs_at_import():
+    """planar <- mse2c <- control <- lab: no module imports one to its right at its top
+    level (mse2c hands over to lab.cli only in its __main__ block), and importing the
+    laboratory prints nothing and draws in no matplotlib."""
+    order = ["planar", "mse2c", "control", "lab"]
+    files = {"planar": ["planar.py"], "mse2c": ["mse2c.py"], "control": ["control.py"],
+             "lab": sorted(str(p.relative_to(ROOT)) for p in (ROOT / "lab").glob("*.py"))}
+    for module, paths in files.items():
+        later = set(order[order.index(module) + 1:])
+        for path in paths:
+            tree = ast.parse((ROOT / path).read_text())
+            top = [node for node in tree.body if isinstance(node, (ast.Import, ast.ImportFrom))]
+            names = {alias.name.split(".")[0] for node in top if isinstance(node, ast.Import)
+                     for alias in node.names}
+            names |= {node.module.split(".")[0] for node in top
+                      if isinstance(node, ast.ImportFrom) and node.module}
+            assert not names & later, (path, names & later)
+    result = subprocess.run([sys.executable, "-c", "import sys, lab.cli, lab.runs, lab.figures, "
+                             "lab.bench, control; print(sorted(m for m in sys.modules "
+                             "if m.startswith('matplotlib')))"], cwd=ROOT, capture_output=True,
+                            text=True, timeout=60)
+    assert (result.returncode, result.stdout, result.stderr) == (0, "[]\n", "")
+
+
+def test_train_k_1_gets_e2cs_consistency_weight_and_global_e2c_its_own():
+    parser = cli._build_parser()
+    e2c = cli._config_from_args(parser.parse_args(["train", "--K", "1"]))
+    assert e2c.lambda_consistency == mse2c.LAMBDA_CONSISTENCY_K1 == 40.0
+    (name, overrides), = [row for row in runs.TABLE1_ROWS if row[0] == "Global E2C"]
+    argv = runs._train_argv(overrides, 0, 5, "out")
+    assert cli._config_from_args(parser.parse_args(argv)).lambda_consistency == 100.0
+
+
+# --- each command on tiny inputs --------------------------------------------------------
+
+def test_train_evaluate_and_resume(tmp_path, capsys):
     """train writes a checkpoint, metrics and the command; evaluate reproduces the metrics
     exactly; --resume of a finished run retrains nothing."""
-    data = tmp_path / "data"
     args = ["train", "--K", "2", "--steps", "12", "--seed", "1", "--data-n", "40",
-            "--data-dir", str(data), "--out", str(tmp_path / "run")]
-    result = cli(*args, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    assert "step     12/12" in result.stdout and "state loss" in result.stdout
-    run = tmp_path / "run"
-    metrics = json.loads((run / "metrics.json").read_text())
-    assert (run / "command.txt").read_text().strip() == "python mse2c.py " + " ".join(args)
-    assert metrics["steps"] == 12 and metrics["diverged"] is None
+            "--data-dir", "cache", "--out", "run"]
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "")
+    assert "step     12/12" in out and "state loss" in out
+    run_dir = tmp_path / "run"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert (run_dir / "command.txt").read_text() == "python mse2c.py " + " ".join(args) + "\n"
+    assert metrics["steps"] == 12 and metrics["diverged"] is None and metrics["seconds"] > 0
     assert len(metrics["jstep_held"]["mean"]) == 10
-    ckpt = mse2c.load(run / "checkpoint.npz")
-    assert ckpt.cfg.K == 2 and ckpt.state.step == 12 and ckpt.info["seed"] == 1
-    assert ckpt.cfg.lambda_consistency == 8.0
+    ckpt = mse2c.load(run_dir / "checkpoint.npz")
+    assert ckpt.cfg.K == 2 and ckpt.state.step == 12 and ckpt.cfg.lambda_consistency == 8.0
+    assert {k: ckpt.info[k] for k in ("seed", "data_n", "data_seed", "cores")} == {
+        "seed": 1, "data_n": 40, "data_seed": 0, "cores": os.cpu_count()}
+    data = runs.load_planar(40, cache_dir="cache")
+    recomputed = json.loads(json.dumps(runs._model_metrics(ckpt, data)))
+    assert recomputed == {k: v for k, v in metrics.items() if k != "seconds"}
 
-    evaluated = cli("evaluate", str(run / "checkpoint.npz"), "--json", "--data-dir", str(data))
-    assert evaluated.returncode == 0, evaluated.stderr
-    again = json.loads(evaluated.stdout)
-    for key in ("state_loss", "next_state_loss", "jstep_held", "jstep_reevaluated",
-                "unfolded", "affine_r2"):
-        assert again[key] == metrics[key]
+    status, out, err = run(capsys, "evaluate", str(run_dir / "checkpoint.npz"), "--json",
+                           "--data-dir", "cache")
+    assert (status, err) == (0, "")
+    again = json.loads(out)
+    assert again == recomputed
 
-    figure = tmp_path / "control.png"
-    controlled = cli("control", str(run / "checkpoint.npz"), "--tasks", "1", "--json",
-                     "--figure", str(figure), "--data-dir", str(data))
-    assert controlled.returncode == 0, controlled.stderr
-    report = json.loads(controlled.stdout)
-    assert set(report) == {"model", "roadmap", "oracle", "tasks", "curvature"}
+    before = (run_dir / "checkpoint.npz").read_bytes()
+    status, out, err = run(capsys, *args, "--resume")
+    assert (status, err) == (0, "")
+    assert out.splitlines()[0] == f"resuming {Path('run') / 'checkpoint.npz'} at step 12 of 12"
+    assert "step " not in out.replace("at step", "")                  # nothing retrained
+    assert (run_dir / "checkpoint.npz").read_bytes() == before
+
+
+def saved_exact_model(path, info=None):
+    """exact_planar_model as a checkpoint of a finished run of 0 steps."""
+    params, cfg = control.exact_planar_model()
+    state = mse2c.new_state(cfg, np.random.default_rng(0))
+    state.params = params
+    mse2c.save(path, cfg, state, info=info)
+    return params, cfg
+
+
+def test_resuming_a_checkpoint_that_does_not_record_its_data_uses_the_default_and_says_so(
+        tmp_path, capsys, monkeypatch):
+    """A checkpoint written by mse2c.save without info (in a notebook, say) names no data
+    set: `train --resume` takes the default one, says so, and does not stop on it."""
+    monkeypatch.setattr(planar, "DATA_N", 40)               # the default, small for the test
+    saved_exact_model(tmp_path / "run" / "checkpoint.npz")
+    before = (tmp_path / "run" / "checkpoint.npz").read_bytes()
+    status, out, err = run(capsys, "train", "--resume", "--out", "run", "--data-dir", "cache")
+    assert (status, err) == (0, "")
+    assert out.splitlines()[0] == (f"{Path('run') / 'checkpoint.npz'} does not record its data "
+                                   "set: using the default one, --data-n 40 --data-seed 0")
+    assert (tmp_path / "run" / "checkpoint.npz").read_bytes() == before   # 0 of 0 steps
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    expected = runs._model_metrics(mse2c.load(tmp_path / "run" / "checkpoint.npz"),
+                                   runs.load_planar(40, 0, "cache"))
+    assert metrics["state_loss"] == expected["state_loss"]
+    assert metrics["unfolded"] == 1.0 and metrics["affine_r2"] == pytest.approx(1.0)
+    assert (tmp_path / "run" / "command.txt").read_text() == \
+        "python mse2c.py train --resume --out run --data-dir cache\n"
+
+
+def test_control_of_the_exact_model_on_a_task_whose_answer_is_known(tmp_path, capsys):
+    """Task seed 1 goes from (5, 5) to (3, 37), straight down through the gap at the left
+    edge: with a perfect model iLQR gets there within 3 steps of the oracle, whose score is
+    (steps + 1 - m) / steps for the m moves into the goal's disc; the roadmap's route of
+    observed moves gets there too, later. The exact model is linear: curvature 0."""
+    saved_exact_model(tmp_path / "exact.npz", info={"data_n": 400, "data_seed": 0})
+    status, out, err = run(capsys, "control", str(tmp_path / "exact.npz"), "--tasks", "1",
+                           "--seed", "1", "--json", "--data-dir", "cache")
+    assert (status, err) == (0, "")
+    report = json.loads(out)
+    assert report["tasks"] == {"starts": [[5, 5]], "goals": [[3, 37]]}
+    settings = control.ControlSettings()
+    disc = [p for p in planar.valid_positions() if np.hypot(*(p - (3, 37))) <= 2]
+    m = min(len(planar.shortest_path(np.array([5, 5]), p)) - 1 for p in disc)
+    assert report["oracle"] == {"score": (settings.steps + 1 - m) / settings.steps,
+                                "final_distance": 0.0, "ends_in_goal": 1.0}
     for planner in ("model", "roadmap"):
-        assert 0 <= report[planner]["score"] <= 1
-    assert report["oracle"]["ends_in_goal"] == 1.0
-    assert figure.stat().st_size > 10_000
-
-    before = (run / "checkpoint.npz").read_bytes()
-    resumed = cli(*args, "--resume", cwd=tmp_path)
-    assert resumed.returncode == 0 and "resuming" in resumed.stdout
-    assert "step " not in resumed.stdout.replace("at step", "")       # nothing retrained
-    assert (run / "checkpoint.npz").read_bytes() == before
+        assert report[planner]["ends_in_goal"] == 1.0
+        assert report[planner]["final_distance"] <= settings.goal_radius
+    oracle = report["oracle"]["score"]
+    assert oracle - 3 / settings.steps <= report["model"]["score"] <= oracle
+    assert 0.5 * oracle <= report["roadmap"]["score"] <= oracle      # round the observed moves
+    assert report["curvature"]["taylor_error"] < 1e-20 and report["curvature"]["A_spread"] == 0.0
 
 
-@pytest.mark.slow
-def test_tiny_table1_runs_every_row_and_is_resumable(tmp_path):
-    """All eight models (six rows and the two ablation rows) for one seed, three steps
-    each; the table, the figures and the run record are written; a second run loads
-    every model instead of training it."""
-    out = tmp_path / "t1"
-    args = ["table1", "--seeds", "1", "--steps", "3", "--out", str(out),
-            "--data-dir", str(tmp_path / "data"), "--data-n", "60", "--control-tasks", "1"]
-    result = cli(*args, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr + result.stdout
-    table = (out / "table1.md").read_text()
-    for name, _ in runs.TABLE1_ROWS + runs.ABLATION_ROWS:
-        assert f"| {name} |" in table or f"| {name} (" in table
-    assert "7.3 ± 1.7" in table                                   # the paper's ms-E2C(3)
-    assert "| oracle (shortest path on the true grid) |" in table
-    assert "| exact model, made by hand (`exact_planar_model`) |" in table
-    for figure in ("latent_maps.png", "curves.png", "jstep.png", "predictions.png", "control.png"):
-        assert (out / figure).stat().st_size > 10_000
-    record = json.loads((out / "run.json").read_text())
+# --- table1, end to end ------------------------------------------------------------------
+
+TWO_ROWS = (("E2C", dict(K=1, stability="none")), ("ms-E2C(3)", dict(K=3)))
+
+
+def short_episodes(monkeypatch, steps=4):
+    """Control episodes of `steps` steps and one iLQR iteration in the laboratory (the
+    protocol's 40 steps are tested in test_control.py): the wiring is the same, at a tenth
+    of the cost."""
+    real = control.control_report
+
+    def short(params, cfg, n_tasks=10, seed=0, settings=None, keep=0, roadmap=None):
+        if settings is None:
+            settings = control.ControlSettings() if roadmap is None else control.ROADMAP_SETTINGS
+        settings = dataclasses.replace(settings, steps=steps, iterations=1)
+        return real(params, cfg, n_tasks, seed, settings, keep, roadmap)
+
+    for module in (runs, figures):
+        monkeypatch.setattr(module, "control_report", short)
+
+
+def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_training(
+        tmp_path, capsys, monkeypatch):
+    """Two rows x two seeds, three steps each, two at a time, short control episodes. A
+    second invocation loads every model, reuses every analysis, makes the figures again
+    (not drawn: the first invocation's are checked) and adds its time to the record."""
+    monkeypatch.setattr(runs, "TABLE1_ROWS", TWO_ROWS)
+    short_episodes(monkeypatch)
+    args = ["table1", "--no-ablation", "--seeds", "2", "--steps", "3", "--jobs", "2",
+            "--out", "t1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1"]
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "")
+    out_dir = tmp_path / "t1"
+    folders = {"e2c-seed0", "e2c-seed1", "ms-e2c-3-seed0", "ms-e2c-3-seed1"}
+    assert {p.name for p in out_dir.iterdir() if p.is_dir()} == folders
+    data = runs.load_planar(40, cache_dir="cache")
+    for folder in folders:
+        ckpt = mse2c.load(out_dir / folder / "checkpoint.npz")
+        assert ckpt.state.step == ckpt.steps == 3 and ckpt.info["seed"] == int(folder[-1])
+        assert ckpt.cfg.K == (1 if folder.startswith("e2c") else 3)
+        metrics = json.loads((out_dir / folder / "metrics.json").read_text())
+        assert metrics["state_loss"] == runs._model_metrics(ckpt, data)["state_loss"]
+    table = runs._aggregate(TWO_ROWS, runs._folders(TWO_ROWS, [0, 1], out_dir))
+    text = (out_dir / "table1.md").read_text()
+    assert text.startswith("# Table 1, reproduced\n\n" + runs._markdown_table(table))
+    assert "| exact model (`exact_planar_model`) |" in text
+    assert "\n| E2C | 1 | " in text and "## Stability ablation" not in text
+    record = json.loads((out_dir / "run.json").read_text())
+    assert set(record) == {"command", "seeds", "steps", "jobs", "train_args", "data", "cores",
+                           "speed", "wall_seconds"}
     assert record["command"] == "python mse2c.py " + " ".join(args)
-    assert record["cores"] == os.cpu_count() and record["wall_seconds"] > 0
-    folders = sorted(p.name for p in out.iterdir() if p.is_dir())
-    assert folders == sorted(f"{runs._slug(n)}-seed0" for n, _ in
-                             runs.TABLE1_ROWS + runs.ABLATION_ROWS)
-    # E2C's checkpoint lost: the second run trains it again. Its cached analysis (control,
-    # curvature) claims another model: it is made again, not reused.
-    stale = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
-    stale["control"]["score"], stale["of"]["model"] = 123.0, "0" * 16
-    (out / "e2c-seed0" / "analysis.json").write_text(json.dumps(stale))
-    # Global E2C's analysis was made before the roadmap: made again, the model kept.
-    older = json.loads((out / "global-e2c-seed0" / "analysis.json").read_text())
-    del older["roadmap"]
-    (out / "global-e2c-seed0" / "analysis.json").write_text(json.dumps(older))
-    (out / "e2c-seed0" / "checkpoint.npz").unlink()
-    kept = [f for f in folders if f != "e2c-seed0"]
-    stamps = {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in kept}
-    again = cli(*args, cwd=tmp_path)
-    assert again.returncode == 0, again.stderr
-    assert {f: (out / f / "checkpoint.npz").stat().st_mtime_ns for f in kept} == stamps
-    assert (out / "e2c-seed0" / "checkpoint.npz").exists()
-    analysis = json.loads((out / "e2c-seed0" / "analysis.json").read_text())
-    assert 0 <= analysis["control"]["score"] <= 1
-    retrained = mse2c.load(out / "e2c-seed0" / "checkpoint.npz")
-    assert retrained.cfg.K == 1 and retrained.cfg.lambda_consistency == 40.0   # by default
-    assert mse2c.load(out / "global-e2c-seed0" / "checkpoint.npz").cfg.lambda_consistency == 100.0
-    assert analysis["of"] == {"model": runs._fingerprint(retrained.state.params), "tasks": 1}
-    assert 0 <= analysis["roadmap"]["score"] <= 1
-    remade = json.loads((out / "global-e2c-seed0" / "analysis.json").read_text())
-    assert remade["of"] == older["of"] and 0 <= remade["roadmap"]["score"] <= 1
-    assert json.loads((out / "table1.json").read_text())["E2C"]["runs"] == 1
-    invocations = json.loads((out / "run.json").read_text())["invocations"]
-    assert [i["models_trained"] for i in invocations] == [len(folders), 1]
+    assert (record["seeds"], record["steps"], record["jobs"], record["train_args"]) == ([0, 1], 3, 2, [])
+    assert record["data"] == {"n": 40, "T": planar.DATA_T, "seed": planar.DATA_SEED}
+    assert record["cores"] == os.cpu_count() and record["speed"]["of"] == bench.SPEED_PROBE
+    assert record["speed"]["loss_and_grads_ms"] > 0 and record["wall_seconds"] > 0
+    assert text.endswith(runs._protocol_note(record))
+    assert json.loads((out_dir / "table1.json").read_text()) == json.loads(json.dumps(table))
+    for figure in ("latent_maps.png", "curves.png", "jstep.png", "predictions.png", "control.png"):
+        assert (out_dir / figure).read_bytes().startswith(b"\x89PNG")
+
+    kept = {p: p.read_bytes() for f in folders for p in (out_dir / f / "checkpoint.npz",
+                                                          out_dir / f / "analysis.json")}
+    logs = {f: (out_dir / f / "train.log").stat().st_size for f in folders}
+    drawn = []                                   # the figures again, but not drawn twice
+    monkeypatch.setattr(runs, "_write_figures", lambda out, *rest: drawn.append("figures"))
+    monkeypatch.setattr(runs, "_figure_control", lambda checkpoints, path, *rest, **kw:
+                        drawn.append(path.name))
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "") and drawn == ["figures", "control.png"]
+    assert {p: p.read_bytes() for p in kept} == kept                    # nothing trained again
+    for folder in folders:
+        with open(out_dir / folder / "train.log") as log:
+            log.seek(logs[folder])
+            lines = log.read().splitlines()
+        assert lines[0] == f"resuming {Path('t1') / folder / 'checkpoint.npz'} at step 3 of 3"
+        assert not [line for line in lines if line.startswith("step ")]
+    again = json.loads((out_dir / "run.json").read_text())
+    assert again["wall_seconds"] > record["wall_seconds"]
+    assert (out_dir / "table1.md").read_text().startswith(text[:text.index("## Control")])
 
 
-def test_run_record_adds_up_resumed_invocations_and_restarts_when_all_models_are_new(tmp_path):
-    """A resumed run (some models loaded) adds an invocation; one that trained every model
-    made the models of the earlier ones obsolete, so the record starts again."""
-    def record(trained, seconds):
-        return runs._run_record(tmp_path, ["table1"], time.perf_counter() - seconds, trained,
-                                 2, seeds=[0], steps=5, jobs=1, train_args=[], data_n=40)
+def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, capsys, monkeypatch):
+    """A model whose training fails (K = 50 > the data's 10 steps: only `train` finds it)
+    stops table1 with exit 1 and one line naming the model and its log; the other worker,
+    with 100000 steps to go, is killed. The run's record is written: a resumed run adds to
+    its wall time."""
+    monkeypatch.setattr(runs, "TABLE1_ROWS", (("E2C", dict(K=1, stability="none")),
+                                              ("broken", dict(K=50))))
+    status, out, err = run(capsys, "table1", "--no-ablation", "--seeds", "1", "--steps",
+                           "100000", "--jobs", "2", "--out", "t1", "--data-dir", "cache",
+                           "--data-n", "40")
+    log = Path("t1") / "broken-seed0" / "train.log"
+    assert status == 1
+    assert err == ("mse2c: error: training broken, seed 0 failed (exit status 1): mse2c: error: "
+                   "data: expected trajectories x (N, T+1, D) with T >= K = 50, got x of shape "
+                   f"(30, 11, 1600); its log: {log}\n")
+    assert not (tmp_path / "t1" / "e2c-seed0" / "metrics.json").exists()
+    record = json.loads((tmp_path / "t1" / "run.json").read_text())     # for its resumption
+    assert record["wall_seconds"] > 0 and record["steps"] == 100000
+    folder = str(tmp_path / "t1" / "e2c-seed0")
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            command = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        assert "t1/e2c-seed0" not in command and folder not in command, command
 
-    assert [i["models_trained"] for i in record(2, 100)["invocations"]] == [2]
-    resumed = record(1, 50)
-    assert [i["models_trained"] for i in resumed["invocations"]] == [2, 1]
-    assert resumed["wall_seconds"] == pytest.approx(150, abs=1)
-    again = record(2, 80)
-    assert [i["models_trained"] for i in again["invocations"]] == [2]
-    assert again["wall_seconds"] == pytest.approx(80, abs=1)
-    assert json.loads((tmp_path / "run.json").read_text()) == again
 
-
-def test_progress_shows_only_this_run_of_a_log_that_holds_an_earlier_one(tmp_path):
-    """A model folder committed with its train.log (results/main on a fresh clone) gets the
-    new run's lines appended; the progress must not show the old run's last line as news."""
-    (tmp_path / "train.log").write_text("step 8000/8000 of an earlier run\n")
-    stream = io.StringIO()
-    runs._run_parallel([("model", tmp_path, ["train", "--help"])], jobs=1, stream=stream)
-    shown = stream.getvalue()
-    assert "model: done" in shown and "earlier run" not in shown
-    assert "usage:" in (tmp_path / "train.log").read_text()     # the run did write to it
+def test_the_main_job_reports_its_two_models_and_its_record(tmp_path, capsys, monkeypatch):
+    """E2C and ms-E2C(5), 3 steps each on tiny data (figures not drawn: see test_figures):
+    metrics.md holds their table and the note of run.json."""
+    drawn = []
+    monkeypatch.setattr(runs, "_write_figures", lambda out, *rest: drawn.append(out))
+    args = ["main", "--steps", "3", "--data-n", "40", "--data-dir", "cache", "--out", "m"]
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "") and drawn == [Path("m")]
+    rows = (("E2C", {}), ("ms-E2C(5)", {}))
+    table = runs._aggregate(rows, runs._folders(rows, [0], tmp_path / "m"))
+    ckpt = mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz")
+    assert (ckpt.cfg.K, ckpt.settings.batch) == (5, runs.MAIN_BATCH)
+    record = json.loads((tmp_path / "m" / "run.json").read_text())
+    assert record["command"] == "python mse2c.py " + " ".join(args)
+    assert (record["seeds"], record["steps"]) == ([0], 3)
+    assert record["train_args"] == ["--batch", str(runs.MAIN_BATCH)]
+    assert (tmp_path / "m" / "metrics.md").read_text() == (
+        "# The main job: E2C and ms-E2C(5) on Planar\n\n" + runs._markdown_table(table) + "\n"
+        + runs._protocol_note(record))

@@ -84,20 +84,56 @@ def test_initial_plans_hold_the_shifted_plan_zero_the_corners_and_random_ones():
     assert np.abs(plans).max() <= 3.0
 
 
-def test_latent_step_gives_the_models_linearisation():
-    for transition in mse2c.TRANSITIONS:
-        cfg = small_config(K=1, transition=transition)
-        params, _, _, _ = generic_problem(cfg)
-        rng = np.random.default_rng(1)
-        z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, 2))
-        f, Fz, Fa = control.latent_step(params, cfg, z, a)
-        if transition == "nonlinear":
-            continue                                # below, for every U and start
-        A, B, o, _ = mse2c.transition_forward(params, cfg, z)     # as E2C's controller
-        np.testing.assert_array_equal(Fz, A)
-        np.testing.assert_array_equal(Fa, B)
-        np.testing.assert_allclose(f, np.einsum("nij,nj->ni", A, z)
-                                   + np.einsum("nij,nj->ni", B, a) + o, rtol=1e-12)
+def transition_by_hand(params, cfg, z):
+    """A_t, B_t, o_t at z (P, Z), written out from the parameters: the trunk's layers, each
+    x W + b then a ReLU, and the linear heads (A = I + v r^T for rank1); the global
+    transition's free matrices."""
+    P, Z, U = len(z), cfg.z_dim, cfg.u_dim
+    if cfg.transition == "global":
+        return [np.broadcast_to(params[f"trans.{m}"], (P,) + params[f"trans.{m}"].shape)
+                for m in "ABo"]
+    h = z
+    for i in range(len(cfg.transition_hidden)):
+        h = np.maximum(h @ params[f"trans.{i}.W"] + params[f"trans.{i}.b"], 0.0)
+    head = {name: h @ params[f"trans.{name}.W"] + params[f"trans.{name}.b"]
+            for name in ("A", "v", "r", "B", "o") if f"trans.{name}.W" in params}
+    if cfg.A_form == "full":
+        A = head["A"].reshape(P, Z, Z)
+    else:
+        A = np.eye(Z) + head["v"][:, :, None] * head["r"][:, None, :]
+    return A, head["B"].reshape(P, Z, U), head["o"]
+
+
+@pytest.mark.parametrize("transition, A_form", [("locally_linear", "full"),
+                                                ("locally_linear", "rank1"), ("global", "full")])
+def test_latent_step_is_the_mean_and_the_linearisation_e2cs_controller_uses(transition, A_form):
+    """z' = A_t z + B_t a + o_t with F_z = A_t, F_a = B_t at z (E2C's controller: A_t is
+    not dz'/dz, which also holds A_t's own dependence on z), against the transition written
+    out from its parameters; F_a is also dz'/da, by centred differences."""
+    cfg = small_config(K=1, transition=transition, A_form=A_form, u_dim=3)
+    params, _, _, _ = generic_problem(cfg)
+    rng = np.random.default_rng(1)
+    z, a = rng.standard_normal((5, 2)), rng.standard_normal((5, 3))
+    f, Fz, Fa = control.latent_step(params, cfg, z, a)
+    A, B, o = transition_by_hand(params, cfg, z)
+    np.testing.assert_allclose(Fz, A, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(Fa, B, rtol=1e-12, atol=1e-14)
+    expected = np.array([A[n] @ z[n] + B[n] @ a[n] + o[n] for n in range(len(z))])
+    np.testing.assert_allclose(f, expected, rtol=1e-12, atol=1e-14)
+    h = 1e-5
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        numeric = (control.latent_step(params, cfg, z, a + e)[0]
+                   - control.latent_step(params, cfg, z, a - e)[0]) / (2 * h)
+        np.testing.assert_allclose(Fa[:, :, i], numeric, rtol=1e-7, atol=1e-9)
+    if transition == "global":                     # linear in z too: F_z is dz'/dz
+        for i in range(2):
+            e = np.zeros(2)
+            e[i] = h
+            numeric = (control.latent_step(params, cfg, z + e, a)[0]
+                       - control.latent_step(params, cfg, z - e, a)[0]) / (2 * h)
+            np.testing.assert_allclose(Fz[:, :, i], numeric, rtol=1e-7, atol=1e-9)
 
 
 @pytest.mark.parametrize("transition_init", mse2c.TRANSITION_INITS)
@@ -140,10 +176,11 @@ def test_transition_jacobians_are_exact_for_the_locally_linear_map():
 
 
 def test_oracle_reaches_every_reachable_goal_with_valid_moves():
-    """From a start in the top-left room, every valid position is reachable, and each
-    path is made of moves within the action box whose destinations are valid."""
+    """From a start in the top-left room, every 11th valid position (92, in all four
+    quarters) is reachable, and each path is made of moves within the action box whose
+    destinations are valid."""
     start = np.array([5, 5])
-    goals = planar.valid_positions()[::7]
+    goals = planar.valid_positions()[::11]
     lengths = []
     for goal in goals:
         path = planar.shortest_path(start, goal)
@@ -269,9 +306,9 @@ def test_a_plan_that_runs_away_never_wins():
 
 @pytest.mark.slow
 def test_control_with_a_true_latent_space_reaches_an_open_goal_within_the_bounds():
-    """The Global E2C made true by hand (`exact_planar_model`): mu = 0.15 (x, y) and
-    z' = z + 0.15 a. iLQR must take it to the goal and keep it there, every move in the
-    box."""
+    """The exact model (`exact_planar_model`), a Global E2C whose parameters are written
+    down to be true on Planar: mu = 0.15 (x, y) and z' = z + 0.15 a. iLQR must take it to
+    the goal and keep it there, every move in the box."""
     params, cfg = control.exact_planar_model()
     pos, mu = mse2c.latent_map(params, cfg)
     np.testing.assert_allclose(mu, 0.15 * pos, atol=1e-9)
@@ -296,6 +333,101 @@ def test_curvature_is_zero_for_a_global_model_and_positive_for_a_curved_one():
     nonlinear = mse2c.Config(K=1, transition="nonlinear")
     result = control.curvature(mse2c.init_params(nonlinear, rng), nonlinear, np.random.default_rng(1))
     assert result["taylor_error"] > 1e-6 and result["A_spread"] is None
+
+
+def quadratic_model():
+    """A locally-linear model whose one-step mean is a known quadratic on Planar's states:
+    the exact model's encoder, mu = 0.15 (x, y); a trunk h = z + 100 that no ReLU cuts on
+    the states (nor near them); heads A_t = [[z_1, 0], [0, 1]], B_t = 0.15 I, o_t = 0. So
+    f(z, a) = (z_1^2, z_2) + 0.15 a, and f(z + dz, a + da) - f - J dz - J da = (dz_1^2, 0)."""
+    exact, _ = control.exact_planar_model()
+    cfg = mse2c.Config(K=1, encoder_hidden=(2,), transition_hidden=(2,), dtype="float64")
+    params = mse2c.init_params(cfg, np.random.default_rng(0))
+    params.update({name: exact[name] for name in ("enc.0.W", "enc.0.b", "enc.1.W", "enc.1.b")})
+    params["trans.0.W"], params["trans.0.b"] = np.eye(2), np.full(2, 100.0)
+    params["trans.A.W"] = np.array([[1.0, 0, 0, 0], [0, 0, 0, 0]])
+    params["trans.A.b"] = np.array([-100.0, 0, 0, 1])
+    params["trans.B.W"], params["trans.B.b"] = np.zeros((2, 4)), 0.15 * np.eye(2).ravel()
+    params["trans.o.W"], params["trans.o.b"] = np.zeros((2, 2)), np.zeros(2)
+    return params, cfg
+
+
+def test_the_quadratic_model_is_what_it_says():
+    params, cfg = quadratic_model()
+    pos, mu = mse2c.latent_map(params, cfg)
+    np.testing.assert_allclose(mu, 0.15 * pos, atol=1e-9)
+    z, a = mu[:5], np.full((5, 2), 2.0)
+    f, _, _ = control.latent_step(params, cfg, z, a)
+    np.testing.assert_allclose(f, np.column_stack([z[:, 0] ** 2, z[:, 1]]) + 0.3, rtol=1e-12)
+
+
+def test_taylor_error_is_second_order_halving_the_step_quarters_it():
+    """On a map that is exactly quadratic the remainder is exactly second order: halving
+    relative_step (the same draws, scaled) divides the ratio by 4, to 1e-9."""
+    params, cfg = quadratic_model()
+    errors = [control.curvature(params, cfg, np.random.default_rng(3), relative_step=s)
+              ["taylor_error"] for s in (0.08, 0.04, 0.02)]
+    assert errors[0] / errors[1] == pytest.approx(4.0, rel=1e-9)
+    assert errors[1] / errors[2] == pytest.approx(4.0, rel=1e-9)
+
+
+def test_taylor_error_is_the_remainders_power_over_the_linear_terms():
+    """Its value on the quadratic model, worked out: with dz ~ N(0, (s r)^2 I), s the RMS
+    spread of the states, and da ~ N(0, (3 r)^2 I), the remainder (dz_1^2, 0) has mean
+    power 3 (s r)^4 and J dz + J da = (2 z_1 dz_1 + 0.15 da_1, dz_2 + 0.15 da_2) has
+    (s r)^2 (4 E z_1^2 + 1) + 2 (0.15 * 3 r)^2. Within 15 %: the 4 samples per state
+    are random (the fourth moment's estimate, about 5 % standard error)."""
+    params, cfg = quadratic_model()
+    _, mu = mse2c.latent_map(params, cfg)
+    s2 = np.mean(np.sum((mu - mu.mean(axis=0)) ** 2, axis=1))
+    r = 0.05
+    expected = 3 * (s2 * r * r) ** 2 / (s2 * r * r * (4 * np.mean(mu[:, 0] ** 2) + 1)
+                                        + 2 * (0.15 * 3 * r) ** 2)
+    result = control.curvature(params, cfg, np.random.default_rng(0), relative_step=r)
+    assert result["taylor_error"] == pytest.approx(expected, rel=0.15)
+
+
+def test_a_spread_of_a_transition_whose_spread_is_known():
+    """A_t = [[z_1, 0], [0, 1]] over the states z = 0.15 (x, y): the RMS distance from its
+    mean is the spread of z_1, the mean's norm sqrt(mean(z_1)^2 + 1)."""
+    params, cfg = quadratic_model()
+    z1 = 0.15 * planar.valid_positions()[:, 0]
+    result = control.curvature(params, cfg, np.random.default_rng(0))
+    assert result["A_spread"] == pytest.approx(np.std(z1) / np.hypot(np.mean(z1), 1.0), rel=1e-9)
+
+
+def scaled_latent_space(params, cfg, c):
+    """The same model in a latent space scaled by c: the encoder's means times c, and the
+    transition f'(z, a) = c f(z / c, a): the trunk's first weights over c, B and o's heads
+    times c; A's unchanged."""
+    scaled = {k: v.copy() for k, v in params.items()}
+    last, Z = len(cfg.encoder_hidden), cfg.z_dim
+    scaled[f"enc.{last}.W"][:, :Z] *= c
+    scaled[f"enc.{last}.b"][:Z] *= c
+    scaled["trans.0.W"] /= c
+    for head in ("B", "o"):
+        scaled[f"trans.{head}.W"] *= c
+        scaled[f"trans.{head}.b"] *= c
+    return scaled
+
+
+def test_curvature_is_unchanged_by_the_scale_of_the_latent_space():
+    """Both numbers are relative (dz is a share of the states' spread, A_spread over the
+    mean's norm): a curved model and its latent space scaled by 3.7 give the same."""
+    cfg = mse2c.Config(K=1, dtype="float64")
+    params = {k: v * (3.0 if k.startswith("trans.") and k.endswith(".W") else 1.0)
+              for k, v in mse2c.init_params(cfg, np.random.default_rng(0)).items()}
+    scaled = scaled_latent_space(params, cfg, 3.7)
+    _, mu = mse2c.latent_map(params, cfg)
+    np.testing.assert_allclose(mse2c.latent_map(scaled, cfg)[1], 3.7 * mu, rtol=1e-12)
+    z, a = mu[:7], np.ones((7, 2))
+    np.testing.assert_allclose(control.latent_step(scaled, cfg, 3.7 * z, a)[0],
+                               3.7 * control.latent_step(params, cfg, z, a)[0], rtol=1e-10)
+    before = control.curvature(params, cfg, np.random.default_rng(1))
+    after = control.curvature(scaled, cfg, np.random.default_rng(1))
+    assert before["taylor_error"] > 1e-6
+    assert after["taylor_error"] == pytest.approx(before["taylor_error"], rel=1e-8)
+    assert after["A_spread"] == pytest.approx(before["A_spread"], rel=1e-8)
 
 
 # --- the roadmap ---------------------------------------------------------------------

@@ -1,0 +1,167 @@
+"""The figures (lab/figures.py): what each draws, read back from its matplotlib objects, and
+a PNG of the figure's size that is not blank."""
+
+import dataclasses
+import math
+import re
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import control
+import mse2c
+import planar
+from helpers import small_config
+from lab import figures
+
+matplotlib = pytest.importorskip("matplotlib")
+from matplotlib.collections import PathCollection  # noqa: E402
+from matplotlib.image import AxesImage, imread  # noqa: E402
+
+
+def assert_drawn(fig, path):
+    """The PNG at path is the figure, in its proportions and at least 300 pixels wide,
+    with ink on at least 1 % of it."""
+    pixels = imread(path)[..., :3]
+    width, height = fig.get_size_inches()
+    assert pixels.shape[1] >= 300
+    assert pixels.shape[1] / pixels.shape[0] == pytest.approx(width / height, rel=0.01)
+    assert np.mean(np.any(pixels < 0.9, axis=-1)) > 0.01
+
+
+def grid(n=10):
+    x, y = np.meshgrid(np.arange(n), np.arange(n))
+    return np.column_stack([x.ravel(), y.ravel()])
+
+
+def test_latent_maps_draw_each_methods_means_in_a_panel_of_its_own(tmp_path):
+    pos = grid()
+    maps = {f"method {i}": (pos, pos @ np.array([[1.0, 0.2 * i], [0.0, 1.0]]) + i,
+                            {"unfolded": 1.0 - 0.1 * i, "affine_r2": 0.5 + 0.1 * i})
+            for i in range(5)}
+    fig = figures._figure_latent_maps(maps, tmp_path / "maps.png", columns=4)
+    assert len(fig.axes) == 8                                   # 2 rows of 4
+    shown = [ax for ax in fig.axes if ax.axison]
+    assert len(shown) == 5
+    for ax, (name, (p, mu, quality)) in zip(shown, maps.items()):
+        assert ax.get_title() == (f"{name}\nunfolded {quality['unfolded']:.2f}, "
+                                  f"R² {quality['affine_r2']:.2f}")
+        (points,) = [c for c in ax.collections if isinstance(c, PathCollection)]
+        np.testing.assert_array_equal(points.get_offsets(), mu)
+        np.testing.assert_allclose(points.get_facecolors()[:, :3],
+                                   planar.position_colours(p)[:, :3], atol=1e-6)
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("z1", "z2")
+    assert fig._suptitle.get_text().startswith("Latent means of every valid position")
+    assert_drawn(fig, tmp_path / "maps.png")
+
+
+def test_curves_draw_each_term_smoothed_and_the_test_losses(tmp_path):
+    names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+    rng = np.random.default_rng(0)
+    curves = {label: ({name: list(1 + rng.random(250)) for name in names},
+                      {"step": [50, 100, 150], "state_loss": [9.0, 8.0, 7.0],
+                       "next_state_loss": [12.0, 10.0, 9.0]})
+              for label in ("E2C", "ms-E2C(5)")}
+    fig = figures._figure_curves(curves, tmp_path / "curves.png")
+    assert [ax.get_title() for ax in fig.axes] == list(names) + ["test: state (--), next state (-)"]
+    assert all(ax.get_yscale() == "log" for ax in fig.axes)
+    for ax, name in zip(fig.axes, names):
+        assert [line.get_label() for line in ax.get_lines()] == list(curves)
+        for line, (train_curves, _) in zip(ax.get_lines(), curves.values()):
+            expected = np.reshape(train_curves[name], (125, 2)).mean(axis=1)   # width 250 // 100
+            np.testing.assert_allclose(line.get_ydata(), expected)
+            np.testing.assert_array_equal(line.get_xdata(), np.arange(125) * 2 + 2)
+    tests = fig.axes[-1].get_lines()
+    assert len(tests) == 4
+    for (solid, dashed), (_, evals) in zip(zip(tests[::2], tests[1::2]), curves.values()):
+        assert list(solid.get_ydata()) == evals["next_state_loss"] and solid.get_linestyle() == "-"
+        assert list(dashed.get_ydata()) == evals["state_loss"] and dashed.get_linestyle() == "--"
+        assert solid.get_color() == dashed.get_color()
+    assert fig.axes[0].get_ylabel() == "nats per sample (training batches)"
+    assert_drawn(fig, tmp_path / "curves.png")
+
+
+def test_jstep_draws_a_curve_per_method_held_and_reevaluated(tmp_path):
+    table = {"E2C": {"jstep_held": [5.0, 7.0, 9.0], "jstep_reevaluated": [5.0, 6.0, 6.5]},
+             "ms-E2C(5)": {"jstep_held": [4.0, 4.5, 5.0], "jstep_reevaluated": [4.0, 4.2, 4.4]}}
+    fig = figures._figure_jstep(table, tmp_path / "jstep.png")
+    assert len(fig.axes) == 2
+    for ax, key in zip(fig.axes, ("jstep_held", "jstep_reevaluated")):
+        assert [line.get_label() for line in ax.get_lines()] == list(table)
+        for line, entry in zip(ax.get_lines(), table.values()):
+            assert list(line.get_xdata()) == [1, 2, 3] and list(line.get_ydata()) == entry[key]
+        assert ax.get_xlabel() == "steps ahead j"
+    assert fig.axes[0].get_ylabel() == "test NLL of s_{t+j}, nats"
+    assert [t.get_text() for t in fig.axes[1].get_legend().get_texts()] == list(table)
+    assert_drawn(fig, tmp_path / "jstep.png")
+
+
+def test_predictions_draw_the_true_frames_above_each_models_decoded_rollout(tmp_path):
+    """Row 0: the test trajectory's frames s_0..s_J; row m: model m's decoded reconstruction
+    of s_0, then its held mean rollout decoded, as probabilities."""
+    cfg = small_config(K=1, dtype="float64")
+    params = mse2c.init_params(cfg, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    data = SimpleNamespace(x=(rng.random((3, 6, 16)) < 0.3).astype(float),
+                           u=rng.uniform(-1, 1, (3, 5, 2)))
+    fig = figures._figure_predictions({"small": (params, cfg)}, data, tmp_path / "p.png",
+                                      index=1, horizon=4)
+    axes = np.reshape(fig.axes, (2, 5))
+    for j in range(5):
+        (true,) = axes[0, j].get_images()
+        np.testing.assert_array_equal(true.get_array(), data.x[1, j].reshape(4, 4))
+        assert axes[0, j].get_title() == f"t+{j}"
+    mu = mse2c.encode(params, cfg, data.x[1, :1])[0]
+    z = mu
+    for j in range(5):
+        if j:
+            A, B, o, _ = mse2c.transition_forward(params, cfg, mu)      # held at z_0
+            z = np.einsum("nij,nj->ni", A, z) + B[0] @ data.u[1, j - 1] + o
+        logits = mse2c.decoder_forward(params, cfg, z)[0][0]
+        (image,) = axes[1, j].get_images()
+        np.testing.assert_allclose(image.get_array(), (1 / (1 + np.exp(-logits))).reshape(4, 4),
+                                   rtol=1e-12)
+    assert axes[1, 0].get_ylabel() == "small" and axes[0, 0].get_ylabel() == "true"
+    assert all(isinstance(a, AxesImage) for ax in fig.axes for a in ax.get_images())
+    assert_drawn(fig, tmp_path / "p.png")
+
+
+def test_control_draws_each_planners_paths_on_the_world_and_in_the_latent_space(tmp_path,
+                                                                                  monkeypatch):
+    """With the exact model the encoded path is 0.15 times the world path, and the score in
+    the title is the share of the drawn path's steps within 2 pixels of the goal. Episodes
+    of 12 steps (the protocol's 40 are tested in test_control.py)."""
+    real = control.control_report
+    monkeypatch.setattr(figures, "control_report", lambda *args, roadmap=None, **kwargs: real(
+        *args, roadmap=roadmap, settings=dataclasses.replace(
+            control.ControlSettings() if roadmap is None else control.ROADMAP_SETTINGS,
+            steps=12), **kwargs))
+    params, cfg = control.exact_planar_model()
+    walks = planar.sample_trajectories(300, 10, np.random.default_rng(0))[0]
+    checkpoints = {"exact": [SimpleNamespace(state=SimpleNamespace(params=params), cfg=cfg)]}
+    fig = figures._figure_control(checkpoints, tmp_path / "c.png", SimpleNamespace(
+        train=SimpleNamespace(x=walks)), methods=("exact", "absent"), tasks=1)
+    axes = np.reshape(fig.axes, (2, 2))
+    starts, goals = control.control_tasks(1, np.random.default_rng(0))
+    for p, planner in enumerate(("iLQR", "roadmap + iLQR")):
+        world, latent = axes[0, p], axes[1, p]
+        title = world.get_title()
+        assert title.startswith(f"exact, {planner}: the agent's paths\n(score ")
+        path_line, goal_star = world.get_lines()
+        path = np.column_stack([path_line.get_xdata(), path_line.get_ydata()]) - 0.5
+        assert path.shape == (13, 2) and np.array_equal(path[0], starts[0])
+        assert np.abs(np.diff(path, axis=0)).max() <= 3
+        np.testing.assert_array_equal(np.column_stack([goal_star.get_xdata(),
+                                                       goal_star.get_ydata()])[0] - 0.5, goals[0])
+        score = float(re.search(r"score (\d\.\d\d) on these 1", title).group(1))
+        within = np.linalg.norm(path[1:] - goals[0], axis=1) <= 2.0
+        assert score == pytest.approx(np.mean(within), abs=0.005)
+        encoded, plan = latent.get_lines()
+        np.testing.assert_allclose(np.column_stack([encoded.get_xdata(), encoded.get_ydata()]),
+                                   0.15 * path, atol=1e-9)
+        assert len(plan.get_xdata()) == control.ControlSettings().horizon + 1
+        (states,) = [c for c in latent.collections if isinstance(c, PathCollection)]
+        np.testing.assert_allclose(states.get_offsets(), 0.15 * planar.valid_positions(), atol=1e-9)
+    assert_drawn(fig, tmp_path / "c.png")
+    assert math.isclose(fig.get_size_inches()[0], 4.2 * 2)

@@ -1,0 +1,302 @@
+"""The laboratory's multi-model runs (lab/runs.py), layer by layer on small fake inputs:
+the table's numbers, its Markdown, the run record, the worker pool, the analysis cache."""
+
+import io
+import json
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import mse2c
+from helpers import small_config
+from lab import bench, runs
+
+
+def write_metrics(folder, state, next_state, jstep, unfolded, affine_r2, diverged=None):
+    """A model folder's metrics.json as `train` writes it, with the numbers given:
+    state, next_state: (mean, std); jstep: the j-step means (held; re-evaluated is 10x)."""
+    folder.mkdir(parents=True)
+    metrics = {"state_loss": {"mean": state[0], "std": state[1]},
+               "next_state_loss": {"mean": next_state[0], "std": next_state[1]},
+               "jstep_held": {"mean": list(jstep), "std": [0.0] * len(jstep)},
+               "jstep_reevaluated": {"mean": [10 * j for j in jstep], "std": [0.0] * len(jstep)},
+               "unfolded": unfolded, "affine_r2": affine_r2, "steps": 5, "planned_steps": 5,
+               "diverged": diverged, "seconds": 1.0}
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+
+
+@pytest.fixture
+def three_seeds(tmp_path):
+    """Two methods of three seeds each, with numbers whose aggregates are known."""
+    rows = (("E2C", {}), ("mine", {}))
+    folders = {name: [tmp_path / f"{runs._slug(name)}-seed{s}" for s in range(3)]
+               for name, _ in rows}
+    e2c, mine = folders["E2C"], folders["mine"]
+    write_metrics(e2c[0], (10.0, 3.0), (20.0, 1.0), (1, 2, 3), 1.0, 0.99)
+    write_metrics(e2c[1], (12.0, 4.0), (22.0, 2.0), (3, 4, 5), 0.96, 0.95)   # R² not above 0.95
+    write_metrics(e2c[2], (14.0, 0.0), (30.0, 2.0), (5, 6, 7), 0.5, 0.99, "step 7: it ran away")
+    for folder, value in zip(mine, (1.0, 1.0, 1.0)):
+        write_metrics(folder, (value, 0.5), (value, 0.5), (value,), 1.0, 1.0)
+    return rows, folders
+
+
+def test_aggregate_pools_the_seeds_of_each_method(three_seeds):
+    """mean: the mean of the models' means; std: the root mean square of their stds (the
+    test samples' spread); seed_std: the spread (ddof 0) of their means across seeds."""
+    table = runs._aggregate(*three_seeds)
+    e2c = table["E2C"]
+    assert (e2c["runs"], e2c["diverged"], e2c["right_maps"]) == (3, 1, 1)
+    assert e2c["state_loss"] == pytest.approx(
+        {"mean": 12.0, "std": math.sqrt((9 + 16 + 0) / 3), "seed_std": math.sqrt(8 / 3)})
+    assert e2c["next_state_loss"] == pytest.approx(
+        {"mean": 24.0, "std": math.sqrt((1 + 4 + 4) / 3), "seed_std": math.sqrt(56 / 3)})
+    assert e2c["jstep_held"] == [3.0, 4.0, 5.0]
+    assert e2c["jstep_reevaluated"] == [30.0, 40.0, 50.0]
+    assert e2c["unfolded"] == pytest.approx({"mean": 2.46 / 3, "seed_std": np.std([1, 0.96, 0.5])})
+    assert e2c["affine_r2"] == pytest.approx({"mean": 2.93 / 3, "seed_std": np.std([0.99, 0.95, 0.99])})
+    assert [s["diverged"] for s in e2c["seeds"]] == [None, None, "step 7: it ran away"]
+    assert [s["state_loss"]["mean"] for s in e2c["seeds"]] == [10.0, 12.0, 14.0]
+    mine = table["mine"]
+    assert mine["state_loss"] == {"mean": 1.0, "std": 0.5, "seed_std": 0.0}
+    assert (mine["diverged"], mine["right_maps"]) == (0, 3)
+
+
+def test_markdown_table_shows_the_pooled_numbers_beside_the_papers(three_seeds):
+    text = runs._markdown_table(runs._aggregate(*three_seeds))
+    lines = text.splitlines()
+    assert lines[0] == ("| method | state loss | next state loss | map unfolded | map affine R² "
+                        "| right maps | paper: state loss | paper: next state loss |")
+    assert lines[2] == ("| E2C (1 of 3 diverged) | 12.00 ± 2.89 (± 1.63) | 24.00 ± 1.73 (± 4.32) "
+                        "| 0.820 (± 0.227) | 0.977 (± 0.019) | 1 of 3 | 7.6 ± 2.3 | 10.1 ± 2.7 |")
+    assert lines[3] == ("| mine | 1.00 ± 0.50 (± 0.00) | 1.00 ± 0.50 (± 0.00) | 1.000 (± 0.000) "
+                        "| 1.000 (± 0.000) | 3 of 3 | - | - |")
+    assert len(lines) == 4
+    without = runs._markdown_table(runs._aggregate(*three_seeds), paper=False).splitlines()
+    assert without[3] == lines[3].rsplit(" - | - |", 1)[0]
+
+
+def test_markdown_runs_has_a_row_per_model(three_seeds):
+    lines = runs._markdown_runs(runs._aggregate(*three_seeds)).splitlines()
+    assert lines[2:5] == ["| E2C | 0 | 10.00 | 20.00 | 1.000 | 0.990 | - |",
+                          "| E2C | 1 | 12.00 | 22.00 | 0.960 | 0.950 | - |",
+                          "| E2C | 2 | 14.00 | 30.00 | 0.500 | 0.990 | step 7: it ran away |"]
+    assert len(lines) == 2 + 6
+
+
+def analysis(score, taylor, spread):
+    planner = {"score": score, "final_distance": 10 * score, "ends_in_goal": score > 0.5}
+    return {"control": planner, "roadmap": {**planner, "score": score / 2},
+            "curvature": {"taylor_error": taylor, "A_spread": spread}}
+
+
+def test_markdown_control_gives_mean_and_spread_across_models_then_the_references():
+    rows = (("E2C", {}), ("Non-linear E2C", {}))
+    analyses = {"E2C": [analysis(0.2, 1e-3, 0.1), analysis(0.4, 3e-3, 0.3)],
+                "Non-linear E2C": [analysis(0.5, 0.01, None), analysis(0.5, 0.03, None)]}
+    one = {"score": 0.9, "final_distance": 1.5, "ends_in_goal": 1.0}
+    exact = {"control": {**one, "score": 0.25}, "roadmap": one, "oracle": {**one, "score": 0.95}}
+    lines = runs._markdown_control(rows, analyses, exact).splitlines()
+    assert lines[2] == ("| E2C | 0.300 ± 0.100 | 3.000 ± 1.000 | 0.000 ± 0.000 | 0.150 ± 0.050 "
+                        "| 3.000 ± 1.000 | 0.000 ± 0.000 | 0.002 ± 0.001 | 0.200 ± 0.100 |")
+    assert lines[3].endswith("| 0.020 ± 0.010 | - |")            # no A_t: non-linear
+    assert lines[4] == ("| exact model (`exact_planar_model`) | 0.250 | 1.500 | 1.000 | 0.900 "
+                        "| 1.500 | 1.000 | 0 | 0 |")
+    assert lines[5].startswith("| oracle (shortest path on the true grid) | 0.950 | 1.500 | 1.000 |")
+
+
+# --- the run record -----------------------------------------------------------------
+
+def record(out, argv, seconds, resuming):
+    """The record of a run of `seconds` on a machine of 2 cores at 21.5 ms per call."""
+    machine = {"cores": 2, "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE}}
+    return runs._run_record(out, argv, time.perf_counter() - seconds, resuming, machine,
+                            seeds=[0, 1], steps=5, jobs=2, train_args=["--lr", "3e-4"], data_n=40)
+
+
+def test_run_record_says_how_to_make_the_result_again_and_nothing_else(tmp_path):
+    first = record(tmp_path, ["table1", "--seeds", "2"], 100, resuming=False)
+    assert first == {"command": "python mse2c.py table1 --seeds 2", "seeds": [0, 1], "steps": 5,
+                     "jobs": 2, "train_args": ["--lr", "3e-4"],
+                     "data": {"n": 40, "T": 10, "seed": 0}, "cores": 2,
+                     "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE},
+                     "wall_seconds": pytest.approx(100, abs=1)}
+    assert json.loads((tmp_path / "run.json").read_text()) == first
+
+
+def test_a_resumed_run_adds_its_wall_time_and_a_new_one_starts_again(tmp_path):
+    record(tmp_path, ["table1"], 100, resuming=False)
+    assert record(tmp_path, ["table1"], 50, resuming=True)["wall_seconds"] == pytest.approx(150, abs=1)
+    assert record(tmp_path, ["table1"], 10, resuming=True)["wall_seconds"] == pytest.approx(160, abs=1)
+    assert record(tmp_path, ["table1"], 80, resuming=False)["wall_seconds"] == pytest.approx(80, abs=1)
+    other = record(tmp_path, ["table1", "--steps", "9"], 30, resuming=True)   # another command
+    assert other["wall_seconds"] == pytest.approx(30, abs=1)
+    (tmp_path / "run.json").write_text("{not json")
+    assert record(tmp_path, ["table1"], 20, resuming=True)["wall_seconds"] == pytest.approx(20, abs=1)
+
+
+def test_protocol_note_names_the_command_the_machine_and_where_the_columns_are_explained(tmp_path):
+    note = runs._protocol_note(record(tmp_path, ["main"], 90, resuming=False))
+    assert note == ("\nMean ± std over test samples (± std across seeds, in brackets); seeds "
+                    "[0, 1], 5 steps each. Map columns: see docs/evaluation.md, \"How the maps "
+                    "are judged\"; a map is right when both are above 0.95. Made by `python "
+                    "mse2c.py main` in 1.5 min on 2 cores, at 21.5 ms per loss_and_grads of "
+                    "ms-E2C(5), mlp decoder, N = 128, float32, best of 5 calls.\n")
+
+
+def test_the_machines_speed_is_the_best_of_timed_loss_and_grads_calls_of_ms_e2c_5(monkeypatch):
+    """speed_ms times ms-E2C(5) with the mlp decoder on 128 float32 windows: a warm-up call
+    and `repeats` timed ones, of which it keeps the fastest."""
+    calls, clock = [], iter([0.0, 0.030, 1.0, 1.012, 2.0, 2.050])    # 30, 12, 50 ms
+
+    def fake(params, cfg, x, u, noise):
+        calls.append((cfg.K, cfg.decoder, cfg.transition, x.shape, x.dtype, u.shape))
+
+    monkeypatch.setattr(bench, "loss_and_grads", fake)
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(clock))
+    assert bench.speed_ms(repeats=3) == pytest.approx(12.0)
+    assert calls == [(5, "mlp", "locally_linear", (128, 6, 1600), np.float32, (128, 5, 2))] * 4
+
+
+def test_machine_record_holds_the_cores_and_a_measured_speed(monkeypatch):
+    monkeypatch.setattr(runs, "speed_ms", lambda: 21.54)
+    assert runs._machine() == {"cores": os.cpu_count(),
+                               "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE}}
+
+
+# --- the worker pool ----------------------------------------------------------------
+
+def python(code):
+    return [sys.executable, "-c", code]
+
+
+PROGRESS = re.compile(r"^\[ *(\d+) s\] (.+?): (.*)$")
+
+
+def test_progress_lines_show_each_running_models_last_line_of_this_run(tmp_path):
+    """A model folder's log can hold an earlier run (results/main on a fresh clone): the
+    progress must show this run's last line, never the old run's."""
+    (tmp_path / "train.log").write_text("step 8000/8000 of an earlier run\n")
+    worker = python("import time\nfor i in range(1, 4):\n"
+                    "    print(f'step {i}/3 of this run', flush=True); time.sleep(0.25)")
+    stream = io.StringIO()
+    runs._run_parallel([("model", tmp_path, worker)], jobs=1, stream=stream, every=0.1)
+    lines = stream.getvalue().splitlines()
+    parsed = [PROGRESS.match(line) for line in lines]
+    assert all(parsed), lines
+    assert [m.group(2) for m in parsed] == ["model"] * len(lines)
+    assert lines[-1].endswith("model: done")
+    said = [m.group(3) for m in parsed[:-1]]
+    assert said[0] == "starting" or said[0].endswith("of this run")
+    assert {s for s in said if s != "starting"} <= {f"step {i}/3 of this run" for i in (1, 2, 3)}
+    assert len([s for s in said if s.startswith("step")]) >= 2          # progress was shown
+    seconds = [int(m.group(1)) for m in parsed]
+    assert seconds == sorted(seconds)
+    log = (tmp_path / "train.log").read_text()
+    assert log.startswith("step 8000/8000 of an earlier run\nstep 1/3 of this run\n")
+
+
+def test_a_failed_worker_stops_the_others_and_is_named_in_one_line(tmp_path):
+    pid_file = tmp_path / "slow.pid"
+    slow = python(f"import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); "
+                  "time.sleep(60)")
+    bad = python("import sys, time; time.sleep(0.5); print('step 1/9', flush=True); "
+                 "print('mse2c: error: it broke', flush=True); sys.exit(3)")
+    with pytest.raises(RuntimeError) as error:
+        runs._run_parallel([("slow one", tmp_path / "slow", slow),
+                            ("bad one", tmp_path / "bad", bad)], jobs=2, stream=io.StringIO())
+    assert str(error.value) == (f"training bad one failed (exit status 3): mse2c: error: it "
+                                f"broke; its log: {tmp_path / 'bad' / 'train.log'}")
+    pid = int(pid_file.read_text())
+    with pytest.raises(ProcessLookupError):                 # killed, and reaped
+        os.kill(pid, 0)
+
+
+def test_compare_runs_one_train_per_model_largest_horizon_first(tmp_path, monkeypatch):
+    """The processes of a multi-model run: `python mse2c.py train --resume` into each
+    model's folder, with the row's overrides and the options passed on."""
+    seen = {}
+    monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.update(todo=todo, jobs=jobs))
+    monkeypatch.setattr(runs, "load", lambda path: f"loaded {Path(path).parent.name}")
+    monkeypatch.setattr(runs, "_aggregate", lambda rows, folders: folders)
+    rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(7)", dict(K=7)))
+    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=["--lr", "3e-4"])
+    folders, checkpoints = runs._compare(rows, [0, 1], 5, tmp_path, 2, args)
+    assert folders == {"E2C": [tmp_path / "e2c-seed0", tmp_path / "e2c-seed1"],
+                       "ms-E2C(7)": [tmp_path / "ms-e2c-7-seed0", tmp_path / "ms-e2c-7-seed1"]}
+    assert checkpoints == {"E2C": ["loaded e2c-seed0", "loaded e2c-seed1"],
+                           "ms-E2C(7)": ["loaded ms-e2c-7-seed0", "loaded ms-e2c-7-seed1"]}
+    assert seen["jobs"] == 2
+    assert [name for name, _, _ in seen["todo"]] == ["ms-E2C(7), seed 0", "ms-E2C(7), seed 1",
+                                                     "E2C, seed 0", "E2C, seed 1"]
+    name, folder, command = seen["todo"][2]
+    assert folder == tmp_path / "e2c-seed0"
+    assert command == [sys.executable, str(Path(mse2c.__file__).resolve()), "train", "--seed", "0",
+                       "--steps", "5", "--out", str(folder), "--resume", "--K", "1",
+                       "--stability", "none", "--data-n", "40", "--data-dir", "cache",
+                       "--lr", "3e-4"]
+
+
+def test_slugs_are_folder_names():
+    assert [runs._slug(name) for name, _ in runs.table1_rows()] == [
+        "non-linear-e2c", "global-e2c", "e2c", "ms-e2c-3", "ms-e2c-5", "ms-e2c-7",
+        "ms-e2c-7-gershgorin", "ms-e2c-7-none"]
+    assert runs.table1_rows(ablation=False) == runs.TABLE1_ROWS
+
+
+# --- resuming, and the analysis cache ------------------------------------
+
+def saved_model(folder, steps, done, diverged=None, metrics=True):
+    cfg = small_config(dtype="float32")
+    state = mse2c.new_state(cfg, np.random.default_rng(0))
+    state.step, state.diverged = done, diverged
+    state.adam["t"] = {name: done for name in state.adam["t"]}
+    state.curves = {"total": [1.0] * done}
+    mse2c.save(folder / "checkpoint.npz", cfg, state, steps=steps)
+    if metrics:
+        (folder / "metrics.json").write_text("{}")
+    return mse2c.load(folder / "checkpoint.npz")
+
+
+def test_a_run_resumes_when_one_of_its_folders_holds_a_checkpoint(tmp_path):
+    saved_model(tmp_path / "half", 5, 2)
+    assert runs._resuming({"a": [tmp_path / "absent"], "b": [tmp_path / "half"]})
+    assert not runs._resuming({"a": [tmp_path / "absent"], "b": [tmp_path]})
+
+
+def test_an_analysis_is_cached_for_its_model_and_task_count_and_made_again_otherwise(tmp_path, monkeypatch):
+    made = []
+
+    def fake_control(params, cfg, data, n_tasks):
+        made.append(n_tasks)
+        return {"control": {"score": 0.5}, "roadmap": {"score": 0.7}, "oracle": {"score": 0.9},
+                "tasks": "not kept"}
+
+    monkeypatch.setattr(runs, "_control_analysis", fake_control)
+    monkeypatch.setattr(runs, "curvature", lambda params, cfg, rng: {"taylor_error": 0.1, "A_spread": 0.2})
+    ckpt = saved_model(tmp_path, 5, 5)
+    first = runs._analysis(tmp_path, ckpt, None, n_tasks=3)
+    assert first == {"of": {"model": runs._fingerprint(ckpt.state.params), "tasks": 3},
+                     "control": {"score": 0.5}, "roadmap": {"score": 0.7},
+                     "oracle": {"score": 0.9}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2}}
+    assert json.loads((tmp_path / "analysis.json").read_text()) == first
+    assert runs._analysis(tmp_path, ckpt, None, n_tasks=3) == first and made == [3]
+    runs._analysis(tmp_path, ckpt, None, n_tasks=4)                 # another task count
+    assert made == [3, 4]
+    ckpt.state.params["enc.0.W"][0, 0] += 1.0                       # another model
+    assert runs._fingerprint(ckpt.state.params) != first["of"]["model"]
+    runs._analysis(tmp_path, ckpt, None, n_tasks=4)
+    assert made == [3, 4, 4]
+    older = json.loads((tmp_path / "analysis.json").read_text())
+    del older["roadmap"]                                             # made before the roadmap
+    (tmp_path / "analysis.json").write_text(json.dumps(older))
+    assert "roadmap" in runs._analysis(tmp_path, ckpt, None, n_tasks=4) and made == [3, 4, 4, 4]
+    (tmp_path / "analysis.json").write_text("{half a fi")
+    runs._analysis(tmp_path, ckpt, None, n_tasks=4)
+    assert made == [3, 4, 4, 4, 4]

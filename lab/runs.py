@@ -356,8 +356,9 @@ def _protocol_note(record):
             f"{record['seeds']}, {record['steps']} steps each. Map columns: see "
             f"docs/evaluation.md, \"How the maps are judged\"; a map is right when both are "
             f"above 0.95. Made by `{record['command']}` in {record['wall_seconds'] / 60:.1f} "
-            f"min on {record['cores']} cores, at {record['speed']['loss_and_grads_ms']:.1f} ms "
-            f"per {record['speed']['of']}.\n")
+            f"min on {record['cores']} cores" + ("" if record["speed"] is None else
+            f", at {record['speed']['loss_and_grads_ms']:.1f} ms per {record['speed']['of']}")
+            + ".\n")
 
 
 def _report(out, name, title, sections, table, checkpoints, data, record):

@@ -15,11 +15,17 @@ import planar
 from control import control_report, latent_roadmap
 from mse2c import decoder_forward, encode, latent_map, predict_means
 
-def _figure_latent_maps(maps, path, columns=4):
-    """One panel per method: the latent means of every valid position, coloured by x."""
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend, imported when a figure is drawn."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
+
+
+def _figure_latent_maps(maps, path, columns=4):
+    """One panel per method: the latent means of every valid position, coloured by x."""
+    plt = _pyplot()
     rows = -(-len(maps) // columns)
     fig, axes = plt.subplots(rows, min(columns, len(maps)), squeeze=False,
                              figsize=(2.6 * min(columns, len(maps)), 2.8 * rows))
@@ -42,9 +48,7 @@ def _figure_latent_maps(maps, path, columns=4):
 
 def _figure_curves(curves, path):
     """Training curves (each term, smoothed) and the test losses measured during training."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
     fig, axes = plt.subplots(1, len(names) + 1, figsize=(16, 3))
     for label, (train_curves, evals) in curves.items():
@@ -69,9 +73,7 @@ def _figure_curves(curves, path):
 
 def _figure_jstep(table, path):
     """The j-step prediction loss, held and re-evaluated, one curve per method."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     for name, entry in table.items():
         for ax, key in zip(axes, ("jstep_held", "jstep_reevaluated")):
@@ -89,9 +91,7 @@ def _figure_jstep(table, path):
 def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks=3):
     """For a few methods (seed 0), with each planner: the agent's path on the world for a
     few tasks, and on the latent map the path of its encodings and the first plan."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     methods = [m for m in methods if m in checkpoints]
     fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
                              squeeze=False)
@@ -127,9 +127,7 @@ def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks
 def _figure_predictions(models, data, path, index=0, horizon=10):
     """A test trajectory's true frames above each model's reconstruction of s_0 and its
     predicted frames j = 1..horizon (the held mean rollout, decoded)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
     x, u = data.x[index:index + 1], data.u[index:index + 1, :horizon]
     J = u.shape[1]
     fig, axes = plt.subplots(1 + len(models), J + 1, figsize=(1.1 * (J + 1), 1.25 * (1 + len(models))))

@@ -14,10 +14,13 @@ global transitions (as E2C's controller uses them), the Jacobians of f for the n
 one. Actions are clamped to the box [-3, 3]^2 in iLQR's forward pass (projected iLQR), not
 solved as a box QP.
 
-    iLQR                  ControlSettings, latent_step, ilqr_backward, ilqr
+    iLQR                  ControlSettings, planners, latent_step, ilqr_backward, ilqr
     the roadmap           Roadmap, latent_roadmap, moves_to, route
-    the task protocol     control_tasks, control_episode, oracle_episode, control_report
+    the task protocols    control_tasks (the corner), anywhere_tasks, control_episode,
+                          whole_move_plan, oracle_episode, episode_rng,
+                          control_report
     a perfect model       exact_planar_model
+    why a model fails     mean_step, diagnosis
     curvature             transition_jacobians, curvature
 """
 
@@ -46,6 +49,10 @@ class ControlSettings:
                                         # the previous plan shifted, zero, and the 4 extremes
     steps: int = 40                     # environment steps per task
     goal_radius: float = 2.0            # "in the goal": within this distance, in pixels
+    whole_moves: bool = False           # execute the integer move (the world's rint(a))
+                                        # that costs least, iLQR planning the rest after it
+    remember_blocked: bool = False      # a move after which the image did not change is
+                                        # blocked there: never planned again from that image
 
     def __post_init__(self):
         for name in ("horizon", "iterations", "steps"):
@@ -55,13 +62,28 @@ class ControlSettings:
             raise ValueError(f"random_plans: expected a non-negative int, got {self.random_plans!r}")
         for name, zero_ok in (("Q", False), ("R", False), ("goal_radius", True)):
             object.__setattr__(self, name, _as_float(name, getattr(self, name), zero_ok))
+        for name in ("whole_moves", "remember_blocked"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
 
 
-# The roadmap planner tracks a route of observed moves, each one whole action. A larger R
-# shortens them, and near a wall the shortened move can be blocked where the full one is
-# not: with the exact model, the agent stuck at a corner at R = 1, and on one data set of
-# the test at R = 0.1; at 0.01 the moves come out whole.
-ROADMAP_SETTINGS = ControlSettings(R=0.01)
+# ControlSettings() is the protocol's planner, PCC's. The roadmap planner tracks a route of
+# observed moves, each one whole action. A larger R shortens them, and near a wall the
+# shortened move can be blocked where the full one is not (with the exact model the agent
+# stuck at a corner at R = 1). And it takes the world's two facts a controller sees: the
+# world executes the integer move rint(a), so the first action is the whole move the model
+# rates best, and a move after which the image did not change was blocked, so it is not
+# planned again from that image.
+ROADMAP_SETTINGS = ControlSettings(R=0.01, whole_moves=True, remember_blocked=True)
+
+
+def planners(roadmap):
+    """The planners every model is run with: name -> (settings, roadmap or None). "ilqr":
+    plain iLQR, the protocol's; "roadmap": iLQR along the roadmap's routes; "roadmap_plain":
+    the same, executing iLQR's first action as it is and remembering no blocked move."""
+    plain = dataclasses.replace(ROADMAP_SETTINGS, whole_moves=False, remember_blocked=False)
+    return {"ilqr": (ControlSettings(), None), "roadmap": (ROADMAP_SETTINGS, roadmap),
+            "roadmap_plain": (plain, roadmap)}
 
 
 def latent_step(params, cfg, z, a):
@@ -110,7 +132,8 @@ def _rollout(step, z0, a, bound, k=None, K=None, z_ref=None, alpha=1.0):
 def ilqr_backward(z, a, Fz, Fa, goal, settings):
     """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
     plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
-    (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I.
+    (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I. A
+    plan whose quadratic model is not finite (its rollout ran away) gets zero gains.
     -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
     a gain, not the horizon)."""
     P, T, U = a.shape
@@ -126,6 +149,12 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
         Qx, Qu = _matvec(fzT, Vx), 2 * settings.R * a[:, t] + _matvec(faT, Vx)
         Qxx, Qux = fzT @ Vxx @ fz, faT @ Vxx @ fz
         Quu = 2 * settings.R * eye_u + faT @ Vxx @ fa + 1e-6 * eye_u
+        lost = ~(np.isfinite(Quu).all(axis=(1, 2)) & np.isfinite(Qu).all(axis=1)
+                 & np.isfinite(Qux).all(axis=(1, 2)) & np.isfinite(Qxx).all(axis=(1, 2)))
+        if lost.any():                       # a plan that ran away (it costs inf): no gains
+            Qx, Qu, Qxx, Qux, Quu = (np.where(lost.reshape((-1,) + (1,) * (q.ndim - 1)), fill, q)
+                                     for q, fill in ((Qx, 0.0), (Qu, 0.0), (Qxx, 0.0),
+                                                     (Qux, 0.0), (Quu, eye_u)))
         k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
         K[:, t] = -np.linalg.solve(Quu, Qux)
         KT, QuxT = np.swapaxes(K[:, t], 1, 2), np.swapaxes(Qux, 1, 2)
@@ -141,29 +170,36 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
 LINE_SEARCH = (1.0, 0.5, 0.25, 0.125)
 
 
-def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND):
+def ilqr(step, z0, goal, plans, settings=None, bound=planar.ACTION_BOUND, hold_first=False):
     """iLQR from z0 (Z,) towards goal (Z,), or along a reference path (T, Z), from each
     initial plan (P, T, U) at once.
 
     step(z, a) -> (z', F_z, F_a) on batches (see `latent_step`). Each iteration: the
     backward pass (`ilqr_backward`), then forward passes with the step sizes LINE_SEARCH,
     all from the same plan, keeping, plan by plan, the one with the lowest J if it is lower
-    than before. A plan that runs away costs inf. -> the best plan a (T, U), its latent
-    path z (T+1, Z), its J (inf if every plan ran away)."""
+    than before. A plan that runs away costs inf. hold_first: every plan keeps its first
+    action, and iLQR optimises the rest. -> the best plan a (T, U), its latent path z
+    (T+1, Z), its J (inf if every plan ran away)."""
     settings = ControlSettings() if settings is None else settings
     T = plans.shape[1]
     z, a, Fz, Fa = _rollout(step, np.repeat(z0[None], len(plans), axis=0), plans, bound)
     cost = _finite(_plan_cost(z, a, goal, settings))
+    P, S = len(plans), len(LINE_SEARCH)
+    alpha = np.repeat(LINE_SEARCH, P)[:, None]                  # (S P, 1): step size by step size
     for _ in range(settings.iterations):
         k, K = ilqr_backward(z, a, Fz, Fa, goal, settings)
-        base = tuple(x.copy() for x in (z, a))                  # every step size from here
-        for alpha in LINE_SEARCH:
-            trial = _rollout(step, base[0][:, 0], base[1], bound, k, K, base[0][:, :T], alpha)
-            trial_cost = _finite(_plan_cost(trial[0], trial[1], goal, settings))
-            better = trial_cost < cost                              # the best so far, per plan
-            for mine, theirs in zip((z, a, Fz, Fa), trial):
-                mine[better] = theirs[better]
-            cost = np.where(better, trial_cost, cost)
+        if hold_first:
+            k[:, 0], K[:, 0] = 0.0, 0.0
+        tile = lambda x: np.tile(x, (S,) + (1,) * (x.ndim - 1))  # every step size at once
+        trial = _rollout(step, tile(z[:, 0]), tile(a), bound, tile(k), tile(K), tile(z[:, :T]),
+                         alpha)
+        trial_cost = _finite(_plan_cost(trial[0], trial[1], goal, settings)).reshape(S, P)
+        pick = np.argmin(trial_cost, axis=0)                    # per plan: the first best size
+        better = trial_cost[pick, np.arange(P)] < cost
+        chosen = pick * P + np.arange(P)
+        for mine, theirs in zip((z, a, Fz, Fa), trial):
+            mine[better] = theirs[chosen[better]]
+        cost = np.where(better, trial_cost[pick, np.arange(P)], cost)
     best = int(np.argmin(cost))
     return a[best], z[best], float(cost[best])
 
@@ -257,11 +293,33 @@ def route(roadmap, hops, node, T):
 
 
 def control_tasks(n, rng):
-    """n tasks of the protocol: start uniform in [3, 7]^2, goal one of (37, 37), (37, 3),
-    (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
+    """n tasks of the corner protocol: start uniform in [3, 7]^2, goal one of (37, 37),
+    (37, 3), (3, 37). -> starts (n, 2), goals (n, 2), int positions (x, y)."""
     draws = rng.integers([3, 3, 0], [8, 8, 3], size=(n, 3))        # task by task: the first
     goals = np.array([(37, 37), (37, 3), (3, 37)])[draws[:, 2]]    # k tasks of any n agree
     return draws[:, :2], goals
+
+
+MIN_MOVES = 8                   # tasks anywhere: start and goal at least this many moves apart
+
+
+def anywhere_tasks(n, rng, min_moves=MIN_MOVES):
+    """n tasks anywhere: start and goal uniform over the valid positions, drawn as a pair
+    and drawn again until the oracle needs at least `min_moves` moves from one to the other
+    (`planar.move_distances`, the moves of `planar.shortest_path`). -> starts (n, 2), goals (n, 2), int positions (x, y); the
+    first k tasks of any n agree."""
+    valid = planar.valid_positions()
+    starts, goals = [], []
+    while len(starts) < n:
+        start, goal = rng.integers(len(valid), size=2)
+        if planar.move_distances(valid[start])[goal] >= min_moves:
+            starts.append(valid[start])
+            goals.append(valid[goal])
+    return np.array(starts, np.int64).reshape(n, 2), np.array(goals, np.int64).reshape(n, 2)
+
+
+PROTOCOLS = {"corner": control_tasks, "anywhere": anywhere_tasks}
+TASKS = {"corner": 10, "anywhere": 40}        # tasks per model in each protocol
 
 
 def _score(path, goal, settings):
@@ -272,44 +330,94 @@ def _score(path, goal, settings):
             "ends_in_goal": bool(distance[-1] <= settings.goal_radius)}
 
 
+def _move(a):
+    """The integer move the world makes of action a (U,): rint of the clamped action."""
+    return tuple(int(m) for m in np.rint(np.clip(a, -planar.ACTION_BOUND, planar.ACTION_BOUND)))
+
+
+WHOLE_MOVES = 10                # the whole moves whole_move_plan weighs, the likeliest first
+
+
+def whole_move_plan(step, z0, reference, plan, blocked, settings, stay=False):
+    """The plan (T, U) whose first action is a whole move: of the integer moves, none of the
+    `blocked` ones and no move at all unless `stay`, the WHOLE_MOVES the model predicts to
+    land nearest the first reference point, each followed by the rest of `plan` shifted by
+    a step and iLQR'd with the move held; the one of least J. The world executes rint(a),
+    so a continuous first action can round to a move iLQR did not plan, to none when it is
+    small, or to one seen blocked from here; and standing still in a world that does not
+    move by itself is a step lost, or every step after it when planning comes to the same."""
+    r = int(planar.ACTION_BOUND)
+    moves = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
+                      if (dx, dy) not in blocked and (stay or (dx, dy) != (0, 0))], float)
+    first = np.broadcast_to(reference, (plan.shape[0], len(z0)))[0]
+    landing = step(np.repeat(z0[None], len(moves), axis=0), moves)[0]
+    moves = moves[np.argsort(np.sum((landing - first) ** 2, axis=1), kind="stable")[:WHOLE_MOVES]]
+    plans = np.repeat(np.concatenate([plan[1:], plan[-1:]])[None], len(moves), axis=0)
+    plans[:, 0] = moves
+    return ilqr(step, z0, reference, plans, settings, hold_first=True)[0]
+
+
 def control_episode(params, cfg, start, goal, rng, settings=None, roadmap=None):
     """One task: receding-horizon iLQR from the image of `start` to the image of `goal`;
     with a `Roadmap`, along its route (the reference r_t: the route's next nodes, then the
-    goal). -> the protocol's numbers, "path" (steps+1, 2) the positions visited, "latent"
-    (steps+1, Z) the encoded means on the way, "plan" (T+1, Z) the first planned latent
-    path."""
+    goal). With settings.whole_moves the first action is the integer move the model rates
+    best (`whole_move_plan`). The controller sees images only: when its image did not change
+    after a move, the move was blocked, and with settings.remember_blocked it never plans
+    that move from that image again. -> the protocol's numbers, "blocked": the steps whose
+    move was blocked, "repeated": those of them repeating a move already blocked from that
+    image, "path" (steps+1, 2) the positions visited, "latent" (steps+1, Z) the encoded
+    means on the way, "plan" (T+1, Z) the first planned latent path."""
     settings = ControlSettings() if settings is None else settings
 
+    def image(p):                                      # what the controller sees, (1, D)
+        return planar.render(p, cfg.dtype).reshape(1, -1)
+
     def encoded(p):                                    # the mean of the image at p, (Z,)
-        return encode(params, cfg, planar.render(p, cfg.dtype).reshape(1, -1))[0][0]
+        return encode(params, cfg, image(p))[0][0]
 
     def step(z, a):                                    # the model, in its own dtype
         return latent_step(params, cfg, z.astype(cfg.dtype), a.astype(cfg.dtype))
 
-    z_goal = encoded(goal).astype(np.float64)
+    z_goal, goal_image = encoded(goal).astype(np.float64), image(goal)
     if roadmap is not None:
         hops = moves_to(roadmap, _nearest(roadmap, z_goal))
     T = settings.horizon
     plan, pos, path, latent, first = np.zeros((T, cfg.u_dim)), start, [start], [], None
+    seen_blocked, blocked, repeated = {}, 0, 0         # image bytes -> moves blocked from it
     for _ in range(settings.steps):
-        z = encoded(pos).astype(np.float64)
+        now = image(pos)
+        z = encode(params, cfg, now)[0][0].astype(np.float64)
         reference = z_goal
         if roadmap is not None:
             ahead = roadmap.nodes[route(roadmap, hops, _nearest(roadmap, z), T)]
             reference = np.concatenate([ahead, np.repeat(z_goal[None], T - len(ahead), axis=0)])
+        here = seen_blocked.setdefault(now.tobytes(), set())
+        avoid = here if settings.remember_blocked else set()
         with np.errstate(over="ignore", invalid="ignore"):
-            plan, planned, cost = ilqr(step, z, reference, _initial_plans(plan, settings, rng),
-                                       settings)
-        if not np.isfinite(cost):                      # every plan ran away: stand still
-            plan = np.zeros_like(plan)
+            if settings.whole_moves:
+                plan = whole_move_plan(step, z, reference, plan, avoid, settings,
+                                       stay=np.array_equal(now, goal_image))
+                planned = _rollout(step, z[None], plan[None], planar.ACTION_BOUND)[0][0]
+            else:
+                plan, planned, cost = ilqr(step, z, reference,
+                                           _initial_plans(plan, settings, rng), settings)
+                if not np.isfinite(cost):              # every plan ran away: stand still
+                    plan = np.zeros_like(plan)
+                if _move(plan[0]) in avoid:
+                    plan = whole_move_plan(step, z, reference, plan, avoid, settings, stay=True)
         first = planned if first is None else first
+        move = _move(plan[0])
         pos, _ = planar.step(pos, np.clip(plan[0], -planar.ACTION_BOUND, planar.ACTION_BOUND))
+        if move != (0, 0) and np.array_equal(image(pos), now):     # it did not move
+            blocked += 1
+            repeated += move in here
+            here.add(move)
         path.append(pos)
         latent.append(z)
     latent.append(encoded(pos))
     path = np.array(path)
-    return {**_score(path, goal, settings), "path": path, "latent": np.array(latent),
-            "plan": first}
+    return {**_score(path, goal, settings), "blocked": blocked, "repeated": repeated,
+            "path": path, "latent": np.array(latent), "plan": first}
 
 
 def oracle_episode(start, goal, settings=None):
@@ -320,27 +428,40 @@ def oracle_episode(start, goal, settings=None):
     route = planar.shortest_path(start, goal, radius=settings.goal_radius)
     path = np.concatenate([route, np.repeat(route[-1:], max(0, settings.steps + 1 - len(route)), axis=0)])
     path = path[:settings.steps + 1]
-    return {**_score(path, goal, settings), "path": path}
+    return {**_score(path, goal, settings), "blocked": 0, "repeated": 0, "path": path}
 
 
-def control_report(params, cfg, n_tasks=10, seed=0, settings=None, keep=0, roadmap=None):
-    """The protocol for one model: n_tasks tasks drawn from `seed` (the same for every
-    model), iLQR (with a `Roadmap`, along its routes) against the oracle on each. Settings
-    default to ControlSettings(), with a roadmap to ROADMAP_SETTINGS. -> {"model": {"score",
-    "final_distance", "ends_in_goal"}: mean over tasks, "oracle": the same, "episodes": the
-    first `keep` episodes with their paths}."""
+def episode_rng(seed, task):
+    """The generator of task `task`'s episode (its random initial plans): one per task, so
+    that any task can be run again alone."""
+    return np.random.default_rng([seed, task])
+
+
+def control_report(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roadmap=None,
+                   protocol="corner"):
+    """A protocol for one model: n_tasks tasks (default TASKS[protocol]) of
+    PROTOCOLS[protocol] drawn from `seed` (the same for every model), iLQR (with a
+    `Roadmap`, along its routes) against the oracle on each. Settings default to
+    ControlSettings(), with a roadmap to ROADMAP_SETTINGS. -> {"model": {"score",
+    "final_distance", "ends_in_goal", "blocked", "repeated"}: means over the tasks, and
+    "failed": the tasks not ended in the goal; "oracle": the means; "episodes": the first
+    `keep` episodes with their paths; "tasks"}."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {sorted(PROTOCOLS)}, got {protocol!r}")
+    n_tasks = TASKS[protocol] if n_tasks is None else _as_positive_int("n_tasks", n_tasks)
     if settings is None:
         settings = ControlSettings() if roadmap is None else ROADMAP_SETTINGS
-    starts, goals = control_tasks(n_tasks, np.random.default_rng(seed))
-    rng = np.random.default_rng(seed + 1)
-    model = [control_episode(params, cfg, s, g, rng, settings, roadmap)
-             for s, g in zip(starts, goals)]
+    starts, goals = PROTOCOLS[protocol](n_tasks, np.random.default_rng(seed))
+    model = [control_episode(params, cfg, s, g, episode_rng(seed, i), settings, roadmap)
+             for i, (s, g) in enumerate(zip(starts, goals))]
     oracle = [oracle_episode(s, g, settings) for s, g in zip(starts, goals)]
     def mean(episodes):
         return {key: float(np.mean([e[key] for e in episodes]))
-                for key in ("score", "final_distance", "ends_in_goal")}
+                for key in ("score", "final_distance", "ends_in_goal", "blocked", "repeated")}
 
-    return {"model": mean(model), "oracle": mean(oracle), "episodes": model[:keep],
+    return {"model": {**mean(model), "failed": [i for i, e in enumerate(model)
+                                                if not e["ends_in_goal"]]},
+            "oracle": mean(oracle), "episodes": model[:keep],
             "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
 
 
@@ -360,6 +481,77 @@ def exact_planar_model():
     params["enc.1.W"] = np.array([[cfg.B_init, 0, 0, 0], [0, cfg.B_init, 0, 0]])
     params["enc.1.b"] = np.array([0.0, 0.0, -8.0, -8.0])
     return params, cfg
+
+
+# --- why a model fails a controller ------------------------------------------------
+#
+# A planner that trusts the model chooses the move the model predicts to land nearest where
+# it wants to go. These measures ask, for every valid position and every move from it, what
+# that choice would be, without running a controller: in the passages between the rooms
+# (planar.in_passage), where every task between two rooms must go, and in the rooms.
+
+def mean_step(params, cfg, z, a):
+    """The transition's one-step mean: z (P, Z), a (P, U) -> (P, Z)."""
+    if cfg.transition == "nonlinear":
+        return nonlinear_step_forward(params, cfg, z, a)[0]
+    A, B, o, _ = transition_forward(params, cfg, z)
+    return _matvec(A, z) + _matvec(B, a) + o
+
+
+def diagnosis(params, cfg, data=None):
+    """The model's one-step predictions of every move, by region ("passages", "rooms").
+
+    For every valid position p and integer move m != 0 with p + m valid (the moves the
+    world makes), mu_p the encoded mean and d_p the mean latent distance from mu_p to its
+    valid 4-neighbours (a grid step there):
+      "prediction_error": the mean of |f(mu_p, m) - mu_(p+m)| / d_p, in grid steps;
+      "wrong_move": the share of (p, m) for which the integer move predicted to land nearest
+        mu_(p+m) is not m, so that a planner aiming at p + m through the model moves wrong;
+      "blocked_choice": the share for which that move is blocked from p: the agent stays;
+      "grid_step": the median d_p over the region, relative to the median over all positions
+        (below 1 where the map is compressed);
+    and with a planar.Dataset, "coverage": the training transitions from the region's
+    positions, per position, relative to the mean over all positions.
+    -> {"passages": {...}, "rooms": {...}}."""
+    pos, mu = latent_map(params, cfg)
+    mu = mu.astype(np.float64)
+    index = -np.ones((planar.IMAGE_SIZE, planar.IMAGE_SIZE), np.int64)
+    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
+    r = int(planar.ACTION_BOUND)
+    moves = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)])
+
+    def lookup(q):                                     # index of each position, -1 if invalid
+        ok = planar.is_valid(q)
+        return np.where(ok, index[np.clip(q[..., 0], 0, 39), np.clip(q[..., 1], 0, 39)], -1)
+
+    near = lookup(pos[:, None] + np.array([(1, 0), (-1, 0), (0, 1), (0, -1)]))     # (M, 4)
+    gap = np.linalg.norm(mu[np.maximum(near, 0)] - mu[:, None], axis=2)
+    grid_step = np.nanmean(np.where(near >= 0, gap, np.nan), axis=1)                 # d_p
+    target = lookup(pos[:, None] + moves)                                            # (M, 49)
+    p64 = {k: v.astype(np.float64) for k, v in params.items()}
+    cfg64 = dataclasses.replace(cfg, dtype="float64")
+    predicted = mean_step(p64, cfg64, np.repeat(mu, len(moves), axis=0),
+                          np.tile(moves.astype(np.float64), (len(pos), 1))).reshape(len(pos), len(moves), -1)
+    source, move = np.nonzero((target >= 0) & np.any(moves != 0, axis=1))           # valid moves
+    landing = mu[target[source, move]]                                               # (V, Z)
+    error = np.linalg.norm(predicted[source, move] - landing, axis=1) / grid_step[source]
+    choice = np.argmin(np.sum((predicted[source] - landing[:, None]) ** 2, axis=2), axis=1)
+    wrong = choice != move
+    blocked = target[source, choice] < 0
+    passage = planar.in_passage(pos)
+    if data is not None:
+        starts = lookup(data.train.pos[:, :-1].reshape(-1, 2))
+        counts = np.bincount(starts, minlength=len(pos)).astype(np.float64)
+    result = {}
+    for name, region in (("passages", passage), ("rooms", ~passage)):
+        mine = region[source]
+        result[name] = {"prediction_error": float(np.mean(error[mine])),
+                        "wrong_move": float(np.mean(wrong[mine])),
+                        "blocked_choice": float(np.mean(blocked[mine])),
+                        "grid_step": float(np.median(grid_step[region]) / np.median(grid_step))}
+        if data is not None:
+            result[name]["coverage"] = float(counts[region].mean() / counts.mean())
+    return result
 
 
 # --- curvature ---------------------------------------------------------------------

@@ -862,7 +862,11 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
     "prediction", "kl_prior", "upper", "consistency", "stability", unweighted, and "total",
     the weighted sum)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    weight = _weights(cfg, weights)
+    return _loss_and_grads(params, cfg, x, u, noise, _weights(cfg, weights))
+
+
+def _loss_and_grads(params, cfg, x, u, noise, weight):
+    """`loss_and_grads` on checked inputs (`train` checks its data once, not every step)."""
     out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise)
     N, K, Z = x.shape[0], cfg.K, cfg.z_dim
 
@@ -976,15 +980,19 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
         state["t"][name] += 1
         t = state["t"][name]
         m_scale, v_scale = 1.0 - beta1 ** t, 1.0 - beta2 ** t
-        m *= beta1
-        m += (1.0 - beta1) * g
+        work = np.multiply(g, 1.0 - beta1)          # one scratch array: the same operations,
+        m *= beta1                                  # in the same order, as written above
+        m += work
+        np.multiply(g, 1.0 - beta2, out=work)
+        work *= g
         v *= beta2
-        v += (1.0 - beta2) * g * g
-        step = np.sqrt(v / v_scale)
-        step += eps
-        np.divide(m, step, out=step)
-        step *= lr / m_scale
-        params[name] -= step
+        v += work
+        np.divide(v, v_scale, out=work)
+        np.sqrt(work, out=work)
+        work += eps
+        np.divide(m, work, out=work)
+        work *= lr / m_scale
+        params[name] -= work
 
 
 # =============================================================================
@@ -1080,7 +1088,7 @@ def _first_non_finite(terms, grads, grad_norm, dtype):
     for name in LOSS_TERMS + ("total",):
         if not math.isfinite(terms[name]):
             return f"the {name} term is {terms[name]}"
-    for name, g in grads.items():
+    for name, g in grads.items() if not math.isfinite(grad_norm) else ():  # else all finite
         if not np.all(np.isfinite(g)):
             return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
     if not grad_norm < math.sqrt(np.finfo(dtype).max):
@@ -1113,7 +1121,7 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
                                                 checkpoint, checkpoint_every)
     state = new_state(cfg, rng) if state is None else state
     x, u = _check_train_data(state.params, cfg, data)
-    params, adam, run_rng = state.params, state.adam, state.rng
+    params, adam, run_rng, weight = state.params, state.adam, state.rng, _weights(cfg, None)
     first_step, started = state.step, time.perf_counter()
     last_line, since_line = started, []
 
@@ -1124,7 +1132,7 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
         noise = sample_noise(cfg, settings.batch, run_rng)
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                _, grads, terms = loss_and_grads(params, cfg, xb, ub, noise)
+                _, grads, terms = _loss_and_grads(params, cfg, xb, ub, noise, weight)
                 if step <= settings.freeze_transition:   # the transition keeps its start:
                     grads = {name: g for name, g in grads.items()       # Adam leaves it be
                              if not name.startswith("trans.")}
@@ -1584,14 +1592,16 @@ def _check_train_args(cfg, steps, rng, settings, state, checkpoint, checkpoint_e
 
 
 def _check_train_data(params, cfg, data):
-    """The trajectories `train` draws its windows from -> x (N, T+1, D), u (N, T, U)."""
+    """The trajectories `train` draws its windows from, checked whole -> x (N, T+1, D),
+    u (N, T, U) in cfg.dtype."""
     x, u = _windows(data)
     if x.ndim != 3 or x.shape[1] < cfg.K + 1:
         raise ValueError(f"data: expected trajectories x (N, T+1, D) with T >= K = {cfg.K}, "
                          f"got x of shape {x.shape}")
     _check_inputs(params, cfg, x[:1, :cfg.K + 1], u[:1, :cfg.K],
                   sample_noise(cfg, 1, np.random.default_rng(0)))
-    return x, u
+    x = _as_finite("x", x, x.shape, cfg.dtype, "pixel values", bounds=(0, 1))  # all of it, once
+    return x, _as_finite("u", u, (x.shape[0], x.shape[1] - 1, cfg.u_dim), cfg.dtype)
 
 
 def _check_checkpointable(rng):

@@ -232,6 +232,28 @@ def valid_positions():
     return np.stack([x, y], axis=-1).astype(np.int64)
 
 
+def in_passage(pos):
+    """Whether each valid position lies in a passage: within 5 pixels of the lines x = 20.5
+    or y = 20.5 through the obstacles' centres, along which the walls between the four rooms
+    run. That is the crossing at the centre, the gaps at the left and right edges and the
+    strips beside the walls, 281 of the 1010 valid positions; the rest is the four rooms.
+
+    Parameters
+    ----------
+    pos : int array (..., 2)
+        Valid positions (x, y).
+
+    Returns
+    -------
+    passage : bool array (...,)
+    """
+    pos = _as_positions(pos)
+    if not is_valid(pos).all():
+        raise ValueError("pos must hold valid positions (see is_valid)")
+    centre = np.array(OBSTACLE_CENTRES[0][0]) - 0.5     # position p's centre is p + 0.5
+    return (np.abs(pos - centre) <= 5).any(axis=-1)
+
+
 def render(pos, dtype=np.float64):
     """Draw the image of the world with the agent at each position.
 
@@ -506,6 +528,37 @@ def _moves():
     """(49, 2) int64: every integer move an action in [-3, 3]^2 can round to."""
     r = np.arange(-int(ACTION_BOUND), int(ACTION_BOUND) + 1)
     return np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+@functools.lru_cache(maxsize=1)
+def _move_graph():
+    """(M, 49) int64: for each valid position (valid_positions' order), the index of the
+    position each integer move leads to, -1 where it is not valid."""
+    pos = valid_positions()
+    index = -np.ones((IMAGE_SIZE, IMAGE_SIZE), np.int64)
+    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
+    target = pos[:, None] + _moves()[None]
+    inside = is_valid(target)
+    safe = np.where(inside[..., None], target, 0)
+    return np.where(inside, index[safe[..., 0], safe[..., 1]], -1)
+
+
+def move_distances(start):
+    """The fewest moves from `start` to every valid position, by breadth-first search over
+    the moves `shortest_path` takes. -> (M,) int64 in the order of `valid_positions()`."""
+    start = _as_positions(start, "start")
+    if start.shape != (2,) or not is_valid(start):
+        raise ValueError(f"start must be one valid position (x, y); got {start.tolist()}")
+    graph = _move_graph()
+    first = np.flatnonzero((valid_positions() == start).all(axis=1))
+    hops = np.full(len(graph), -1, np.int64)
+    hops[first], frontier, n = 0, first, 0
+    while len(frontier):
+        n += 1
+        reached = graph[frontier].ravel()
+        frontier = np.unique(reached[(reached >= 0) & (hops[reached] < 0)])
+        hops[frontier] = n
+    return hops
 
 
 def shortest_path(start, goal, radius=0.0):

@@ -24,11 +24,11 @@ import numpy as np
 
 import mse2c
 import planar
-from control import curvature
+from control import TASKS, curvature
 from lab.bench import bench
 from lab.figures import _figure_control
-from lab.runs import (MAIN_STEPS, _control_analysis, _model_metrics, _train_argv, _write_json,
-                      command_main, command_table1, load_planar, table1_rows)
+from lab.runs import (MAIN_STEPS, PLANNER_NAMES, _control_analysis, _model_metrics, _train_argv,
+                      _write_json, command_main, command_table1, load_planar, table1_rows)
 from mse2c import (A_FORMS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
                    SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
                    TrainSettings, load, reference_settings, save, train)
@@ -113,28 +113,37 @@ def command_evaluate(args):
 
 
 def command_control(args):
-    """Run the control protocol on a checkpoint with both planners (iLQR, and iLQR along the
-    roadmap of its training data), beside the oracle on the same tasks."""
+    """Both control protocols on a checkpoint with every planner (iLQR, and iLQR along the
+    roadmap of its training data, with and without whole moves and the memory of blocked
+    ones), beside the oracle on the same tasks; the diagnosis and the curvature."""
     ckpt = load(args.checkpoint)
     params, cfg = ckpt.state.params, ckpt.cfg
     data = load_planar(ckpt.info.get("data_n", planar.DATA_N), ckpt.info.get("data_seed", planar.DATA_SEED),
                        args.data_dir)                  # its own data; a saved model: ours
-    analysis = _control_analysis(params, cfg, data, args.tasks, seed=args.seed)
-    report = {"model": analysis["control"], "roadmap": analysis["roadmap"],
-              "oracle": analysis["oracle"], "tasks": analysis["tasks"],
+    tasks = {"corner": args.tasks, "anywhere": args.anywhere_tasks}
+    report = {**_control_analysis(params, cfg, data, tasks, seed=args.seed),
               "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
     if args.json:
         print(json.dumps(report, indent=1))
     else:
-        for who, name in (("model", "iLQR"), ("roadmap", "roadmap + iLQR"), ("oracle", "oracle")):
-            r = report[who]
-            print(f"{name:>14}: score {r['score']:.3f}, final distance {r['final_distance']:.2f}, "
-                  f"ends in the goal {r['ends_in_goal']:.2f}  ({args.tasks} tasks)")
+        for protocol, n in tasks.items():
+            print(f"{protocol} tasks ({n}):")
+            for who in ("ilqr", "roadmap", "roadmap_plain", "oracle"):
+                r = report[protocol][who]
+                print(f"  {PLANNER_NAMES.get(who, who):>22}: score {r['score']:.3f}, final "
+                      f"distance {r['final_distance']:.2f}, ends in the goal "
+                      f"{r['ends_in_goal']:.2f}, blocked moves {r['blocked']:.2f} "
+                      f"(repeated {r['repeated']:.2f})")
+        for region, d in report["diagnosis"].items():
+            print(f"{region}: one-step error {d['prediction_error']:.3f} grid steps, wrong move "
+                  f"{d['wrong_move']:.3f}, blocked choice {d['blocked_choice']:.3f}, grid step "
+                  f"{d['grid_step']:.2f}, coverage {d['coverage']:.2f}")
         c = report["curvature"]
         print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
               + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
     if args.figure:
-        _figure_control({"model": [ckpt]}, Path(args.figure), data, methods=("model",))
+        _figure_control({"model": [ckpt]}, Path(args.figure), data, {"model": [report]},
+                        methods=("model",))
     return report
 
 
@@ -248,13 +257,19 @@ def _build_parser():
 
     c = sub.add_parser("control", help="control with a checkpoint's latent model",
                        description="Receding-horizon iLQR in the latent space of a checkpoint "
-                       "on the control protocol (start in [3, 7]^2, goal (37, 37), (37, 3) or "
-                       "(3, 37), 40 steps), with two planners: iLQR towards the goal, and iLQR "
-                       "along the roadmap of the training data's moves (the data the model was "
-                       "trained on, from the cache). Beside them the oracle on the same tasks, "
-                       "and the model's curvature.")
+                       "on two protocols of 40 steps: the corner tasks (start in [3, 7]^2, goal "
+                       "(37, 37), (37, 3) or (3, 37)) and tasks anywhere (start and goal "
+                       "anywhere, at least 8 moves apart). Three planners: iLQR towards the "
+                       "goal; iLQR along the roadmap of the training data's moves (the data the "
+                       "model was trained on, from the cache), executing whole moves and "
+                       "remembering blocked ones; the same without those two. Beside them the "
+                       "oracle on the same tasks, the diagnosis of the model's one-step "
+                       "predictions in the passages and the rooms, and its curvature.")
     c.add_argument("checkpoint", help="a checkpoint.npz written by train")
-    c.add_argument("--tasks", type=_positive_int, default=10, help="tasks (default 10)")
+    c.add_argument("--tasks", type=_positive_int, default=TASKS["corner"],
+                   help=f"corner tasks (default {TASKS['corner']})")
+    c.add_argument("--anywhere-tasks", type=_positive_int, default=TASKS["anywhere"],
+                   help=f"tasks anywhere (default {TASKS['anywhere']})")
     c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
     c.add_argument("--figure", help="also draw the paths of the first 3 tasks into this PNG")
     c.add_argument("--json", action="store_true", help="print the numbers as JSON")
@@ -274,8 +289,10 @@ def _build_parser():
     r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="models trained at once, one BLAS thread each (default: the cores)")
     r.add_argument("--no-ablation", action="store_true", help="only the six rows of Table 1")
-    r.add_argument("--control-tasks", type=_positive_int, default=10,
-                   help="control tasks per model (default 10)")
+    r.add_argument("--control-tasks", type=_positive_int, default=TASKS["corner"],
+                   help=f"corner control tasks per model (default {TASKS['corner']})")
+    r.add_argument("--anywhere-tasks", type=_positive_int, default=TASKS["anywhere"],
+                   help=f"control tasks anywhere per model (default {TASKS['anywhere']})")
     _add_data_options(r, size=True)
 
     q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 import planar
-from control import control_report, latent_roadmap
+from control import control_episode, episode_rng, latent_roadmap, planners
 from mse2c import decoder_forward, encode, latent_map, predict_means
 
 def _pyplot():
@@ -88,35 +88,49 @@ def _figure_jstep(table, path):
     return fig
 
 
-def _figure_control(checkpoints, path, data, methods=("E2C", "ms-E2C(5)"), tasks=3):
-    """For a few methods (seed 0), with each planner: the agent's path on the world for a
-    few tasks, and on the latent map the path of its encodings and the first plan."""
+def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5)"), tasks=3):
+    """For a few methods (seed 0): the tasks anywhere that the plain roadmap planner fails
+    (the first `tasks` of those its analysis lists; the first tasks if it fails none), run
+    again with it (before) and with the roadmap planner (after): the agent's paths on the
+    world, and its encodings on the latent map. analyses: name -> [the `_control_analysis`
+    of each seed]."""
     plt = _pyplot()
     methods = [m for m in methods if m in checkpoints]
     fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
                              squeeze=False)
     for m, name in enumerate(methods):
-        ckpt = checkpoints[name][0]
+        ckpt, anywhere = checkpoints[name][0], analyses[name][0]["anywhere"]
         params, cfg = ckpt.state.params, ckpt.cfg
         pos, mu = latent_map(params, cfg)
-        for p, roadmap in enumerate((None, latent_roadmap(params, cfg, data.train.x))):
-            report = control_report(params, cfg, n_tasks=tasks, seed=0, keep=tasks,
-                                    roadmap=roadmap)
+        shown = anywhere["roadmap_plain"]["failed"][:tasks] or list(range(tasks))
+        starts, goals = (np.array(anywhere["tasks"][k])[shown] for k in ("starts", "goals"))
+        choices = planners(latent_roadmap(params, cfg, data.train.x))
+        for p, planner in enumerate(("roadmap_plain", "roadmap")):
+            settings, roadmap = choices[planner]
             world, latent = axes[0, 2 * m + p], axes[1, 2 * m + p]
             planar.plot_world(world)
             latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
-            for k, (episode, goal) in enumerate(zip(report["episodes"], report["tasks"]["goals"])):
+            ended = 0
+            for k, (task, start, goal) in enumerate(zip(shown, starts, goals)):
+                episode = control_episode(params, cfg, start, goal, episode_rng(0, task),
+                                          settings, roadmap)
+                ended += episode["ends_in_goal"]
                 colour = f"C{k}"
                 world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
                            color=colour, lw=1.5)
                 world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
                 latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2,
                             color=colour)
-                latent.plot(episode["plan"][:, 0], episode["plan"][:, 1], ":", color=colour, lw=2)
-            planner = "iLQR" if roadmap is None else "roadmap + iLQR"
-            world.set_title(f"{name}, {planner}: the agent's paths\n(score "
-                            f"{report['model']['score']:.2f} on these {tasks})", fontsize=8)
-            latent.set_title("the encoded path (solid) and the first plan (dotted)", fontsize=8)
+                goal_z = mu[np.flatnonzero((pos == goal).all(axis=1))[0]]
+                latent.plot(goal_z[0], goal_z[1], "*", ms=14, color=colour, mec="k")
+            title = "before: iLQR's action as it is" if planner == "roadmap_plain" else \
+                "after: whole moves, blocked ones remembered"
+            world.set_title(f"{name}, roadmap + iLQR, {title}\n(tasks anywhere "
+                            f"{', '.join(map(str, shown))}: {ended} of {len(shown)} end in the goal)",
+                            fontsize=8)
+            world.set(xlabel="x (pixels)", ylabel="y (pixels)")
+            latent.set_title("the same paths on the latent map (the encoded images)", fontsize=8)
+            latent.set(xlabel="$z_1$", ylabel="$z_2$")
             latent.set_aspect("equal", adjustable="datalim")
     fig.tight_layout()
     fig.savefig(path, dpi=80)

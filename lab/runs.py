@@ -21,14 +21,15 @@ import numpy as np
 
 import mse2c
 import planar
-from control import control_report, curvature, exact_planar_model, latent_roadmap
+from control import (TASKS, control_report, curvature, diagnosis, exact_planar_model,
+                     latent_roadmap, planners)
 from lab.bench import SPEED_PROBE, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
                          _figure_predictions)
 from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, Config, evaluate, latent_map, load,
                    map_quality)
 
-MAIN_STEPS, MAIN_BATCH = 8000, 64           # per model in the main job: both models in under
+MAIN_STEPS, MAIN_BATCH = 7500, 64           # per model in the main job: both models in under
                                             # 10 minutes on 2 cores (docs/training.md)
 
 
@@ -248,63 +249,137 @@ def _fingerprint(params):
     return digest.hexdigest()[:16]
 
 
-def _analysis(folder, ckpt, data, n_tasks=10):
-    """Control with both planners (the protocol's tasks, seed 0: the same for every model)
-    and curvature of a trained model, cached in folder/analysis.json with the model's
-    fingerprint and the number of tasks, and made again when either differs or a part is
-    missing (an analysis made before the roadmap has no "roadmap")."""
+PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
+                 "roadmap_plain": "roadmap + iLQR, plain"}
+ANALYSIS_PARTS = {"corner", "anywhere", "diagnosis", "curvature"}
+
+
+def _analysis(folder, ckpt, data, tasks=None):
+    """Control on both protocols with every planner, the diagnosis and the curvature of a
+    trained model (`_control_analysis`), cached in folder/analysis.json with the model's
+    fingerprint and the task counts, and made again when either differs or a part is
+    missing. tasks: protocol -> count (default control.TASKS)."""
     params, cfg = ckpt.state.params, ckpt.cfg
-    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": n_tasks}
+    tasks = dict(TASKS, **(tasks or {}))
+    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": tasks}
     try:
         cached = json.loads(path.read_text())
-        if cached.get("of") == key and {"control", "roadmap", "oracle", "curvature"} <= set(cached):
+        if cached.get("of") == key and ANALYSIS_PARTS <= set(cached):
             return cached
     except (OSError, ValueError):
         pass
-    control = _control_analysis(params, cfg, data, n_tasks)   # (its tasks: the same for all)
-    result = {"of": key, **{part: control[part] for part in ("control", "roadmap", "oracle")},
+    result = {"of": key, **_control_analysis(params, cfg, data, tasks),
               "curvature": curvature(params, cfg, np.random.default_rng(0))}
     _write_json(path, result)
     return result
 
 
-def _control_analysis(params, cfg, data, n_tasks, seed=0):
-    """Both planners on the protocol's tasks drawn from `seed`: {"control": iLQR's numbers,
-    "roadmap": iLQR along the roadmap of data.train, "oracle", "tasks"}."""
-    report = control_report(params, cfg, n_tasks=n_tasks, seed=seed)
+def _control_analysis(params, cfg, data, tasks=None, seed=0):
+    """Every planner of `control.planners` on each protocol's tasks drawn from `seed` (the
+    same for every model), and the diagnosis. tasks: protocol -> count (default
+    control.TASKS). -> {protocol: {"tasks", "oracle", and a planner -> its numbers},
+    "diagnosis": control.diagnosis with data's coverage}."""
+    tasks = dict(TASKS, **(tasks or {}))
     roadmap = latent_roadmap(params, cfg, data.train.x)
-    return {"control": report["model"], "oracle": report["oracle"], "tasks": report["tasks"],
-            "roadmap": control_report(params, cfg, n_tasks=n_tasks, seed=seed,
-                                      roadmap=roadmap)["model"]}
+    result = {}
+    for protocol, n in tasks.items():
+        entry = {}
+        for name, (settings, planner_roadmap) in planners(roadmap).items():
+            report = control_report(params, cfg, n, seed, settings, roadmap=planner_roadmap,
+                                    protocol=protocol)
+            entry[name] = report["model"]
+        result[protocol] = {"tasks": report["tasks"], "oracle": report["oracle"], **entry}
+    result["diagnosis"] = diagnosis(params, cfg, data)
+    return result
 
 
-def _markdown_control(rows, analyses, exact):
-    """Control with both planners and curvature per method, mean ± std across its models,
-    then the exact model (`exact`: the analysis of `exact_planar_model`), the oracle and
-    the papers."""
-    numbers = ("score", "final_distance", "ends_in_goal")
-    lines = ["| method | iLQR: score | final distance | ends in goal | roadmap + iLQR: score | "
-             "final distance | ends in goal | Taylor error | A_t spread |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    def stat(values):
-        if any(v is None for v in values):                       # no A_t: nonlinear
-            return "-"
-        return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+def _markdown_control(rows, analyses, exact, protocol):
+    """Control on one protocol, every planner, mean ± std across each method's models, then
+    the exact model (`exact`: the `_control_analysis` of `exact_planar_model`), the oracle
+    and, on the corner protocol, the papers."""
+    lines = ["| method | iLQR: score | ends in goal | roadmap + iLQR: score | of the oracle | "
+             "final distance | ends in goal | blocked moves | repeated | plain roadmap: score "
+             "| ends in goal |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    oracle = exact[protocol]["oracle"]["score"]
+    def stat(values, digits=3):
+        return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+    def cells(entries):
+        get = lambda planner, key: [e[protocol][planner][key] for e in entries]
+        return [stat(get("ilqr", "score")), stat(get("ilqr", "ends_in_goal"), 2),
+                stat(get("roadmap", "score")),
+                f"{100 * np.mean(get('roadmap', 'score')) / oracle:.0f} %" if oracle else "-",
+                stat(get("roadmap", "final_distance"), 2), stat(get("roadmap", "ends_in_goal"), 2),
+                stat(get("roadmap", "blocked"), 2), stat(get("roadmap", "repeated"), 2),
+                stat(get("roadmap_plain", "score")), stat(get("roadmap_plain", "ends_in_goal"), 2)]
 
     for name, _ in rows:
-        a = analyses[name]
-        lines.append(f"| {name} | " + " | ".join(
-            [stat([x[planner][k] for x in a]) for planner in ("control", "roadmap") for k in numbers]
-            + [stat([x["curvature"][k] for x in a]) for k in ("taylor_error", "A_spread")]) + " |")
+        lines.append(f"| {name} | " + " | ".join(cells(analyses[name])) + " |")
     lines.append("| exact model (`exact_planar_model`) | " + " | ".join(
-        f"{exact[planner][k]:.3f}" for planner in ("control", "roadmap") for k in numbers)
-        + " | 0 | 0 |")
-    oracle = exact["oracle"]
-    lines.append("| oracle (shortest path on the true grid) | " + " | ".join(
-        f"{oracle[k]:.3f}" for k in numbers) + " | - | - | - | - | - |")
-    lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - | - | - | - |",
-              "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - | - | - | - |"]
+        c.split(" ±")[0] for c in cells([exact])) + " |")
+    o = exact[protocol]["oracle"]
+    lines.append(f"| oracle (shortest path on the true grid) | - | - | {o['score']:.3f} | 100 % | "
+                 f"{o['final_distance']:.2f} | {o['ends_in_goal']:.2f} | 0 | 0 | - | - |")
+    if protocol == "corner":
+        lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - | - | - | - | - | - |",
+                  "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - | - | - | - | - | - |"]
     return "\n".join(lines) + "\n"
+
+
+def _markdown_diagnosis(rows, analyses, exact):
+    """The diagnosis (`control.diagnosis`) and curvature per method, mean across its models."""
+    lines = ["| method | passages: one-step error | wrong move | blocked choice | grid step | "
+             "rooms: one-step error | wrong move | blocked choice | grid step | "
+             "coverage, passages / rooms | Taylor error | A_t spread |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    def row(name, entries):
+        cells = []
+        for region in ("passages", "rooms"):
+            d = [e["diagnosis"][region] for e in entries]
+            cells += [f"{np.mean([x['prediction_error'] for x in d]):.3f}",
+                      f"{100 * np.mean([x['wrong_move'] for x in d]):.1f} %",
+                      f"{100 * np.mean([x['blocked_choice'] for x in d]):.1f} %",
+                      f"{np.mean([x['grid_step'] for x in d]):.2f}"]
+        cells.append(" / ".join(f"{np.mean([e['diagnosis'][r]['coverage'] for e in entries]):.2f}"
+                                for r in ("passages", "rooms")))
+        for key in ("taylor_error", "A_spread"):
+            values = [e["curvature"][key] for e in entries] if "curvature" in entries[0] else [0.0]
+            cells.append("-" if any(v is None for v in values) else f"{np.mean(values):.4f}")
+        return f"| {name} | " + " | ".join(cells) + " |"
+
+    lines += [row(name, analyses[name]) for name, _ in rows]
+    lines.append(row("exact model (`exact_planar_model`)", [exact]))
+    return "\n".join(lines) + "\n"
+
+
+def _control_sections(rows, analyses, exact, tasks):
+    """The Markdown of control: a table per protocol, then the diagnosis, with their notes."""
+    return [
+        "\n## Control in the latent space\n",
+        f"\nThe corner protocol: {tasks['corner']} tasks per model, start in [3, 7]^2, goal "
+        "(37, 37), (37, 3) or (3, 37).\n\n", _markdown_control(rows, analyses, exact, "corner"),
+        f"\nTasks anywhere: {tasks['anywhere']} tasks per model, start and goal anywhere in the "
+        "world, at least 8 of the oracle's moves apart.\n\n",
+        _markdown_control(rows, analyses, exact, "anywhere"),
+        "\nBoth: 40 steps; score = the share of steps within 2 pixels of the goal; the tasks "
+        "are drawn from seed 0, the same for every model. iLQR: the cost pulls towards the "
+        "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the shortest "
+        "route through the training data's moves, then the goal (R = 0.01), executing the "
+        "whole move the model rates best and never a move it has seen blocked from that "
+        "image; plain roadmap: the same without those two; blocked moves, repeated: per task, "
+        "the roadmap planner's moves the world blocked, and those that repeated a move already "
+        "blocked from that image (docs/control.md).\n",
+        "\n## Why a model fails a controller, and curvature\n\n",
+        _markdown_diagnosis(rows, analyses, exact),
+        "\nFor every valid position and every move from it: one-step error = the distance "
+        "from the transition's prediction to the encoded landing, in grid steps there; wrong "
+        "move = the share for which the move predicted to land nearest is another; blocked "
+        "choice = the share for which that move is blocked; grid step = the median latent "
+        "distance between grid neighbours, relative to the whole map's; coverage = training "
+        "transitions per position, relative to the mean. Passages: within 5 pixels of the "
+        "lines through the obstacles (planar.in_passage). Taylor error: the one-step mean "
+        "map's relative second-order error; A_t spread: A_t's relative spread over the valid "
+        "states (docs/control.md).\n"]
 
 
 def _write_figures(out, table, checkpoints, data):
@@ -388,21 +463,14 @@ def command_table1(args, argv):
             ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
             sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
                          _markdown_table({name: table[name] for name in ablation}, paper=False)]
-        analyses = {name: [_analysis(f, c, data, args.control_tasks)
-                           for f, c in zip(folders[name], checkpoints[name])] for name, _ in rows}
-        exact = _control_analysis(*exact_planar_model(), data, args.control_tasks)
-        sections += ["\n## Control in the latent space, and curvature\n",
-                     _markdown_control(rows, analyses, exact),
-                     f"\nControl: receding-horizon iLQR, {args.control_tasks} tasks per model "
-                     "(start in [3, 7]^2, goal (37, 37), (37, 3) or (3, 37), 40 steps); score = "
-                     "share of steps within 2 pixels of the goal. iLQR: the cost pulls towards the "
-                     "encoded goal (Q = 10, R = 1); roadmap + iLQR: towards the next nodes of the "
-                     "shortest route through the training data's moves, then the goal (R = 0.01). "
-                     "Taylor error: the one-step mean map's relative second-order error; A_t "
-                     "spread: A_t's relative spread over the valid states (docs/control.md).\n",
-                     "\n## Every model\n", _markdown_runs(table)]
+        tasks = {"corner": args.control_tasks, "anywhere": args.anywhere_tasks}
+        analyses = {name: [_analysis(f, c, data, tasks) for f, c in zip(folders[name], checkpoints[name])]
+                    for name, _ in rows}
+        exact = _control_analysis(*exact_planar_model(), data, tasks)
+        sections += _control_sections(rows, analyses, exact, tasks)
+        sections += ["\n## Every model\n", _markdown_runs(table)]
         _write_figures(out, table, checkpoints, data)
-        _figure_control(checkpoints, out / "control.png", data, tasks=min(3, args.control_tasks))
+        _figure_control(checkpoints, out / "control.png", data, analyses)
     finally:                                     # a stopped run too: its resumption adds to it
         record = _run_record(out, argv, started, resuming, machine, seeds=seeds,
                              steps=args.steps, jobs=args.jobs, train_args=args.train_args,

@@ -250,27 +250,37 @@ def test_resuming_a_checkpoint_that_does_not_record_its_data_uses_the_default_an
 
 
 def test_control_of_the_exact_model_on_a_task_whose_answer_is_known(tmp_path, capsys):
-    """Task seed 1 goes from (5, 5) to (3, 37), straight down through the gap at the left
-    edge: with a perfect model iLQR gets there within 3 steps of the oracle, whose score is
-    (steps + 1 - m) / steps for the m moves into the goal's disc; the roadmap's route of
-    observed moves gets there too, later. The exact model is linear: curvature 0."""
+    """Corner task seed 1 goes from (5, 5) to (3, 37), straight down through the gap at the
+    left edge: with a perfect model iLQR gets there within 3 steps of the oracle, whose score
+    is (steps + 1 - m) / steps for the m moves into the goal's disc; the roadmap's route of
+    observed moves gets there too, later. On the task anywhere the roadmap planner ends in
+    the goal. The exact model is linear: curvature 0, and its predictions are exact."""
     saved_exact_model(tmp_path / "exact.npz", info={"data_n": 400, "data_seed": 0})
     status, out, err = run(capsys, "control", str(tmp_path / "exact.npz"), "--tasks", "1",
-                           "--seed", "1", "--json", "--data-dir", "cache")
+                           "--anywhere-tasks", "1", "--seed", "1", "--json", "--data-dir", "cache")
     assert (status, err) == (0, "")
     report = json.loads(out)
-    assert report["tasks"] == {"starts": [[5, 5]], "goals": [[3, 37]]}
+    corner = report["corner"]
+    assert corner["tasks"] == {"starts": [[5, 5]], "goals": [[3, 37]]}
     settings = control.ControlSettings()
     disc = [p for p in planar.valid_positions() if np.hypot(*(p - (3, 37))) <= 2]
     m = min(len(planar.shortest_path(np.array([5, 5]), p)) - 1 for p in disc)
-    assert report["oracle"] == {"score": (settings.steps + 1 - m) / settings.steps,
-                                "final_distance": 0.0, "ends_in_goal": 1.0}
-    for planner in ("model", "roadmap"):
-        assert report[planner]["ends_in_goal"] == 1.0
-        assert report[planner]["final_distance"] <= settings.goal_radius
-    oracle = report["oracle"]["score"]
-    assert oracle - 3 / settings.steps <= report["model"]["score"] <= oracle
-    assert 0.5 * oracle <= report["roadmap"]["score"] <= oracle      # round the observed moves
+    assert corner["oracle"] == {"score": (settings.steps + 1 - m) / settings.steps,
+                                "final_distance": 0.0, "ends_in_goal": 1.0, "blocked": 0.0,
+                                "repeated": 0.0}
+    for planner in ("ilqr", "roadmap", "roadmap_plain"):
+        assert corner[planner]["ends_in_goal"] == 1.0
+        assert corner[planner]["final_distance"] <= settings.goal_radius
+    oracle = corner["oracle"]["score"]
+    assert oracle - 3 / settings.steps <= corner["ilqr"]["score"] <= oracle
+    assert 0.5 * oracle <= corner["roadmap"]["score"] <= oracle      # round the observed moves
+    start, goal = (np.array(p[0]) for p in report["anywhere"]["tasks"].values())
+    assert len(planar.shortest_path(start, goal)) - 1 >= control.MIN_MOVES
+    assert report["anywhere"]["roadmap"]["ends_in_goal"] == 1.0
+    assert report["anywhere"]["roadmap"]["blocked"] == 0.0
+    for region in ("passages", "rooms"):
+        assert report["diagnosis"][region]["prediction_error"] < 1e-10
+        assert report["diagnosis"][region]["wrong_move"] == 0.0
     assert report["curvature"]["taylor_error"] < 1e-20 and report["curvature"]["A_spread"] == 0.0
 
 
@@ -285,14 +295,17 @@ def short_episodes(monkeypatch, steps=4):
     of the cost."""
     real = control.control_report
 
-    def short(params, cfg, n_tasks=10, seed=0, settings=None, keep=0, roadmap=None):
+    def short(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roadmap=None,
+              protocol="corner"):
         if settings is None:
             settings = control.ControlSettings() if roadmap is None else control.ROADMAP_SETTINGS
         settings = dataclasses.replace(settings, steps=steps, iterations=1)
-        return real(params, cfg, n_tasks, seed, settings, keep, roadmap)
+        return real(params, cfg, n_tasks, seed, settings, keep, roadmap, protocol)
 
-    for module in (runs, figures):
-        monkeypatch.setattr(module, "control_report", short)
+    episode = control.control_episode
+    monkeypatch.setattr(runs, "control_report", short)
+    monkeypatch.setattr(figures, "control_episode", lambda *args: episode(
+        *args[:5], dataclasses.replace(args[5], steps=steps, iterations=1), *args[6:]))
 
 
 def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_training(
@@ -303,7 +316,8 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
     monkeypatch.setattr(runs, "TABLE1_ROWS", TWO_ROWS)
     short_episodes(monkeypatch)
     args = ["table1", "--no-ablation", "--seeds", "2", "--steps", "3", "--jobs", "2",
-            "--out", "t1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1"]
+            "--out", "t1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1",
+            "--anywhere-tasks", "1"]
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "")
     out_dir = tmp_path / "t1"

@@ -1,5 +1,8 @@
 """Control in the latent space: iLQR, the oracle, the protocol, the curvature measure."""
 
+import dataclasses
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -498,3 +501,164 @@ def test_the_roadmap_takes_the_exact_model_round_the_wall_where_ilqr_stops(walks
                                    control.ROADMAP_SETTINGS, roadmap)
     assert routed["ends_in_goal"] and np.abs(np.diff(routed["path"], axis=0)).max() <= 3
     assert routed["score"] >= 0.9 * control.oracle_episode(start, goal)["score"]
+
+
+# --- tasks anywhere, whole moves, blocked moves -------------------------------------------
+
+def test_tasks_anywhere_are_valid_pairs_at_least_min_moves_apart_and_reproducible():
+    starts, goals = control.anywhere_tasks(16, np.random.default_rng(0))
+    assert starts.shape == goals.shape == (16, 2) and starts.dtype == np.int64
+    assert planar.is_valid(starts).all() and planar.is_valid(goals).all()
+    moves = [len(planar.shortest_path(s, g)) - 1 for s, g in zip(starts, goals)]
+    assert min(moves) == control.MIN_MOVES                  # the bound is reached, not passed
+    assert len({tuple(s) for s in starts}) == 16            # anywhere: not a few corners
+    assert planar.in_passage(starts).any() and (~planar.in_passage(goals)).any()
+    first = control.anywhere_tasks(4, np.random.default_rng(0))
+    for mine, theirs in zip(first, (starts, goals)):
+        np.testing.assert_array_equal(mine, theirs[:4])     # the first tasks of any n agree
+    far = control.anywhere_tasks(3, np.random.default_rng(1), min_moves=12)
+    assert min(len(planar.shortest_path(s, g)) - 1 for s, g in zip(*far)) >= 12
+    with pytest.raises(ValueError, match="protocol: expected one of"):
+        control.control_report(*control.exact_planar_model(), protocol="centre")
+
+
+def test_passages_are_where_the_rooms_meet():
+    """281 positions in the bands along the walls; every shortest path from one room to
+    another runs through them, and none within a room needs them."""
+    pos = planar.valid_positions()
+    passage = planar.in_passage(pos)
+    assert passage.sum() == 281
+    assert planar.in_passage(np.array([[20, 20], [3, 20], [36, 20], [15, 5], [25, 33]])).all()
+    assert not planar.in_passage(np.array([[8, 8], [14, 5], [26, 33], [33, 9]])).any()
+    rooms = {(0, 0): [8, 8], (1, 0): [32, 8], (0, 1): [8, 32], (1, 1): [32, 32]}
+    for a, start in rooms.items():
+        for b, goal in rooms.items():
+            path = planar.shortest_path(np.array(start), np.array(goal))
+            assert planar.in_passage(path).any() == (a != b), (a, b)
+
+
+def reflected_exact_model():
+    """The exact model with its transition turned round: z' = z - 0.15 a, every move
+    predicted as its opposite."""
+    params, cfg = control.exact_planar_model()
+    params = dict(params)
+    params["trans.B"] = -params["trans.B"]
+    return params, cfg
+
+
+def test_diagnosis_of_the_exact_model_and_of_one_whose_every_prediction_is_known():
+    """Exact: every move predicted exactly. Turned round (z' = z - 0.15 a): the error of
+    move m is 2 |m| grid steps, the move predicted nearest any landing p + m is -m (always
+    wrong), and it is blocked where p - m is not valid; counted here position by position."""
+    params, cfg = control.exact_planar_model()
+    walks = planar.sample_trajectories(200, 10, np.random.default_rng(0))
+    data = SimpleNamespace(train=SimpleNamespace(pos=walks[2]))
+    exact = control.diagnosis(params, cfg, data)
+    for region in exact.values():
+        assert region["prediction_error"] < 1e-12 and region["wrong_move"] == 0.0
+        assert region["blocked_choice"] == 0.0 and region["grid_step"] == pytest.approx(1.0)
+    pos = planar.valid_positions()
+    counts = {tuple(p): 0 for p in pos}
+    for p in walks[2][:, :-1].reshape(-1, 2):
+        counts[tuple(p)] += 1
+    passage = planar.in_passage(pos)
+    mean = np.mean(list(counts.values()))
+    for name, region in (("passages", passage), ("rooms", ~passage)):
+        assert exact[name]["coverage"] == pytest.approx(
+            np.mean([counts[tuple(p)] for p in pos[region]]) / mean)
+
+    turned = control.diagnosis(*reflected_exact_model())
+    assert "coverage" not in turned["rooms"]
+    valid = {tuple(p) for p in pos}
+    for name, region in (("passages", passage), ("rooms", ~passage)):
+        errors, blocked = [], []
+        for x, y in pos[region]:
+            for dx in range(-3, 4):
+                for dy in range(-3, 4):
+                    if (dx, dy) != (0, 0) and (x + dx, y + dy) in valid:
+                        errors.append(2 * np.hypot(dx, dy))
+                        blocked.append((x - dx, y - dy) not in valid)
+        assert turned[name]["prediction_error"] == pytest.approx(np.mean(errors), rel=1e-9)
+        assert turned[name]["wrong_move"] == 1.0
+        assert turned[name]["blocked_choice"] == pytest.approx(np.mean(blocked))
+        assert 0 < turned[name]["blocked_choice"] < 1
+
+
+def exact_step():
+    params, cfg = control.exact_planar_model()
+    return lambda z, a: control.latent_step(params, cfg, z, a)
+
+
+def test_whole_move_plan_takes_the_move_the_model_rates_best_and_never_a_blocked_one():
+    """With the exact model and the reference one move (2, -1) away, then held there, the
+    best whole move is (2, -1); with it blocked, one of its neighbours, and none blocked."""
+    settings = control.ROADMAP_SETTINGS
+    z0 = 0.15 * np.array([10.0, 10.0])
+    reference = np.repeat((z0 + 0.15 * np.array([2.0, -1.0]))[None], settings.horizon, axis=0)
+    plan = np.full((settings.horizon, 2), 0.2)                 # rounds to no move at all
+    best = control.whole_move_plan(exact_step(), z0, reference, plan, set(), settings)
+    assert tuple(best[0]) == (2.0, -1.0)
+    np.testing.assert_allclose(best[1:], 0.0, atol=0.05)       # and then it stays
+    blocked = {(2, -1), (2, 0)}
+    other = control.whole_move_plan(exact_step(), z0, reference, plan, blocked, settings)
+    move = tuple(int(m) for m in other[0])
+    assert move not in blocked and np.array_equal(other[0], np.round(other[0]))
+    assert abs(move[0] - 2) + abs(move[1] + 1) == 1            # a neighbour of (2, -1)
+    here = np.repeat(z0[None], settings.horizon, axis=0)       # already where it should be:
+    kept = control.whole_move_plan(exact_step(), z0, here, plan, set(), settings, stay=True)
+    assert tuple(kept[0]) == (0.0, 0.0)                        # it stays at the goal image,
+    moved = control.whole_move_plan(exact_step(), z0, here, plan, set(), settings)
+    assert tuple(moved[0]) != (0.0, 0.0)                       # nowhere else
+
+
+def test_a_controller_that_remembers_blocked_moves_never_repeats_one():
+    """Plain iLQR with the exact model from (14, 8) to (26, 8): the straight move right runs
+    into the wall. Without the memory it is tried again and again; with it, never twice
+    from the same image. Both count what the world blocked."""
+    params, cfg = control.exact_planar_model()
+    start, goal = np.array([14, 8]), np.array([26, 8])
+    settings = control.ControlSettings(steps=12, iterations=2)
+    forgetful = control.control_episode(params, cfg, start, goal, np.random.default_rng(0),
+                                        settings)
+    assert forgetful["blocked"] >= 8 and forgetful["repeated"] == forgetful["blocked"] - 1
+    blocked_moves = sum(not np.array_equal(a, b) is False for a, b in
+                        zip(forgetful["path"][:-1], forgetful["path"][1:]))
+    assert blocked_moves >= forgetful["blocked"]               # it stood still each time
+    careful = control.control_episode(params, cfg, start, goal, np.random.default_rng(0),
+                                      dataclasses.replace(settings, remember_blocked=True))
+    assert careful["blocked"] >= 1 and careful["repeated"] == 0
+
+
+def test_a_task_runs_the_same_alone_as_in_the_report():
+    """Each task's episode has a generator of its own (`episode_rng`): run alone, it is the
+    report's episode."""
+    params, cfg = control.exact_planar_model()
+    settings = control.ControlSettings(steps=5, iterations=1)
+    report = control.control_report(params, cfg, 3, seed=4, settings=settings, keep=3,
+                                    protocol="anywhere")
+    starts, goals = (np.array(report["tasks"][k]) for k in ("starts", "goals"))
+    alone = control.control_episode(params, cfg, starts[2], goals[2], control.episode_rng(4, 2),
+                                    settings)
+    np.testing.assert_array_equal(alone["path"], report["episodes"][2]["path"])
+    np.testing.assert_array_equal(alone["plan"], report["episodes"][2]["plan"])
+    assert report["model"]["failed"] == [i for i, e in enumerate(report["episodes"])
+                                         if not e["ends_in_goal"]]
+
+
+def test_ilqr_gives_a_plan_whose_model_is_not_finite_no_gains_and_the_others_theirs():
+    """A plan whose linearisation holds inf (a model run away) gets zero gains where its
+    quadratic model is not finite and finite ones elsewhere, not a singular Q_uu that stops
+    the solver; the finite plans get the gains they get without it."""
+    A, B = np.eye(2), 0.5 * np.eye(2)
+    z, a, Fz, Fa = control._rollout(linear_step(A, B, np.zeros(2)), np.zeros((2, 2)),
+                                    np.random.default_rng(0).uniform(-1, 1, (2, 4, 2)), 3.0)
+    Fa = Fa.copy()
+    Fa[1, 2] = np.inf
+    settings = control.ControlSettings(horizon=4)
+    with np.errstate(invalid="ignore"):
+        k, K = control.ilqr_backward(z, a, Fz, Fa, np.ones(2), settings)
+    assert np.all(k[1, 2] == 0) and np.all(K[1, 2] == 0)
+    assert np.isfinite(k).all() and np.isfinite(K).all()
+    k0, K0 = control.ilqr_backward(z[:1], a[:1], Fz[:1], Fa[:1], np.ones(2), settings)
+    np.testing.assert_array_equal(k[0], k0[0])
+    np.testing.assert_array_equal(K[0], K0[0])

@@ -127,40 +127,41 @@ def test_predictions_draw_the_true_frames_above_each_models_decoded_rollout(tmp_
     assert_drawn(fig, tmp_path / "p.png")
 
 
-def test_control_draws_each_planners_paths_on_the_world_and_in_the_latent_space(tmp_path,
-                                                                                  monkeypatch):
-    """With the exact model the encoded path is 0.15 times the world path, and the score in
-    the title is the share of the drawn path's steps within 2 pixels of the goal. Episodes
-    of 12 steps (the protocol's 40 are tested in test_control.py)."""
-    real = control.control_report
-    monkeypatch.setattr(figures, "control_report", lambda *args, roadmap=None, **kwargs: real(
-        *args, roadmap=roadmap, settings=dataclasses.replace(
-            control.ControlSettings() if roadmap is None else control.ROADMAP_SETTINGS,
-            steps=12), **kwargs))
+def test_control_draws_the_failed_tasks_before_and_after_on_the_world_and_the_latent_map(
+        tmp_path, monkeypatch):
+    """The tasks the analysis lists as failed by the plain roadmap planner, run again with
+    it and with the roadmap planner: with the exact model the encoded path is 0.15 times the
+    world path, and the title counts the drawn paths that end within 2 pixels of the goal.
+    Episodes of 12 steps (the protocol's 40 are tested in test_control.py)."""
+    real = control.control_episode
+    monkeypatch.setattr(figures, "control_episode", lambda *args: real(
+        *args[:5], dataclasses.replace(args[5], steps=12), *args[6:]))
     params, cfg = control.exact_planar_model()
     walks = planar.sample_trajectories(300, 10, np.random.default_rng(0))[0]
     checkpoints = {"exact": [SimpleNamespace(state=SimpleNamespace(params=params), cfg=cfg)]}
+    starts, goals = control.anywhere_tasks(3, np.random.default_rng(0))
+    analysis = {"anywhere": {"tasks": {"starts": starts.tolist(), "goals": goals.tolist()},
+                             "roadmap_plain": {"failed": [2]}}}
     fig = figures._figure_control(checkpoints, tmp_path / "c.png", SimpleNamespace(
-        train=SimpleNamespace(x=walks)), methods=("exact", "absent"), tasks=1)
+        train=SimpleNamespace(x=walks)), {"exact": [analysis]}, methods=("exact", "absent"))
     axes = np.reshape(fig.axes, (2, 2))
-    starts, goals = control.control_tasks(1, np.random.default_rng(0))
-    for p, planner in enumerate(("iLQR", "roadmap + iLQR")):
+    for p, when in enumerate(("before", "after")):
         world, latent = axes[0, p], axes[1, p]
         title = world.get_title()
-        assert title.startswith(f"exact, {planner}: the agent's paths\n(score ")
+        assert title.startswith(f"exact, roadmap + iLQR, {when}: ")
         path_line, goal_star = world.get_lines()
         path = np.column_stack([path_line.get_xdata(), path_line.get_ydata()]) - 0.5
-        assert path.shape == (13, 2) and np.array_equal(path[0], starts[0])
+        assert path.shape == (13, 2) and np.array_equal(path[0], starts[2])
         assert np.abs(np.diff(path, axis=0)).max() <= 3
         np.testing.assert_array_equal(np.column_stack([goal_star.get_xdata(),
-                                                       goal_star.get_ydata()])[0] - 0.5, goals[0])
-        score = float(re.search(r"score (\d\.\d\d) on these 1", title).group(1))
-        within = np.linalg.norm(path[1:] - goals[0], axis=1) <= 2.0
-        assert score == pytest.approx(np.mean(within), abs=0.005)
-        encoded, plan = latent.get_lines()
+                                                       goal_star.get_ydata()])[0] - 0.5, goals[2])
+        ended = int(np.linalg.norm(path[-1] - goals[2]) <= 2.0)
+        assert title.endswith(f"(tasks anywhere 2: {ended} of 1 end in the goal)")
+        encoded, goal_z = latent.get_lines()
         np.testing.assert_allclose(np.column_stack([encoded.get_xdata(), encoded.get_ydata()]),
                                    0.15 * path, atol=1e-9)
-        assert len(plan.get_xdata()) == control.ControlSettings().horizon + 1
+        np.testing.assert_allclose([goal_z.get_xdata()[0], goal_z.get_ydata()[0]], 0.15 * goals[2],
+                                   atol=1e-9)
         (states,) = [c for c in latent.collections if isinstance(c, PathCollection)]
         np.testing.assert_allclose(states.get_offsets(), 0.15 * planar.valid_positions(), atol=1e-9)
     assert_drawn(fig, tmp_path / "c.png")

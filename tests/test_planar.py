@@ -593,3 +593,16 @@ def test_plot_trajectory_shows_given_images_in_given_axes():
         planar.plot_trajectory(pos[0], u[0], axes=axes[0, :2])
     with pytest.raises(ValueError, match=r"x must have shape \(3, 1600\) or \(3, 40, 40\)"):
         planar.plot_trajectory(pos[0], u[0], x=np.zeros((2, S * S)))
+
+
+def test_move_distances_are_the_lengths_of_the_shortest_paths():
+    valid = planar.valid_positions()
+    rng = np.random.default_rng(3)
+    for start in valid[rng.integers(len(valid), size=3)]:
+        hops = planar.move_distances(start)
+        assert hops.shape == (len(valid),) and hops.min() == 0 and hops.max() > 8
+        assert np.array_equal(valid[hops == 0], start[None])
+        for goal in rng.integers(len(valid), size=4):
+            assert hops[goal] == len(planar.shortest_path(start, valid[goal])) - 1
+    with pytest.raises(ValueError, match="start must be one valid position"):
+        planar.move_distances(np.array([20, 5]))

@@ -14,6 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+import control
 import mse2c
 from helpers import small_config
 from lab import bench, runs
@@ -90,25 +91,54 @@ def test_markdown_runs_has_a_row_per_model(three_seeds):
     assert len(lines) == 2 + 6
 
 
+def planner(score, blocked=0.0):
+    return {"score": score, "final_distance": 10 * score, "ends_in_goal": float(score > 0.5),
+            "blocked": blocked, "repeated": blocked / 2}
+
+
+def region(error):
+    return {"prediction_error": error, "wrong_move": error / 10, "blocked_choice": error / 20,
+            "grid_step": 1 - error, "coverage": 1 + error}
+
+
 def analysis(score, taylor, spread):
-    planner = {"score": score, "final_distance": 10 * score, "ends_in_goal": score > 0.5}
-    return {"control": planner, "roadmap": {**planner, "score": score / 2},
+    protocol = {"ilqr": planner(score), "roadmap": planner(score / 2, blocked=4 * score),
+                "roadmap_plain": planner(score / 4)}
+    return {"corner": protocol, "anywhere": protocol,
+            "diagnosis": {"passages": region(2 * score), "rooms": region(score)},
             "curvature": {"taylor_error": taylor, "A_spread": spread}}
 
 
+ROWS = (("E2C", {}), ("Non-linear E2C", {}))
+ANALYSES = {"E2C": [analysis(0.2, 1e-3, 0.1), analysis(0.4, 3e-3, 0.3)],
+            "Non-linear E2C": [analysis(0.5, 0.01, None), analysis(0.5, 0.03, None)]}
+EXACT = {"corner": {"ilqr": planner(0.25), "roadmap": planner(0.8), "roadmap_plain": planner(0.7),
+                    "oracle": planner(0.8)},
+         "diagnosis": {"passages": region(0.0), "rooms": region(0.0)}}
+
+
 def test_markdown_control_gives_mean_and_spread_across_models_then_the_references():
-    rows = (("E2C", {}), ("Non-linear E2C", {}))
-    analyses = {"E2C": [analysis(0.2, 1e-3, 0.1), analysis(0.4, 3e-3, 0.3)],
-                "Non-linear E2C": [analysis(0.5, 0.01, None), analysis(0.5, 0.03, None)]}
-    one = {"score": 0.9, "final_distance": 1.5, "ends_in_goal": 1.0}
-    exact = {"control": {**one, "score": 0.25}, "roadmap": one, "oracle": {**one, "score": 0.95}}
-    lines = runs._markdown_control(rows, analyses, exact).splitlines()
-    assert lines[2] == ("| E2C | 0.300 ± 0.100 | 3.000 ± 1.000 | 0.000 ± 0.000 | 0.150 ± 0.050 "
-                        "| 3.000 ± 1.000 | 0.000 ± 0.000 | 0.002 ± 0.001 | 0.200 ± 0.100 |")
-    assert lines[3].endswith("| 0.020 ± 0.010 | - |")            # no A_t: non-linear
-    assert lines[4] == ("| exact model (`exact_planar_model`) | 0.250 | 1.500 | 1.000 | 0.900 "
-                        "| 1.500 | 1.000 | 0 | 0 |")
-    assert lines[5].startswith("| oracle (shortest path on the true grid) | 0.950 | 1.500 | 1.000 |")
+    lines = runs._markdown_control(ROWS, ANALYSES, EXACT, "corner").splitlines()
+    assert lines[2] == ("| E2C | 0.300 ± 0.100 | 0.00 ± 0.00 | 0.150 ± 0.050 | 19 % "
+                        "| 1.50 ± 0.50 | 0.00 ± 0.00 | 1.20 ± 0.40 | 0.60 ± 0.20 "
+                        "| 0.075 ± 0.025 | 0.00 ± 0.00 |")
+    assert lines[3].startswith("| Non-linear E2C | 0.500 ± 0.000 | 0.00 ± 0.00 | 0.250 ± 0.000 | 31 % |")
+    assert lines[4] == ("| exact model (`exact_planar_model`) | 0.250 | 0.00 | 0.800 | 100 % "
+                        "| 8.00 | 1.00 | 0.00 | 0.00 | 0.700 | 1.00 |")
+    assert lines[5] == ("| oracle (shortest path on the true grid) | - | - | 0.800 | 100 % | 8.00 "
+                        "| 1.00 | 0 | 0 | - | - |")
+    assert lines[6].startswith("| PCC, as PC3 reports it | 0.566 ± 0.032 |")
+    anywhere = runs._markdown_control(ROWS, ANALYSES, {"anywhere": EXACT["corner"]}, "anywhere")
+    assert "PCC" not in anywhere and anywhere.splitlines()[2] == lines[2]
+
+
+def test_markdown_diagnosis_gives_each_region_and_the_curvature_per_method():
+    lines = runs._markdown_diagnosis(ROWS, ANALYSES, EXACT).splitlines()
+    assert lines[2] == ("| E2C | 0.600 | 6.0 % | 3.0 % | 0.40 | 0.300 | 3.0 % | 1.5 % | 0.70 "
+                        "| 1.60 / 1.30 | 0.0020 | 0.2000 |")
+    assert lines[3].endswith("| 2.00 / 1.50 | 0.0200 | - |")          # no A_t: non-linear
+    assert lines[4] == ("| exact model (`exact_planar_model`) | 0.000 | 0.0 % | 0.0 % | 1.00 "
+                        "| 0.000 | 0.0 % | 0.0 % | 1.00 | 1.00 / 1.00 | 0.0000 | 0.0000 |")
 
 
 # --- the run record -----------------------------------------------------------------
@@ -270,33 +300,36 @@ def test_a_run_resumes_when_one_of_its_folders_holds_a_checkpoint(tmp_path):
     assert not runs._resuming({"a": [tmp_path / "absent"], "b": [tmp_path]})
 
 
-def test_an_analysis_is_cached_for_its_model_and_task_count_and_made_again_otherwise(tmp_path, monkeypatch):
+def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_otherwise(
+        tmp_path, monkeypatch):
     made = []
 
-    def fake_control(params, cfg, data, n_tasks):
-        made.append(n_tasks)
-        return {"control": {"score": 0.5}, "roadmap": {"score": 0.7}, "oracle": {"score": 0.9},
-                "tasks": "not kept"}
+    def fake_control(params, cfg, data, tasks):
+        made.append(tasks["anywhere"])
+        return {"corner": {"roadmap": {"score": 0.7}}, "anywhere": {"roadmap": {"score": 0.5}},
+                "diagnosis": {"passages": {}}}
 
     monkeypatch.setattr(runs, "_control_analysis", fake_control)
     monkeypatch.setattr(runs, "curvature", lambda params, cfg, rng: {"taylor_error": 0.1, "A_spread": 0.2})
     ckpt = saved_model(tmp_path, 5, 5)
-    first = runs._analysis(tmp_path, ckpt, None, n_tasks=3)
-    assert first == {"of": {"model": runs._fingerprint(ckpt.state.params), "tasks": 3},
-                     "control": {"score": 0.5}, "roadmap": {"score": 0.7},
-                     "oracle": {"score": 0.9}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2}}
+    first = runs._analysis(tmp_path, ckpt, None, {"anywhere": 3})
+    assert first == {"of": {"model": runs._fingerprint(ckpt.state.params),
+                            "tasks": {"corner": control.TASKS["corner"], "anywhere": 3}},
+                     "corner": {"roadmap": {"score": 0.7}}, "anywhere": {"roadmap": {"score": 0.5}},
+                     "diagnosis": {"passages": {}}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2}}
     assert json.loads((tmp_path / "analysis.json").read_text()) == first
-    assert runs._analysis(tmp_path, ckpt, None, n_tasks=3) == first and made == [3]
-    runs._analysis(tmp_path, ckpt, None, n_tasks=4)                 # another task count
+    assert runs._analysis(tmp_path, ckpt, None, {"anywhere": 3}) == first and made == [3]
+    runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})             # another task count
     assert made == [3, 4]
     ckpt.state.params["enc.0.W"][0, 0] += 1.0                       # another model
     assert runs._fingerprint(ckpt.state.params) != first["of"]["model"]
-    runs._analysis(tmp_path, ckpt, None, n_tasks=4)
+    runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
     assert made == [3, 4, 4]
     older = json.loads((tmp_path / "analysis.json").read_text())
-    del older["roadmap"]                                             # made before the roadmap
+    del older["anywhere"]                                            # made before that protocol
     (tmp_path / "analysis.json").write_text(json.dumps(older))
-    assert "roadmap" in runs._analysis(tmp_path, ckpt, None, n_tasks=4) and made == [3, 4, 4, 4]
+    assert "anywhere" in runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
+    assert made == [3, 4, 4, 4]
     (tmp_path / "analysis.json").write_text("{half a fi")
-    runs._analysis(tmp_path, ckpt, None, n_tasks=4)
+    runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
     assert made == [3, 4, 4, 4, 4]

@@ -305,10 +305,10 @@ def test_gradient_too_large_for_adam_stops_the_run():
 
 
 def test_non_finite_gradient_stops_the_run_naming_the_parameter(monkeypatch):
-    """A gradient gone NaN with a finite loss (forced by wrapping loss_and_grads): the
+    """A gradient gone NaN with a finite loss (forced by wrapping _loss_and_grads): the
     step is not applied."""
     cfg = small_f32()
-    original = mse2c.loss_and_grads
+    original = mse2c._loss_and_grads                    # what train calls, on checked data
     calls = []
 
     def nan_at_call_5(*args, **kwargs):
@@ -318,7 +318,7 @@ def test_non_finite_gradient_stops_the_run_naming_the_parameter(monkeypatch):
             grads["trans.B.W"][0, 0] = np.nan
         return total, grads, terms
 
-    monkeypatch.setattr(mse2c, "loss_and_grads", nan_at_call_5)
+    monkeypatch.setattr(mse2c, "_loss_and_grads", nan_at_call_5)
     state, seen = _step_params(cfg, 20)
     assert state.diverged == "step 5: the gradient of trans.B.W has 1 non-finite entries"
     assert state.step == 4
@@ -363,13 +363,13 @@ def test_weight_decay_adds_l2_to_the_gradient(monkeypatch):
     """With a zero loss gradient, weight decay alone drives Adam: its first step moves
     every non-zero parameter by lr against its sign."""
     cfg = small_f32()
-    original = mse2c.loss_and_grads
+    original = mse2c._loss_and_grads                    # what train calls, on checked data
 
     def zero_grads(*args, **kwargs):
         total, grads, terms = original(*args, **kwargs)
         return total, {k: np.zeros_like(g) for k, g in grads.items()}, terms
 
-    monkeypatch.setattr(mse2c, "loss_and_grads", zero_grads)
+    monkeypatch.setattr(mse2c, "_loss_and_grads", zero_grads)
     rng = np.random.default_rng(0)
     state = mse2c.new_state(cfg, rng)
     start = {k: v.copy() for k, v in state.params.items()}
@@ -493,3 +493,19 @@ def test_step_counts_are_checked_against_the_step_naming_the_parameter(checkpoin
     with pytest.raises(mse2c.CheckpointError, match=r"its adam_t\['[a-z.0-9A-Z]+'\]: "
                                                     r"expected an int in \[0, 3\], got 4"):
         mse2c.load(checkpoint_file)
+
+
+@pytest.mark.parametrize("where, value, message", [
+    ("x", 2.0, r"x: expected pixel values in \[0, 1\], got range \[0.0, 2.0\]"),
+    ("x", np.nan, "x: expected finite values, got 1 non-finite entries"),
+    ("u", np.inf, "u: expected finite values, got 1 non-finite entries"),
+])
+def test_train_checks_all_its_data_before_the_first_step(where, value, message):
+    """A bad value in the last trajectory, which the first steps may never draw, stops
+    train before any step: the data are checked whole once, not batch by batch."""
+    data = toy_data()
+    getattr(data, where)[-1, -1, -1] = value
+    steps = []
+    with pytest.raises(ValueError, match=message):
+        run(small_f32(), 3, data=data, callback=lambda state, terms: steps.append(state.step))
+    assert steps == []

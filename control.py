@@ -133,7 +133,8 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
     """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
     plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
     (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I. A
-    plan whose quadratic model is not finite (its rollout ran away) gets zero gains.
+    plan whose quadratic model is not finite (its rollout ran away) gets zero gains at the
+    steps where it is not, and gains that ignore what follows before them.
     -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
     a gain, not the horizon)."""
     P, T, U = a.shape
@@ -306,11 +307,16 @@ MIN_MOVES = 8                   # tasks anywhere: start and goal at least this m
 def anywhere_tasks(n, rng, min_moves=MIN_MOVES):
     """n tasks anywhere: start and goal uniform over the valid positions, drawn as a pair
     and drawn again until the oracle needs at least `min_moves` moves from one to the other
-    (`planar.move_distances`, the moves of `planar.shortest_path`). -> starts (n, 2), goals (n, 2), int positions (x, y); the
-    first k tasks of any n agree."""
+    (`planar.move_distances`, the moves of `planar.shortest_path`). -> starts (n, 2),
+    goals (n, 2), int positions (x, y); the first k tasks of any n agree."""
+    min_moves = _as_positive_int("min_moves", min_moves)
     valid = planar.valid_positions()
-    starts, goals = [], []
+    starts, goals, draws = [], [], 0
     while len(starts) < n:
+        draws += 1
+        if draws > 1000 * n:
+            raise ValueError(f"min_moves: expected a distance that pairs of valid positions "
+                             f"reach, got {min_moves} (no pair in {1000 * n} draws)")
         start, goal = rng.integers(len(valid), size=2)
         if planar.move_distances(valid[start])[goal] >= min_moves:
             starts.append(valid[start])
@@ -341,18 +347,20 @@ WHOLE_MOVES = 10                # the whole moves whole_move_plan weighs, the li
 def whole_move_plan(step, z0, reference, plan, blocked, settings, stay=False):
     """The plan (T, U) whose first action is a whole move: of the integer moves, none of the
     `blocked` ones and no move at all unless `stay`, the WHOLE_MOVES the model predicts to
-    land nearest the first reference point, each followed by the rest of `plan` shifted by
-    a step and iLQR'd with the move held; the one of least J. The world executes rint(a),
+    land nearest the first reference point, each followed by the rest of `plan` (T, U),
+    the plan for now, and iLQR'd with the move held; the one of least J. The world executes rint(a),
     so a continuous first action can round to a move iLQR did not plan, to none when it is
     small, or to one seen blocked from here; and standing still in a world that does not
     move by itself is a step lost, or every step after it when planning comes to the same."""
     r = int(planar.ACTION_BOUND)
     moves = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
                       if (dx, dy) not in blocked and (stay or (dx, dy) != (0, 0))], float)
+    if len(moves) == 0:                                 # every move blocked: stand still
+        return np.concatenate([np.zeros_like(plan[:1]), plan[1:]])
     first = np.broadcast_to(reference, (plan.shape[0], len(z0)))[0]
     landing = step(np.repeat(z0[None], len(moves), axis=0), moves)[0]
     moves = moves[np.argsort(np.sum((landing - first) ** 2, axis=1), kind="stable")[:WHOLE_MOVES]]
-    plans = np.repeat(np.concatenate([plan[1:], plan[-1:]])[None], len(moves), axis=0)
+    plans = np.repeat(plan[None], len(moves), axis=0)
     plans[:, 0] = moves
     return ilqr(step, z0, reference, plans, settings, hold_first=True)[0]
 
@@ -394,9 +402,9 @@ def control_episode(params, cfg, start, goal, rng, settings=None, roadmap=None):
         here = seen_blocked.setdefault(now.tobytes(), set())
         avoid = here if settings.remember_blocked else set()
         with np.errstate(over="ignore", invalid="ignore"):
-            if settings.whole_moves:
-                plan = whole_move_plan(step, z, reference, plan, avoid, settings,
-                                       stay=np.array_equal(now, goal_image))
+            if settings.whole_moves:                    # from the last plan, a step on
+                plan = whole_move_plan(step, z, reference, np.concatenate([plan[1:], plan[-1:]]),
+                                       avoid, settings, stay=np.array_equal(now, goal_image))
                 planned = _rollout(step, z[None], plan[None], planar.ACTION_BOUND)[0][0]
             else:
                 plan, planned, cost = ilqr(step, z, reference,
@@ -531,7 +539,8 @@ def diagnosis(params, cfg, data=None):
     p64 = {k: v.astype(np.float64) for k, v in params.items()}
     cfg64 = dataclasses.replace(cfg, dtype="float64")
     predicted = mean_step(p64, cfg64, np.repeat(mu, len(moves), axis=0),
-                          np.tile(moves.astype(np.float64), (len(pos), 1))).reshape(len(pos), len(moves), -1)
+                          np.tile(moves.astype(np.float64), (len(pos), 1)))
+    predicted = predicted.reshape(len(pos), len(moves), -1)                         # (M, 49, Z)
     source, move = np.nonzero((target >= 0) & np.any(moves != 0, axis=1))           # valid moves
     landing = mu[target[source, move]]                                               # (V, Z)
     error = np.linalg.norm(predicted[source, move] - landing, axis=1) / grid_step[source]

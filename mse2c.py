@@ -980,19 +980,20 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
         state["t"][name] += 1
         t = state["t"][name]
         m_scale, v_scale = 1.0 - beta1 ** t, 1.0 - beta2 ** t
-        work = np.multiply(g, 1.0 - beta1)          # one scratch array: the same operations,
-        m *= beta1                                  # in the same order, as written above
+        work = (1.0 - beta1) * g                    # scratch arrays, reused: the operations
+        m *= beta1                                  # written above, in their order
         m += work
         np.multiply(g, 1.0 - beta2, out=work)
         work *= g
         v *= beta2
         v += work
-        np.divide(v, v_scale, out=work)
-        np.sqrt(work, out=work)
-        work += eps
-        np.divide(m, work, out=work)
-        work *= lr / m_scale
-        params[name] -= work
+        step = work if work.dtype == v.dtype else np.empty_like(v)
+        np.divide(v, v_scale, out=step)
+        np.sqrt(step, out=step)
+        step += eps
+        np.divide(m, step, out=step)
+        step *= lr / m_scale
+        params[name] -= step
 
 
 # =============================================================================

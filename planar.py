@@ -250,8 +250,9 @@ def in_passage(pos):
     pos = _as_positions(pos)
     if not is_valid(pos).all():
         raise ValueError("pos must hold valid positions (see is_valid)")
-    centre = np.array(OBSTACLE_CENTRES[0][0]) - 0.5     # position p's centre is p + 0.5
-    return (np.abs(pos - centre) <= 5).any(axis=-1)
+    lines = np.array([OBSTACLE_CENTRES[0][0], OBSTACLE_CENTRES[4][1]])  # x of the vertical
+    return (np.abs(pos + 0.5 - lines) <= 5).any(axis=-1)     # wall, y of the horizontal one;
+                                                             # position p's centre is p + 0.5
 
 
 def render(pos, dtype=np.float64):
@@ -540,7 +541,9 @@ def _move_graph():
     target = pos[:, None] + _moves()[None]
     inside = is_valid(target)
     safe = np.where(inside[..., None], target, 0)
-    return np.where(inside, index[safe[..., 0], safe[..., 1]], -1)
+    graph = np.where(inside, index[safe[..., 0], safe[..., 1]], -1)
+    graph.flags.writeable = False                     # cached: nobody may change it
+    return graph
 
 
 def move_distances(start):

@@ -143,7 +143,7 @@ def command_control(args):
               + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
     if args.figure:
         _figure_control({"model": [ckpt]}, Path(args.figure), data, {"model": [report]},
-                        methods=("model",))
+                        methods=("model",), seed=args.seed)
     return report
 
 
@@ -271,7 +271,8 @@ def _build_parser():
     c.add_argument("--anywhere-tasks", type=_positive_int, default=TASKS["anywhere"],
                    help=f"tasks anywhere (default {TASKS['anywhere']})")
     c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
-    c.add_argument("--figure", help="also draw the paths of the first 3 tasks into this PNG")
+    c.add_argument("--figure", help="also draw, into this PNG, the tasks anywhere that the plain "
+                   "roadmap planner fails, before and after")
     c.add_argument("--json", action="store_true", help="print the numbers as JSON")
     _add_data_options(c)
 

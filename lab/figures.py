@@ -88,12 +88,13 @@ def _figure_jstep(table, path):
     return fig
 
 
-def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5)"), tasks=3):
+def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5)"), tasks=3,
+                    seed=0):
     """For a few methods (seed 0): the tasks anywhere that the plain roadmap planner fails
     (the first `tasks` of those its analysis lists; the first tasks if it fails none), run
     again with it (before) and with the roadmap planner (after): the agent's paths on the
     world, and its encodings on the latent map. analyses: name -> [the `_control_analysis`
-    of each seed]."""
+    of each seed, its tasks drawn from `seed`]."""
     plt = _pyplot()
     methods = [m for m in methods if m in checkpoints]
     fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
@@ -102,7 +103,8 @@ def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5
         ckpt, anywhere = checkpoints[name][0], analyses[name][0]["anywhere"]
         params, cfg = ckpt.state.params, ckpt.cfg
         pos, mu = latent_map(params, cfg)
-        shown = anywhere["roadmap_plain"]["failed"][:tasks] or list(range(tasks))
+        shown = (anywhere["roadmap_plain"]["failed"][:tasks]
+                 or list(range(min(tasks, len(anywhere["tasks"]["starts"])))))
         starts, goals = (np.array(anywhere["tasks"][k])[shown] for k in ("starts", "goals"))
         choices = planners(latent_roadmap(params, cfg, data.train.x))
         for p, planner in enumerate(("roadmap_plain", "roadmap")):
@@ -112,7 +114,7 @@ def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5
             latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
             ended = 0
             for k, (task, start, goal) in enumerate(zip(shown, starts, goals)):
-                episode = control_episode(params, cfg, start, goal, episode_rng(0, task),
+                episode = control_episode(params, cfg, start, goal, episode_rng(seed, task),
                                           settings, roadmap)
                 ended += episode["ends_in_goal"]
                 colour = f"C{k}"
@@ -123,8 +125,8 @@ def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5
                             color=colour)
                 goal_z = mu[np.flatnonzero((pos == goal).all(axis=1))[0]]
                 latent.plot(goal_z[0], goal_z[1], "*", ms=14, color=colour, mec="k")
-            title = "before: iLQR's action as it is" if planner == "roadmap_plain" else \
-                "after: whole moves, blocked ones remembered"
+            title = "before:\niLQR's action as it is" if planner == "roadmap_plain" else \
+                "after:\nwhole moves, no blocked move twice"
             world.set_title(f"{name}, roadmap + iLQR, {title}\n(tasks anywhere "
                             f"{', '.join(map(str, shown))}: {ended} of {len(shown)} end in the goal)",
                             fontsize=8)

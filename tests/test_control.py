@@ -662,3 +662,16 @@ def test_ilqr_gives_a_plan_whose_model_is_not_finite_no_gains_and_the_others_the
     k0, K0 = control.ilqr_backward(z[:1], a[:1], Fz[:1], Fa[:1], np.ones(2), settings)
     np.testing.assert_array_equal(k[0], k0[0])
     np.testing.assert_array_equal(K[0], K0[0])
+
+
+def test_whole_move_plan_stands_still_when_every_move_is_blocked_and_tasks_need_a_reachable_distance():
+    settings = control.ROADMAP_SETTINGS
+    z0 = 0.15 * np.array([10.0, 10.0])
+    every = {(dx, dy) for dx in range(-3, 4) for dy in range(-3, 4)}
+    plan = np.full((settings.horizon, 2), 1.0)
+    stuck = control.whole_move_plan(exact_step(), z0, z0 + 0.3, plan, every, settings)
+    assert tuple(stuck[0]) == (0.0, 0.0) and np.array_equal(stuck[1:], plan[1:])
+    with pytest.raises(ValueError, match="min_moves: expected a distance that pairs of valid"):
+        control.anywhere_tasks(1, np.random.default_rng(0), min_moves=100)
+    with pytest.raises(ValueError, match="min_moves: expected a positive int"):
+        control.anywhere_tasks(1, np.random.default_rng(0), min_moves=0)

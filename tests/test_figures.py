@@ -148,7 +148,7 @@ def test_control_draws_the_failed_tasks_before_and_after_on_the_world_and_the_la
     for p, when in enumerate(("before", "after")):
         world, latent = axes[0, p], axes[1, p]
         title = world.get_title()
-        assert title.startswith(f"exact, roadmap + iLQR, {when}: ")
+        assert title.startswith(f"exact, roadmap + iLQR, {when}:\n")
         path_line, goal_star = world.get_lines()
         path = np.column_stack([path_line.get_xdata(), path_line.get_ydata()]) - 0.5
         assert path.shape == (13, 2) and np.array_equal(path[0], starts[2])

@@ -112,3 +112,27 @@ def test_a_state_without_a_count_per_parameter_raises_value_error():
     state["t"] = 0                                       # the old single count
     with pytest.raises(ValueError, match=r"^state: expected adam_init\(params\)'s dict"):
         mse2c.adam_step(params, {"w": np.ones(2)}, state)
+
+
+@pytest.mark.parametrize("p_dtype, g_dtype", [(np.float32, np.float32), (np.float64, np.float64),
+                                              (np.float32, np.float64), (np.float64, np.float32)])
+def test_adam_step_is_the_algorithm_written_out_bit_for_bit(p_dtype, g_dtype):
+    """Two steps against Algorithm 1 written out with fresh arrays, in the same order of
+    operations: the same bits, whatever the dtypes of the parameters and the gradients."""
+    rng = np.random.default_rng(0)
+    p = {"w": rng.standard_normal((7, 5)).astype(p_dtype)}
+    mine, state = {"w": p["w"].copy()}, mse2c.adam_init(p)
+    m, v, w = np.zeros_like(p["w"]), np.zeros_like(p["w"]), p["w"].copy()
+    for t in (1, 2):
+        g = rng.standard_normal((7, 5)).astype(g_dtype)
+        mse2c.adam_step(mine, {"w": g}, state, lr=1e-2)
+        m *= 0.9
+        m += (1.0 - 0.9) * g
+        v *= 0.999
+        v += (1.0 - 0.999) * g * g
+        step = np.sqrt(v / (1.0 - 0.999 ** t))
+        step += 1e-8
+        step = m / step
+        step *= 1e-2 / (1.0 - 0.9 ** t)
+        w -= step
+        assert mine["w"].dtype == p_dtype and np.array_equal(mine["w"], w)

@@ -2,7 +2,7 @@
 # The main job's length: E2C and ms-E2C(5), 8000 steps, with batch 128 (the training
 # default, seed 0) and with the main job's batch 64 on seeds 1 and 2; and E2C, the model
 # whose map comes right last, at the main job's 7500 steps on seeds 0, 1, 2 (seed 0 is
-# also results/main). Two at a time, one BLAS thread each.
+# also results/main), and at 7000 on seed 0. Two at a time, one BLAS thread each.
 # Run from anywhere: ./results/tuning/main.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -22,3 +22,5 @@ e2c-batch-64-steps-7500-seed0 --K 1 --stability none --batch 64 --seed 0
 e2c-batch-64-steps-7500-seed1 --K 1 --stability none --batch 64 --seed 1
 e2c-batch-64-steps-7500-seed2 --K 1 --stability none --batch 64 --seed 2
 RUNS
+python mse2c.py train --steps 7000 --quiet --out results/tuning/main-job/e2c-batch-64-steps-7000-seed0 \
+    --K 1 --stability none --batch 64 --seed 0 > /dev/null && echo "e2c-batch-64-steps-7000-seed0 done"

@@ -3,7 +3,6 @@ a PNG of the figure's size that is not blank."""
 
 import dataclasses
 import math
-import re
 from types import SimpleNamespace
 
 import numpy as np

@@ -1,6 +1,5 @@
 """The tutorial notebook runs top to bottom in quick mode, every assertion in it holding."""
 
-import os
 from pathlib import Path
 
 import nbformat

@@ -352,9 +352,8 @@ def whole_move_plan(step, z0, reference, plan, blocked, settings, stay=False):
     so a continuous first action can round to a move iLQR did not plan, to none when it is
     small, or to one seen blocked from here; and standing still in a world that does not
     move by itself is a step lost, or every step after it when planning comes to the same."""
-    r = int(planar.ACTION_BOUND)
-    moves = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
-                      if (dx, dy) not in blocked and (stay or (dx, dy) != (0, 0))], float)
+    moves = np.array([m for m in planar.moves() if tuple(m) not in blocked
+                      and (stay or m.any())], float).reshape(-1, 2)
     if len(moves) == 0:                                 # every move blocked: stand still
         return np.concatenate([np.zeros_like(plan[:1]), plan[1:]])
     first = np.broadcast_to(reference, (plan.shape[0], len(z0)))[0]
@@ -521,21 +520,13 @@ def diagnosis(params, cfg, data=None):
     and with a planar.Dataset, "coverage": the training transitions from the region's
     positions, per position, relative to the mean over all positions.
     -> {"passages": {...}, "rooms": {...}}."""
-    pos, mu = latent_map(params, cfg)
+    pos, mu = latent_map(params, cfg)                  # in valid_positions()' order
     mu = mu.astype(np.float64)
-    index = -np.ones((planar.IMAGE_SIZE, planar.IMAGE_SIZE), np.int64)
-    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
-    r = int(planar.ACTION_BOUND)
-    moves = np.array([(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)])
-
-    def lookup(q):                                     # index of each position, -1 if invalid
-        ok = planar.is_valid(q)
-        return np.where(ok, index[np.clip(q[..., 0], 0, 39), np.clip(q[..., 1], 0, 39)], -1)
-
-    near = lookup(pos[:, None] + np.array([(1, 0), (-1, 0), (0, 1), (0, -1)]))     # (M, 4)
+    moves, target = planar.moves(), planar.move_graph()                # (49, 2), (M, 49)
+    column = {tuple(m): i for i, m in enumerate(moves)}
+    near = target[:, [column[d] for d in ((1, 0), (-1, 0), (0, 1), (0, -1))]]  # (M, 4)
     gap = np.linalg.norm(mu[np.maximum(near, 0)] - mu[:, None], axis=2)
     grid_step = np.nanmean(np.where(near >= 0, gap, np.nan), axis=1)                 # d_p
-    target = lookup(pos[:, None] + moves)                                            # (M, 49)
     p64 = {k: v.astype(np.float64) for k, v in params.items()}
     cfg64 = dataclasses.replace(cfg, dtype="float64")
     predicted = mean_step(p64, cfg64, np.repeat(mu, len(moves), axis=0),
@@ -549,7 +540,7 @@ def diagnosis(params, cfg, data=None):
     blocked = target[source, choice] < 0
     passage = planar.in_passage(pos)
     if data is not None:
-        starts = lookup(data.train.pos[:, :-1].reshape(-1, 2))
+        starts = planar.position_index(data.train.pos[:, :-1].reshape(-1, 2))
         counts = np.bincount(starts, minlength=len(pos)).astype(np.float64)
     result = {}
     for name, region in (("passages", passage), ("rooms", ~passage)):

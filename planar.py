@@ -525,24 +525,40 @@ def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir="data", test_frac
 # ---------------------------------------------------------------------------
 
 @functools.cache
-def _moves():
-    """(49, 2) int64: every integer move an action in [-3, 3]^2 can round to."""
+def moves():
+    """(49, 2) int64, read-only: every integer move an action in [-3, 3]^2 can round to, by
+    dx, then dy."""
     r = np.arange(-int(ACTION_BOUND), int(ACTION_BOUND) + 1)
-    return np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
+    out = np.stack(np.meshgrid(r, r, indexing="ij"), axis=-1).reshape(-1, 2)
+    out.flags.writeable = False
+    return out
 
 
-@functools.lru_cache(maxsize=1)
-def _move_graph():
-    """(M, 49) int64: for each valid position (valid_positions' order), the index of the
-    position each integer move leads to, -1 where it is not valid."""
+@functools.cache
+def _index_grid():
+    """(S, S) int64, read-only: [x, y] -> the index of (x, y) in valid_positions(), or -1."""
     pos = valid_positions()
-    index = -np.ones((IMAGE_SIZE, IMAGE_SIZE), np.int64)
-    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
-    target = pos[:, None] + _moves()[None]
-    inside = is_valid(target)
-    safe = np.where(inside[..., None], target, 0)
-    graph = np.where(inside, index[safe[..., 0], safe[..., 1]], -1)
-    graph.flags.writeable = False                     # cached: nobody may change it
+    grid = -np.ones((IMAGE_SIZE, IMAGE_SIZE), np.int64)
+    grid[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
+    grid.flags.writeable = False
+    return grid
+
+
+def position_index(pos):
+    """Each position's index in `valid_positions()`, -1 where it is not valid (outside the
+    image too). pos: int array (..., 2) -> int64 array (...,)."""
+    pos = _as_positions(pos)
+    valid = is_valid(pos)
+    safe = np.where(valid[..., None], pos, 0)
+    return np.where(valid, _index_grid()[safe[..., 0], safe[..., 1]], -1)
+
+
+@functools.cache
+def move_graph():
+    """(M, 49) int64, read-only: for each valid position (valid_positions' order), the
+    index of the position each of `moves()` leads to, -1 where that is not valid."""
+    graph = position_index(valid_positions()[:, None] + moves()[None])
+    graph.flags.writeable = False
     return graph
 
 
@@ -552,8 +568,8 @@ def move_distances(start):
     start = _as_positions(start, "start")
     if start.shape != (2,) or not is_valid(start):
         raise ValueError(f"start must be one valid position (x, y); got {start.tolist()}")
-    graph = _move_graph()
-    first = np.flatnonzero((valid_positions() == start).all(axis=1))
+    graph = move_graph()
+    first = position_index(start)[None]
     hops = np.full(len(graph), -1, np.int64)
     hops[first], frontier, n = 0, first, 0
     while len(frontier):
@@ -602,8 +618,8 @@ def shortest_path(start, goal, radius=0.0):
     if inside(frontier).any():
         reached = start
     while len(frontier) and reached is None:
-        nxt = (frontier[:, None] + _moves()[None]).reshape(-1, 2)          # (F * 49, 2)
-        origin = np.repeat(frontier, len(_moves()), axis=0)
+        nxt = (frontier[:, None] + moves()[None]).reshape(-1, 2)           # (F * 49, 2)
+        origin = np.repeat(frontier, len(moves()), axis=0)
         ok = is_valid(nxt)
         nxt, origin = nxt[ok], origin[ok]
         new = parent[nxt[:, 0], nxt[:, 1], 0] < 0

@@ -107,6 +107,17 @@ def transition_by_hand(params, cfg, z):
     return A, head["B"].reshape(P, Z, U), head["o"]
 
 
+def centred(fn, x, h):
+    """Centred differences of fn(x)'s first output along each column of x (P, n), step h:
+    -> (P, Z, n), to compare with a Jacobian."""
+    columns = []
+    for i in range(x.shape[1]):
+        e = np.zeros(x.shape[1])
+        e[i] = h
+        columns.append((fn(x + e)[0] - fn(x - e)[0]) / (2 * h))
+    return np.stack(columns, axis=2)
+
+
 @pytest.mark.parametrize("transition, A_form", [("locally_linear", "full"),
                                                 ("locally_linear", "rank1"), ("global", "full")])
 def test_latent_step_is_the_mean_and_the_linearisation_e2cs_controller_uses(transition, A_form):
@@ -123,20 +134,11 @@ def test_latent_step_is_the_mean_and_the_linearisation_e2cs_controller_uses(tran
     np.testing.assert_allclose(Fa, B, rtol=1e-12, atol=1e-14)
     expected = np.array([A[n] @ z[n] + B[n] @ a[n] + o[n] for n in range(len(z))])
     np.testing.assert_allclose(f, expected, rtol=1e-12, atol=1e-14)
-    h = 1e-5
-    for i in range(3):
-        e = np.zeros(3)
-        e[i] = h
-        numeric = (control.latent_step(params, cfg, z, a + e)[0]
-                   - control.latent_step(params, cfg, z, a - e)[0]) / (2 * h)
-        np.testing.assert_allclose(Fa[:, :, i], numeric, rtol=1e-7, atol=1e-9)
+    numeric = centred(lambda a_: control.latent_step(params, cfg, z, a_), a, 1e-5)
+    np.testing.assert_allclose(Fa, numeric, rtol=1e-7, atol=1e-9)
     if transition == "global":                     # linear in z too: F_z is dz'/dz
-        for i in range(2):
-            e = np.zeros(2)
-            e[i] = h
-            numeric = (control.latent_step(params, cfg, z + e, a)[0]
-                       - control.latent_step(params, cfg, z - e, a)[0]) / (2 * h)
-            np.testing.assert_allclose(Fz[:, :, i], numeric, rtol=1e-7, atol=1e-9)
+        numeric = centred(lambda z_: control.latent_step(params, cfg, z_, a), z, 1e-5)
+        np.testing.assert_allclose(Fz, numeric, rtol=1e-7, atol=1e-9)
 
 
 @pytest.mark.parametrize("transition_init", mse2c.TRANSITION_INITS)
@@ -151,14 +153,10 @@ def test_latent_step_gives_the_nonlinear_transitions_jacobians(u_dim, transition
     z, a = rng.standard_normal((4, 2)), rng.standard_normal((4, u_dim))
     f, Fz, Fa = control.latent_step(params, cfg, z, a)
     assert Fz.shape == (4, 2, 2) and Fa.shape == (4, 2, u_dim)
-    h = 1e-6
-    for x, F, move in ((z, Fz, lambda e: (z + e, a)), (a, Fa, lambda e: (z, a + e))):
-        for i in range(x.shape[1]):
-            e = np.zeros(x.shape[1])
-            e[i] = h
-            numeric = (control.latent_step(params, cfg, *move(e))[0]
-                       - control.latent_step(params, cfg, *move(-e))[0]) / (2 * h)
-            np.testing.assert_allclose(F[:, :, i], numeric, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(Fz, centred(lambda z_: control.latent_step(params, cfg, z_, a),
+                                           z, 1e-6), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(Fa, centred(lambda a_: control.latent_step(params, cfg, z, a_),
+                                           a, 1e-6), rtol=1e-6, atol=1e-8)
 
 
 def test_transition_jacobians_are_exact_for_the_locally_linear_map():
@@ -168,13 +166,8 @@ def test_transition_jacobians_are_exact_for_the_locally_linear_map():
     rng = np.random.default_rng(2)
     z, a = rng.standard_normal((3, 2)), rng.standard_normal((3, 2))
     f, Jz, Ja = control.transition_jacobians(params, cfg, z, a)
-    h = 1e-6
-    for i in range(2):
-        e = np.zeros(2)
-        e[i] = h
-        numeric = (control.transition_jacobians(params, cfg, z + e, a)[0]
-                   - control.transition_jacobians(params, cfg, z - e, a)[0]) / (2 * h)
-        np.testing.assert_allclose(Jz[:, :, i], numeric, rtol=1e-6, atol=1e-8)
+    numeric = centred(lambda z_: control.transition_jacobians(params, cfg, z_, a), z, 1e-6)
+    np.testing.assert_allclose(Jz, numeric, rtol=1e-6, atol=1e-8)
     assert not np.allclose(Jz, mse2c.transition_forward(params, cfg, z)[0])
 
 

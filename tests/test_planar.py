@@ -606,3 +606,15 @@ def test_move_distances_are_the_lengths_of_the_shortest_paths():
             assert hops[goal] == len(planar.shortest_path(start, valid[goal])) - 1
     with pytest.raises(ValueError, match="start must be one valid position"):
         planar.move_distances(np.array([20, 5]))
+
+
+def test_position_index_and_move_graph_follow_valid_positions():
+    valid = planar.valid_positions()
+    np.testing.assert_array_equal(planar.position_index(valid), np.arange(len(valid)))
+    assert (planar.position_index(np.array([[20, 5], [-1, 3], [40, 40]])) == -1).all()
+    graph, moves = planar.move_graph(), planar.moves()
+    assert graph.shape == (len(valid), 49) and moves.shape == (49, 2)
+    i, j = np.nonzero(graph >= 0)
+    np.testing.assert_array_equal(valid[graph[i, j]], valid[i] + moves[j])
+    assert not planar.is_valid(valid[:, None] + moves[None])[graph < 0].any()
+    assert not graph.flags.writeable and not moves.flags.writeable

@@ -43,6 +43,9 @@ The equations the backward passes undo, numbered as in the tutorial notebook:
 `A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K; (2) and
 (3) carry the encoder's Gaussian through that linear map: the exact law of (4), were `A, B, o`
 constants (the global transition). With K = 1 and stability="none" the loss is E2C's, exactly.
+The decoder scores s_t at z_t and s_{t+j} at z^_{t+j}, as the paper's bound has it; with
+decoder_input="mean" it scores s_{t+j} at the mean of Q^j instead (mu^j of (2) for a linear
+transition), as the author's public code does: a noise-free image of each prediction.
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ TRANSITIONS = ("locally_linear", "global", "nonlinear")
 A_FORMS = ("full", "rank1")
 ENCODERS = ("mlp", "conv")
 DECODERS = ("mlp", "deconv")
+DECODER_INPUTS = ("sample", "mean")
 STABILITIES = ("gershgorin", "discrete", "none")
 DTYPES = ("float32", "float64")
 TRANSITION_INITS = ("identity", "small")
@@ -93,6 +97,9 @@ class Config:
     A_form: str = "full"                    # locally_linear only: "full" Z x Z, or "rank1" I + v r^T
     encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
+    decoder_input: str = "sample"           # what the K predictions decode: "sample", z^_{t+j}
+                                            # of (4), the paper's; "mean", Q^j's mean, the
+                                            # public code's (mu^j of (2) for a linear model)
     stability: str = "discrete"             # "discrete" (radius < 1), "gershgorin" (8), "none"
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
@@ -780,9 +787,11 @@ def _forward(params, cfg, x, u, noise):
     return out, (enc_cache, trans_cache, roll_cache, std)
 
 
-def _decoded_latents(out):
-    """The latents the decoder scores, z_t then z^_{t+1..t+K}: -> (N (K+1), Z)."""
-    z_all = np.concatenate([out["z"][:, None], out["z_hat"]], axis=1)     # (N, K+1, Z)
+def _decoded_latents(cfg, out):
+    """The latents the decoder scores, z_t then the K predictions: the samples z^_{t+1..t+K}
+    of (4), or with decoder_input="mean" the means of Q^1..Q^K. -> (N (K+1), Z)."""
+    predictions = out["mu_hat"] if cfg.decoder_input == "mean" else out["z_hat"]
+    z_all = np.concatenate([out["z"][:, None], predictions], axis=1)      # (N, K+1, Z)
     return z_all.reshape(-1, z_all.shape[2])
 
 
@@ -791,10 +800,11 @@ def forward(params, cfg, x, u, noise):
     `sample_noise` -> dict: "mu", "logvar" (N, K+1, Z) the encoder on every frame; "z" (N, Z)
     the sample z_t; "A" (N, Z, Z), "B" (N, Z, U), "o" (N, Z) the transition at z_t (None for
     nonlinear); "mu_hat" (N, K, Z) and "Sigma_hat" (N, K, Z, Z) the laws Q^j of (2), (3);
-    "z_hat" (N, K, Z) the samples (4); "logits" (N, K+1, D) the decoder at z_t, z^_{t+1..t+K}."""
+    "z_hat" (N, K, Z) the samples (4); "logits" (N, K+1, D) the decoder at z_t, then at
+    z^_{t+1..t+K} (decoder_input="mean": at mu_hat)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     out = _forward(params, cfg, x, u, noise)[0]
-    logits, _ = decoder_forward(params, cfg, _decoded_latents(out))
+    logits, _ = decoder_forward(params, cfg, _decoded_latents(cfg, out))
     out["logits"] = logits.reshape(x.shape)
     return out
 
@@ -842,7 +852,7 @@ def loss(params, cfg, x, u, noise, weights=None):
     """The loss alone, without the backward pass: -> (total, terms), as `loss_and_grads`."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     out = _forward(params, cfg, x, u, noise)[0]
-    bce, _ = decoder_nll(params, cfg, _decoded_latents(out), x.reshape(-1, cfg.x_dim))
+    bce, _ = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim))
     terms, _ = _loss_terms(cfg, out, bce.reshape(x.shape[:2]), _weights(cfg, weights))
     return terms["total"], terms
 
@@ -850,7 +860,9 @@ def loss(params, cfg, x, u, noise, weights=None):
 def loss_and_grads(params, cfg, x, u, noise, weights=None):
     """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and its
     gradient for every parameter:
-    L_upper = BCE(s_t | z_t) + sum_j BCE(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I));
+    L_upper = BCE(s_t | z_t) + sum_j BCE(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I)),
+    and with decoder_input="mean" BCE(s_{t+j} | mean of Q^j) in place of BCE(s_{t+j} | z^_{t+j}):
+    mu^j of (2) for a linear transition, f(z^_{t+j-1}, a_{t+j-1}) for the nonlinear one;
     L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})), gradients into both sides;
     L_stability = Gersh(A_t) + Gersh(B_t) ("discrete": the spectral-radius form), A_t's
     alone when B_t is not square, zero for the nonlinear transition.
@@ -875,19 +887,22 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
     grads = {}
     dbce = np.empty((N, K + 1), dtype=x.dtype)       # d loss / d (each image's term (5))
     dbce[:, 0], dbce[:, 1:] = scale["reconstruction"], scale["prediction"]
-    bce, dz_all = decoder_nll(params, cfg, _decoded_latents(out), x.reshape(-1, cfg.x_dim),
+    bce, dz_all = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim),
                               dbce.ravel(), grads)
     terms, (dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, bce.reshape(N, K + 1), weight)
     dz_all = dz_all.reshape(N, K + 1, Z)                               # z_t, then z^_{t+1..t+K}
     dmu_prior, dlogvar_prior = (scale["kl_prior"] * g for g in dkl_prior[:2])           # (6)
     dmu_hat, dSigma_hat, dmu_next, dlogvar_next = (scale["consistency"] * g for g in dkl_cons)  # (7)
 
+    dz_hat = dz_all[:, 1:]                                             # the K predictions
+    if cfg.decoder_input == "mean":                  # they decode Q^j's means, not (4)
+        dmu_hat, dz_hat = dmu_hat + dz_hat, np.zeros_like(dz_hat)
     if cfg.transition == "nonlinear":
-        dz_rollout = nonlinear_rollout_backward(dmu_hat, dz_all[:, 1:], roll_cache, cfg, grads)
+        dz_rollout = nonlinear_rollout_backward(dmu_hat, dz_hat, roll_cache, cfg, grads)
         dz_transition = dmu_rollout = dvar_rollout = 0
     else:
         dA, dB, do, dmu_rollout, dvar_rollout, dz_rollout = linear_rollout_backward(
-            dmu_hat, dSigma_hat, dz_all[:, 1:], roll_cache)                  # (2)-(4)
+            dmu_hat, dSigma_hat, dz_hat, roll_cache)                          # (2)-(4)
         if "A" in dstab:
             dA = dA + scale["stability"] * dstab["A"]                         # (8)
         if "B" in dstab:
@@ -1112,7 +1127,9 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     settings: default TrainSettings(); eval_data: a split (x, u) on which state and next
     state loss are measured every settings.eval_every steps; verbose: a progress line every
     5 seconds; callback(state, terms): called after every step; checkpoint: a path, written
-    every `checkpoint_every` steps and at the end; info: a dict saved in the checkpoint.
+    every `checkpoint_every` steps and at the end; info: a dict saved in the checkpoint,
+    its "seconds" kept at the training time so far, earlier runs' included, at every save
+    (a stopped run loses only the time since its last checkpoint).
 
     A step whose loss or gradient is not finite (or would overflow Adam's second moment), or
     whose covariance (3) is not positive definite, is not applied: the run stops, its params
@@ -1125,6 +1142,12 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     params, adam, run_rng, weight = state.params, state.adam, state.rng, _weights(cfg, None)
     first_step, started = state.step, time.perf_counter()
     last_line, since_line = started, []
+    earlier = 0.0 if info is None else info.get("seconds", 0.0)
+
+    def save_checkpoint():
+        if info is not None:
+            info["seconds"] = earlier + time.perf_counter() - started
+        save(checkpoint, cfg, state, settings, steps, info)
 
     while state.step < steps and state.diverged is None:
         step = state.step + 1
@@ -1172,9 +1195,9 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
                                  / (now - last_line), (steps - step) / rate), flush=True)
             last_line, since_line = now, []
         if checkpoint is not None and (step % checkpoint_every == 0 or step == steps):
-            save(checkpoint, cfg, state, settings, steps, info)
+            save_checkpoint()
     if checkpoint is not None and state.diverged is not None:
-        save(checkpoint, cfg, state, settings, steps, info)
+        save_checkpoint()
     return state
 
 
@@ -1292,6 +1315,13 @@ def load(path):
 #
 # Every metric encodes a frame to its mean, mu_phi(s_t), and follows the transition's
 # mean: no sample is drawn, so a metric is a deterministic function of the parameters.
+# Beside them, the paper's two metrics as the author's public code would measure them
+# (its forward pass on the test split): the state loss decodes a sample z_t, the next
+# state loss the mean one-step prediction from mu_phi(s_t) with A_t, B_t, o_t at that
+# sample. Its draws come from a fixed seed, so these too are functions of the parameters.
+
+PUBLIC_EVAL_SEED = 0
+
 
 def encode(params, cfg, x, chunk=2048):
     """Q_phi's mean and log-variance of every image: x (M, D) -> mu, logvar (M, Z)."""
@@ -1317,6 +1347,16 @@ def predict_means(params, cfg, z, u, hold=True):
                 z = _matvec(A, z) + _matvec(B, u[:, j]) + o                  # (2)
             means.append(z)
     return np.stack(means, axis=1)
+
+
+def _public_one_step(params, cfg, mu, z, u):
+    """The public code's one-step prediction: from the mean mu (M, Z), with the transition
+    at the sample z (M, Z), under u (M, U) -> (M, Z); nonlinear: f(z, a), Q^1's mean."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        if cfg.transition == "nonlinear":
+            return nonlinear_step_forward(params, cfg, z, u)[0]
+        A, B, o, _ = transition_forward(params, cfg, z)
+        return _matvec(A, mu) + _matvec(B, u) + o                              # (2), j = 1
 
 
 def _nll(params, cfg, z, x):
@@ -1347,16 +1387,26 @@ def evaluate(params, cfg, data, horizon=10):
     next state loss: -log P(s_{t+1} | mu^1), one step of the transition's mean from
     mu_phi(s_t) under a_t, every t < T; j-step loss, j = 1..min(horizon, T): from s_0,
     j steps of the mean, held ("held", the paper's rollout) or re-evaluated ("reevaluated").
-    -> {"state_loss": {"mean", "std"}, "next_state_loss": {...}, "jstep_held": {"mean": [J],
-    "std": [J]}, "jstep_reevaluated": {...}}, mean and std over test samples."""
+    The same two metrics as the public code measures them ("..._public"): the state loss
+    at z_t = mu_phi(s_t) + sigma_phi(s_t) eps (1), the next state loss at A_t mu_phi(s_t)
+    + B_t a_t + o_t with A_t, B_t, o_t at that z_t; eps standard normal from
+    PUBLIC_EVAL_SEED, one per frame (in cfg.dtype).
+    -> {"state_loss": {"mean", "std"}, "next_state_loss": {...}, "state_loss_public": {...},
+    "next_state_loss_public": {...}, "jstep_held": {"mean": [J], "std": [J]},
+    "jstep_reevaluated": {...}}, mean and std over test samples."""
     x, u = _windows(data)
-    N, T, D = x.shape[0], x.shape[1] - 1, cfg.x_dim
-    mu = encode(params, cfg, x.reshape(-1, D))[0].reshape(N, T + 1, -1)
-    state = _nll(params, cfg, mu[:, :T].reshape(-1, cfg.z_dim), x[:, :T].reshape(-1, D))
-    one_step = predict_means(params, cfg, mu[:, :T].reshape(N * T, -1),
-                             u.reshape(N * T, 1, -1))[:, 0]
-    result = {"state_loss": _mean_std(state),
-              "next_state_loss": _mean_std(_nll(params, cfg, one_step, x[:, 1:].reshape(-1, D)))}
+    N, T, D, Z = x.shape[0], x.shape[1] - 1, cfg.x_dim, cfg.z_dim
+    mu, logvar = (m.reshape(N, T + 1, Z) for m in encode(params, cfg, x.reshape(-1, D)))
+    mu_t, s_t, s_next = mu[:, :T].reshape(-1, Z), x[:, :T].reshape(-1, D), x[:, 1:].reshape(-1, D)
+    u_t = u.reshape(N * T, -1)
+    one_step = predict_means(params, cfg, mu_t, u_t[:, None])[:, 0]
+    eps = np.random.default_rng(PUBLIC_EVAL_SEED).standard_normal(mu_t.shape, dtype=mu_t.dtype)
+    z_t = mu_t + np.exp(0.5 * logvar[:, :T].reshape(-1, Z)) * eps                 # (1)
+    result = {"state_loss": _mean_std(_nll(params, cfg, mu_t, s_t)),
+              "next_state_loss": _mean_std(_nll(params, cfg, one_step, s_next)),
+              "state_loss_public": _mean_std(_nll(params, cfg, z_t, s_t)),
+              "next_state_loss_public": _mean_std(_nll(
+                  params, cfg, _public_one_step(params, cfg, mu_t, z_t, u_t), s_next))}
     J = min(horizon, T)
     for hold, name in ((True, "jstep_held"), (False, "jstep_reevaluated")):
         means = predict_means(params, cfg, mu[:, 0], u[:, :J], hold=hold)
@@ -1416,7 +1466,8 @@ def map_quality(pos, mu):
 def _check_config_fields(cfg):
     """Config's fields, checked and cast (to int, to Python float); lambda_1's None resolved."""
     for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS), ("encoder", ENCODERS),
-                          ("decoder", DECODERS), ("stability", STABILITIES), ("dtype", DTYPES),
+                          ("decoder", DECODERS), ("decoder_input", DECODER_INPUTS),
+                          ("stability", STABILITIES), ("dtype", DTYPES),
                           ("transition_init", TRANSITION_INITS)):
         value = getattr(cfg, name)
         if value not in allowed:

@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,17 +25,19 @@ import mse2c
 import planar
 from control import TASKS, curvature
 from lab.bench import bench
-from lab.figures import _figure_control
-from lab.runs import (MAIN_STEPS, PLANNER_NAMES, _control_analysis, _model_metrics, _train_argv,
-                      _write_json, command_main, command_table1, load_planar, table1_rows)
-from mse2c import (A_FORMS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
+from lab.figures import _figure_control, control_episodes
+from lab.runs import (MAIN_STEPS, PLANNER_NAMES, TABLE1_PARTS, _analysis, _control_analysis,
+                      _figures_record, _model_metrics, _train_argv, _write_json, command_main,
+                      command_table1, load_planar, table1_rows)
+from mse2c import (A_FORMS, DECODER_INPUTS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
                    SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
-                   TrainSettings, load, reference_settings, save, train)
+                   TrainSettings, latent_map, load, reference_settings, train)
 
 
 def _config_from_args(args):
     return Config(K=args.K, transition=args.transition, A_form=args.A_form,
-                  decoder=args.decoder, stability=args.stability, dtype=args.dtype,
+                  decoder=args.decoder, decoder_input=args.decoder_input,
+                  stability=args.stability, dtype=args.dtype,
                   lambda_consistency=args.lambda_consistency,
                   lambda_stability=args.lambda_stability, transition_init=args.transition_init,
                   B_init=args.B_init, sigma_w=args.sigma_w)
@@ -76,16 +77,17 @@ def command_train(args, argv):
     data = load_planar(args.data_n, args.data_seed, args.data_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "command.txt").write_text(info["command"] + "\n")
-    started = time.perf_counter()
     if state is None or (state.step < steps and state.diverged is None):
-        state = train(cfg, data, steps, None if state else np.random.default_rng(args.seed),
-                      settings, state=state, eval_data=data.test, verbose=not args.quiet,
-                      checkpoint=path, info=info)
-        info["seconds"] = info.get("seconds", 0.0) + time.perf_counter() - started
-        save(path, cfg, state, settings, steps, info)
-    metrics = _model_metrics(load(path), data)
+        train(cfg, data, steps, None if state else np.random.default_rng(args.seed), settings,
+              state=state, eval_data=data.test, verbose=not args.quiet, checkpoint=path,
+              info=info)                        # saved at the end, its "seconds" with it
+    ckpt = load(path)
+    metrics = _model_metrics(ckpt, data)
     metrics["seconds"] = info.get("seconds")
     _write_json(out / "metrics.json", metrics)
+    _write_json(out / "figures.json", _figures_record(ckpt, data), compact=True)
+    if args.analysis:
+        _analysis(out, ckpt, data, {"corner": args.control_tasks, "anywhere": args.anywhere_tasks})
     if not args.quiet:
         print(_metrics_line(metrics))
     return metrics
@@ -95,6 +97,9 @@ def _metrics_line(metrics):
     s, n = metrics["state_loss"], metrics["next_state_loss"]
     line = (f"state loss {s['mean']:.2f} ± {s['std']:.2f}   next state loss "
             f"{n['mean']:.2f} ± {n['std']:.2f}")
+    if "state_loss_public" in metrics:
+        line += (f"   (public code's protocol: {metrics['state_loss_public']['mean']:.2f} / "
+                 f"{metrics['next_state_loss_public']['mean']:.2f})")
     if "unfolded" in metrics:
         line += f"   map: unfolded {metrics['unfolded']:.3f}, affine R² {metrics['affine_r2']:.3f}"
     if metrics.get("diverged"):
@@ -142,8 +147,9 @@ def command_control(args):
         print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
               + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
     if args.figure:
-        _figure_control({"model": [ckpt]}, Path(args.figure), data, {"model": [report]},
-                        methods=("model",), seed=args.seed)
+        episodes = control_episodes(params, cfg, data, report["anywhere"], seed=args.seed)
+        _figure_control({"model": episodes}, {"model": latent_map(params, cfg)},
+                        Path(args.figure), methods=("model",))
     return report
 
 
@@ -177,7 +183,7 @@ def _add_data_options(p, size=False):
 # those its rows set, and the seed, steps, folder and data set of every model.
 _ROW_OPTIONS = {"--" + key.replace("_", "-") for _, overrides in table1_rows() for key in overrides}
 _SET_BY_TABLE1 = {"--seed", "--steps", "--out", "--resume", "--data-n", "--data-dir",
-                  "--data-seed"} | _ROW_OPTIONS
+                  "--data-seed", "--analysis", "--control-tasks", "--anywhere-tasks"} | _ROW_OPTIONS
 
 
 EXIT_STATUS = ("Exit status: 0 done; 2 the command is wrong (an unknown command or option, a "
@@ -195,7 +201,8 @@ def _build_parser():
     t = sub.add_parser("train", help="train one model; write OUT/checkpoint.npz, metrics.json",
                        description="Train one model on the Planar data set and evaluate it. "
                        "Writes OUT/checkpoint.npz (model, Adam, generator, curves), "
-                       "OUT/metrics.json and OUT/command.txt.")
+                       "OUT/metrics.json (both evaluation protocols), OUT/figures.json (what "
+                       "the figures draw of it) and OUT/command.txt.")
     m = t.add_argument_group("model")
     model_defaults = Config()
     m.add_argument("--K", type=_positive_int, default=5, help="prediction horizon; 1 is E2C (default 5)")
@@ -205,6 +212,9 @@ def _build_parser():
                    help="locally_linear only: full Z x Z A_t, or rank1 (A = I + v r^T)")
     m.add_argument("--decoder", choices=DECODERS, default="mlp",
                    help="mlp (2-200-200-1600, the public code's) or deconv (the paper's)")
+    m.add_argument("--decoder-input", choices=DECODER_INPUTS, default=model_defaults.decoder_input,
+                   help="what the K predictions decode: sample, the samples z^ of (4) (the "
+                   "paper's, the default), or mean, the rollout's means (the public code's)")
     m.add_argument("--stability", choices=STABILITIES, default=model_defaults.stability,
                    help="discrete (spectral radius < 1, the default), gershgorin (the paper's "
                    "formula: every eigenvalue in Re < 0) or none")
@@ -246,6 +256,13 @@ def _build_parser():
                    help="go on from OUT/checkpoint.npz if it exists, with its own config, "
                    "settings and steps (a finished run is only re-evaluated)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
+    t.add_argument("--analysis", action="store_true",
+                   help="also write OUT/analysis.json: control on both protocols, the "
+                   "diagnosis, the curvature (what table1 reports of every model)")
+    t.add_argument("--control-tasks", type=_positive_int, default=TASKS["corner"],
+                   help=f"with --analysis: corner tasks (default {TASKS['corner']})")
+    t.add_argument("--anywhere-tasks", type=_positive_int, default=TASKS["anywhere"],
+                   help=f"with --analysis: tasks anywhere (default {TASKS['anywhere']})")
 
     e = sub.add_parser("evaluate", help="evaluate a checkpoint on its test split",
                        description="State loss, next state loss, j-step losses and the "
@@ -289,7 +306,14 @@ def _build_parser():
     r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
     r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="models trained at once, one BLAS thread each (default: the cores)")
-    r.add_argument("--no-ablation", action="store_true", help="only the six rows of Table 1")
+    r.add_argument("--parts", nargs="+", choices=tuple(TABLE1_PARTS), default=list(TABLE1_PARTS),
+                   help="which parts to run (default all): table1, Table 1's six rows; ablation, "
+                   "ms-E2C(7) with the Gershgorin term and with none; mean, E2C and ms-E2C(3, "
+                   "5, 7) decoding the rollout's means; consistency, ms-E2C(3, 7) with "
+                   "lambda_1 = 40 / K; deconv, E2C and ms-E2C(5) with the deconv decoder, "
+                   "one seed")
+    r.add_argument("--models", default=None,
+                   help="folder of the models' folders (default: OUT)")
     r.add_argument("--control-tasks", type=_positive_int, default=TASKS["corner"],
                    help=f"corner control tasks per model (default {TASKS['corner']})")
     r.add_argument("--anywhere-tasks", type=_positive_int, default=TASKS["anywhere"],
@@ -341,7 +365,7 @@ def _check_values(parser, train_parser, args, rest):
         namespaces = [args]
     else:                                   # `python mse2c.py train ...` of each row, seed 0
         namespaces = [train_parser.parse_args(_train_argv(row, 0, args.steps, args.out, rest)[1:])
-                      for _, row in table1_rows(not args.no_ablation)]
+                      for _, row in table1_rows(args.parts)]
     for ns in namespaces:
         try:
             _config_from_args(ns)

@@ -7,13 +7,14 @@ and artists can still be read).
 
 from __future__ import annotations
 
+import base64
 import math
 
 import numpy as np
 
 import planar
 from control import control_episode, episode_rng, latent_roadmap, planners
-from mse2c import decoder_forward, encode, latent_map, predict_means
+from mse2c import decoder_forward, encode, predict_means
 
 def _pyplot():
     """matplotlib's pyplot on the file-only Agg backend, imported when a figure is drawn."""
@@ -46,17 +47,32 @@ def _figure_latent_maps(maps, path, columns=4):
     return fig
 
 
+CURVE_NAMES = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+
+
+def curve_record(curves, points=100):
+    """What the curves figure draws of a run: each term's per-step values averaged over
+    windows of len // points steps. curves: name -> one value per step -> name ->
+    {"step": the window's last step, "value": its mean}, lists."""
+    record = {}
+    for name in CURVE_NAMES:
+        values = np.asarray(curves.get(name, []), dtype=np.float64)
+        width = max(1, len(values) // points)
+        smooth = values[:len(values) // width * width].reshape(-1, width).mean(axis=1)
+        record[name] = {"step": (np.arange(len(smooth)) * width + width).tolist(),
+                        "value": smooth.tolist()}
+    return record
+
+
 def _figure_curves(curves, path):
-    """Training curves (each term, smoothed) and the test losses measured during training."""
+    """Training curves (each term, smoothed) and the test losses measured during training.
+    curves: label -> (`curve_record` of the run, its evals)."""
     plt = _pyplot()
-    names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+    names = CURVE_NAMES
     fig, axes = plt.subplots(1, len(names) + 1, figsize=(16, 3))
-    for label, (train_curves, evals) in curves.items():
+    for label, (record, evals) in curves.items():
         for ax, name in zip(axes, names):
-            values = np.asarray(train_curves[name])
-            width = max(1, len(values) // 100)
-            smooth = values[:len(values) // width * width].reshape(-1, width).mean(axis=1)
-            ax.plot(np.arange(len(smooth)) * width + width, smooth, label=label, lw=1)
+            ax.plot(record[name]["step"], record[name]["value"], label=label, lw=1)
         if evals:
             line, = axes[-1].plot(evals["step"], evals["next_state_loss"], lw=1, label=label)
             axes[-1].plot(evals["step"], evals["state_loss"], lw=1, ls="--", color=line.get_color())
@@ -88,41 +104,57 @@ def _figure_jstep(table, path):
     return fig
 
 
-def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5)"), tasks=3,
-                    seed=0):
-    """For a few methods (seed 0): the tasks anywhere that the plain roadmap planner fails
-    (the first `tasks` of those its analysis lists; the first tasks if it fails none), run
-    again with it (before) and with the roadmap planner (after): the agent's paths on the
-    world, and its encodings on the latent map. analyses: name -> [the `_control_analysis`
-    of each seed, its tasks drawn from `seed`]."""
+CONTROL_PLANNERS = ("roadmap_plain", "roadmap")         # before and after, in the figure
+
+
+def control_episodes(params, cfg, data, anywhere, tasks=3, seed=0):
+    """What the control figure draws of a model: the tasks anywhere that the plain roadmap
+    planner fails (the first `tasks` of those `anywhere` lists, or the first tasks if it
+    fails none), run again with it and with the roadmap planner. anywhere: the "anywhere"
+    part of a `_control_analysis`, its tasks drawn from `seed`. -> {"shown": task indices,
+    "goals": [[x, y]], planner: [{"path": agent positions, "latent": their encodings,
+    "ends_in_goal"}]}, lists."""
+    shown = (anywhere["roadmap_plain"]["failed"][:tasks]
+             or list(range(min(tasks, len(anywhere["tasks"]["starts"])))))
+    starts, goals = (np.array(anywhere["tasks"][k])[shown] for k in ("starts", "goals"))
+    choices = planners(latent_roadmap(params, cfg, data.train.x))
+    record = {"shown": [int(t) for t in shown], "goals": goals.tolist()}
+    for planner in CONTROL_PLANNERS:
+        settings, roadmap = choices[planner]
+        record[planner] = []
+        for task, start, goal in zip(shown, starts, goals):
+            episode = control_episode(params, cfg, start, goal, episode_rng(seed, task),
+                                      settings, roadmap)
+            record[planner].append({"path": np.asarray(episode["path"]).tolist(),
+                                    "latent": np.asarray(episode["latent"]).tolist(),
+                                    "ends_in_goal": bool(episode["ends_in_goal"])})
+    return record
+
+
+def _figure_control(episodes, maps, path, methods=("E2C", "ms-E2C(5)")):
+    """For a few methods (seed 0): the paths of `control_episodes` before (plain roadmap
+    planner) and after (roadmap planner), on the world and on the latent map.
+    episodes: name -> `control_episodes`; maps: name -> (pos, mu) of `latent_map`."""
     plt = _pyplot()
-    methods = [m for m in methods if m in checkpoints]
+    methods = [m for m in methods if m in episodes]
     fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
                              squeeze=False)
     for m, name in enumerate(methods):
-        ckpt, anywhere = checkpoints[name][0], analyses[name][0]["anywhere"]
-        params, cfg = ckpt.state.params, ckpt.cfg
-        pos, mu = latent_map(params, cfg)
-        shown = (anywhere["roadmap_plain"]["failed"][:tasks]
-                 or list(range(min(tasks, len(anywhere["tasks"]["starts"])))))
-        starts, goals = (np.array(anywhere["tasks"][k])[shown] for k in ("starts", "goals"))
-        choices = planners(latent_roadmap(params, cfg, data.train.x))
-        for p, planner in enumerate(("roadmap_plain", "roadmap")):
-            settings, roadmap = choices[planner]
+        pos, mu = (np.asarray(a) for a in maps[name])
+        shown = episodes[name]["shown"]
+        for p, planner in enumerate(CONTROL_PLANNERS):
             world, latent = axes[0, 2 * m + p], axes[1, 2 * m + p]
             planar.plot_world(world)
             latent.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=3, alpha=0.4)
             ended = 0
-            for k, (task, start, goal) in enumerate(zip(shown, starts, goals)):
-                episode = control_episode(params, cfg, start, goal, episode_rng(seed, task),
-                                          settings, roadmap)
-                ended += episode["ends_in_goal"]
+            for k, (goal, run) in enumerate(zip(episodes[name]["goals"], episodes[name][planner])):
+                ended += run["ends_in_goal"]
                 colour = f"C{k}"
-                world.plot(episode["path"][:, 0] + 0.5, episode["path"][:, 1] + 0.5, "-o", ms=2,
+                track, encoded = np.asarray(run["path"]), np.asarray(run["latent"])
+                world.plot(track[:, 0] + 0.5, track[:, 1] + 0.5, "-o", ms=2,
                            color=colour, lw=1.5)
                 world.plot(goal[0] + 0.5, goal[1] + 0.5, "*", ms=14, color=colour, mec="k")
-                latent.plot(episode["latent"][:, 0], episode["latent"][:, 1], "-o", ms=2,
-                            color=colour)
+                latent.plot(encoded[:, 0], encoded[:, 1], "-o", ms=2, color=colour)
                 goal_z = mu[np.flatnonzero((pos == goal).all(axis=1))[0]]
                 latent.plot(goal_z[0], goal_z[1], "*", ms=14, color=colour, mec="k")
             title = "before:\niLQR's action as it is" if planner == "roadmap_plain" else \
@@ -140,19 +172,36 @@ def _figure_control(checkpoints, path, data, analyses, methods=("E2C", "ms-E2C(5
     return fig
 
 
-def _figure_predictions(models, data, path, index=0, horizon=10):
-    """A test trajectory's true frames above each model's reconstruction of s_0 and its
-    predicted frames j = 1..horizon (the held mean rollout, decoded)."""
-    plt = _pyplot()
+def predicted_frames(params, cfg, data, index=0, horizon=10):
+    """What the predictions figure draws of a model: its reconstruction of s_0 of test
+    trajectory `index` and its predicted frames j = 1..horizon (the held mean rollout,
+    decoded), as pixel probabilities rounded to 1/255. -> {"index", "frames": base64 of
+    (J + 1, D) uint8}."""
     x, u = data.x[index:index + 1], data.u[index:index + 1, :horizon]
-    J = u.shape[1]
-    fig, axes = plt.subplots(1 + len(models), J + 1, figsize=(1.1 * (J + 1), 1.25 * (1 + len(models))))
-    rows = [("true", x[0, :J + 1])]
-    for name, (params, cfg) in models.items():
-        mu = encode(params, cfg, x[0, :1])[0]
-        z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
-        logits, _ = decoder_forward(params, cfg, z)
-        rows.append((name, 0.5 + 0.5 * np.tanh(0.5 * logits)))                # sigmoid
+    mu = encode(params, cfg, x[0, :1])[0]
+    z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
+    logits, _ = decoder_forward(params, cfg, z)
+    p = 0.5 + 0.5 * np.tanh(0.5 * logits.astype(np.float64))                  # sigmoid
+    pixels = np.round(255 * p).astype(np.uint8)
+    return {"index": index, "shape": list(pixels.shape),
+            "frames": base64.b64encode(pixels.tobytes()).decode()}
+
+
+def _frames(record):
+    """The probabilities of a `predicted_frames` record: (J + 1, D) floats."""
+    pixels = np.frombuffer(base64.b64decode(record["frames"]), dtype=np.uint8)
+    return pixels.reshape(record["shape"]) / 255.0
+
+
+def _figure_predictions(frames, data, path):
+    """A test trajectory's true frames above each model's reconstruction of s_0 and its
+    predicted frames. frames: name -> `predicted_frames` record (one trajectory for all)."""
+    plt = _pyplot()
+    records = list(frames.values())
+    index, J = records[0]["index"], records[0]["shape"][0] - 1
+    fig, axes = plt.subplots(1 + len(frames), J + 1, figsize=(1.1 * (J + 1), 1.25 * (1 + len(frames))),
+                             squeeze=False)
+    rows = [("true", data.x[index, :J + 1])] + [(name, _frames(r)) for name, r in frames.items()]
     side = math.isqrt(data.x.shape[-1])
     for r, (name, frames) in enumerate(rows):
         for j in range(J + 1):

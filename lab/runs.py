@@ -25,9 +25,9 @@ from control import (TASKS, control_report, curvature, diagnosis, exact_planar_m
                      latent_roadmap, planners)
 from lab.bench import SPEED_PROBE, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
-                         _figure_predictions)
-from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, Config, evaluate, latent_map, load,
-                   map_quality)
+                         _figure_predictions, control_episodes, curve_record, predicted_frames)
+from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, evaluate,
+                   latent_map, map_quality)
 
 MAIN_STEPS, MAIN_BATCH = 7500, 64           # per model in the main job: both models in under
                                             # 10 minutes on 2 cores (docs/training.md)
@@ -51,10 +51,33 @@ PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)), "Global E2C": ((7.6
 
 ABLATION_ROWS = tuple((f"ms-E2C(7), {kind}", dict(K=7, stability=kind)) for kind in ("gershgorin", "none"))
 
+# Why Table 1 looks as it does (docs/results.md): the decoder sees the rollout's means, as in
+# the public code; the consistency weight's total held at E2C's 40 (lambda_1 = 40 / K; at
+# K = 5 that is the default 8, so ms-E2C(5) needs no row of its own); the paper's decoder.
+MEAN_ROWS = tuple((f"{name}, mean", dict(overrides, decoder_input="mean"))
+                  for name, overrides in TABLE1_ROWS if name in ("E2C", "ms-E2C(3)", "ms-E2C(5)",
+                                                                  "ms-E2C(7)"))
+CONSISTENCY_INPUT = "mean"                  # the decoder input that does better in MEAN_ROWS
+CONSISTENCY_ROWS = tuple((f"ms-E2C({K}), mean, consistency 40",
+                          dict(K=K, decoder_input=CONSISTENCY_INPUT,
+                               lambda_consistency=LAMBDA_CONSISTENCY_K1 / K)) for K in (3, 7))
+DECONV_ROWS = (("E2C, deconv", dict(K=1, stability="none", decoder="deconv")),
+               ("ms-E2C(5), deconv", dict(K=5, decoder="deconv")))
 
-def table1_rows(ablation=True):
-    """The rows `table1` trains: Table 1's, then (ablation) the stability ablation's."""
-    return TABLE1_ROWS + (ABLATION_ROWS if ablation else ())
+TABLE1_PARTS = {"table1": TABLE1_ROWS, "ablation": ABLATION_ROWS, "mean": MEAN_ROWS,
+                "consistency": CONSISTENCY_ROWS, "deconv": DECONV_ROWS}
+PART_SEEDS = {"deconv": 1}                  # at most this many seeds: a deconv model takes hours
+
+
+def table1_rows(parts=tuple(TABLE1_PARTS)):
+    """The rows `table1` trains, part by part (TABLE1_PARTS' order): -> ((name, overrides),)."""
+    return tuple(row for part in TABLE1_PARTS if part in parts for row in TABLE1_PARTS[part])
+
+
+def _row_seeds(name, seeds):
+    """The seeds of a row: all of `seeds`, or the first PART_SEEDS[part] of them."""
+    part = next((p for p, rows in TABLE1_PARTS.items() if name in dict(rows)), None)
+    return seeds[:PART_SEEDS.get(part, len(seeds))]
 
 
 def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data"):
@@ -78,12 +101,13 @@ def _model_metrics(checkpoint, data):
     return metrics
 
 
-def _write_json(path, value):
-    """JSON with a trailing newline, written atomically."""
+def _write_json(path, value, compact=False):
+    """JSON with a trailing newline, written atomically; compact: on one line."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(value, indent=1) + "\n")
+    text = json.dumps(value, separators=(",", ":")) if compact else json.dumps(value, indent=1)
+    tmp.write_text(text + "\n")
     os.replace(tmp, path)
 
 
@@ -152,6 +176,9 @@ def _run_parallel(runs, jobs, stream=None, every=30.0):
             log.close()
 
 
+METRIC_KEYS = ("state_loss", "next_state_loss", "state_loss_public", "next_state_loss_public")
+
+
 def _aggregate(rows, folders):
     """Per method: the metrics of its seeds pooled. Mean over seeds of each model's mean;
     "std" the test-sample spread (root mean square of the models' stds); "seed_std" the
@@ -160,7 +187,7 @@ def _aggregate(rows, folders):
     for name, _ in rows:
         runs = [json.loads((f / "metrics.json").read_text()) for f in folders[name]]
         entry = {"runs": len(runs), "diverged": sum(bool(r["diverged"]) for r in runs)}
-        for key in ("state_loss", "next_state_loss"):
+        for key in METRIC_KEYS:
             means = [r[key]["mean"] for r in runs]
             entry[key] = {"mean": float(np.mean(means)), "seed_std": float(np.std(means)),
                           "std": float(np.sqrt(np.mean([r[key]["std"] ** 2 for r in runs])))}
@@ -170,29 +197,31 @@ def _aggregate(rows, folders):
             values = [r[key] for r in runs]
             entry[key] = {"mean": float(np.mean(values)), "seed_std": float(np.std(values))}
         entry["right_maps"] = sum(r["unfolded"] > 0.95 and r["affine_r2"] > 0.95 for r in runs)
-        entry["seeds"] = [{key: r[key] for key in ("state_loss", "next_state_loss", "unfolded",
-                                                   "affine_r2", "diverged")} for r in runs]
+        entry["seeds"] = [{key: r.get(key) for key in METRIC_KEYS + ("unfolded", "affine_r2",
+                                                                    "diverged", "seconds")}
+                          for r in runs]
         table[name] = entry
     return table
 
 
 def _markdown_table(table, paper=True):
     """The table of `_aggregate` as Markdown, beside the paper's numbers."""
-    head = "| method | state loss | next state loss | map unfolded | map affine R² | right maps |"
-    rule = "|---|---|---|---|---|---|"
+    head = ("| method | state loss | next state loss | public code's protocol: state loss | "
+            "next state loss | map unfolded | map affine R² | right maps |")
+    rule = "|---|---|---|---|---|---|---|---|"
     if paper:
         head += " paper: state loss | paper: next state loss |"
         rule += "---|---|"
     lines = [head, rule]
     for name, e in table.items():
         cells = [name + (f" ({e['diverged']} of {e['runs']} diverged)" if e["diverged"] else "")]
-        for key in ("state_loss", "next_state_loss"):
+        for key in METRIC_KEYS:
             cells.append(f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f} (± {e[key]['seed_std']:.2f})")
         for key in ("unfolded", "affine_r2"):
             cells.append(f"{e[key]['mean']:.3f} (± {e[key]['seed_std']:.3f})")
         cells.append(f"{e['right_maps']} of {e['runs']}")
         if paper:
-            theirs = PAPER_TABLE1.get(name)
+            theirs = PAPER_TABLE1.get(name.split(",")[0])
             cells += [f"{m} ± {sd}" for m, sd in theirs] if theirs else ["-", "-"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -200,20 +229,23 @@ def _markdown_table(table, paper=True):
 
 def _markdown_runs(table):
     """Every model of `_aggregate`, one row each."""
-    lines = ["| method | seed | state loss | next state loss | unfolded | affine R² | diverged |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| method | seed | state loss | next state loss | public: state loss | "
+             "next state loss | unfolded | affine R² | diverged | training, min |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in table.items():
         for seed, r in enumerate(e["seeds"]):
-            lines.append(f"| {name} | {seed} | {r['state_loss']['mean']:.2f} | "
-                         f"{r['next_state_loss']['mean']:.2f} | {r['unfolded']:.3f} | "
-                         f"{r['affine_r2']:.3f} | {r['diverged'] or '-'} |")
+            losses = " | ".join(f"{r[key]['mean']:.2f}" for key in METRIC_KEYS)
+            minutes = "-" if r["seconds"] is None else f"{r['seconds'] / 60:.1f}"
+            lines.append(f"| {name} | {seed} | {losses} | {r['unfolded']:.3f} | "
+                         f"{r['affine_r2']:.3f} | {r['diverged'] or '-'} | {minutes} |")
     return "\n".join(lines) + "\n"
 
 
 def _folders(rows, seeds, out):
     """Where each model of a multi-model run lives: out/<method>-seed<s>. -> name -> [folder
     of each seed]."""
-    return {name: [Path(out) / f"{_slug(name)}-seed{s}" for s in seeds] for name, _ in rows}
+    return {name: [Path(out) / f"{_slug(name)}-seed{s}" for s in _row_seeds(name, seeds)]
+            for name, _ in rows}
 
 
 def _resuming(folders):
@@ -222,22 +254,69 @@ def _resuming(folders):
     return any((f / "checkpoint.npz").exists() for fs in folders.values() for f in fs)
 
 
-def _compare(rows, seeds, steps, out, jobs, args, stream=None):
-    """Train every (row, seed) in its folder of `_folders`, `jobs` at a time; a model
-    already trained there is loaded, not retrained. args: data_n, data_dir, train_args
-    (passed on to every `train`). -> (table of `_aggregate`, the checkpoints)."""
+def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None):
+    """Train every (row, seed) in its folder of `_folders`, `jobs` at a time, and read
+    the records each writes (`_record`). A folder holding a checkpoint goes on from it
+    (a finished model is only evaluated again); one without a checkpoint but with its
+    whole record is not run at all: the tables and figures need the records alone.
+    args: data_n, data_dir, train_args (passed on to every `train`); tasks: the control
+    tasks of each model's analysis (protocol -> count), None for none.
+    -> (table of `_aggregate`, name -> [the record of each seed])."""
     folders = _folders(rows, seeds, out)
     passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
+    if tasks is not None:
+        passed_on += ["--analysis", "--control-tasks", str(tasks["corner"]),
+                      "--anywhere-tasks", str(tasks["anywhere"])]
     runs = [(f"{name}, seed {s}", folder,
              _train_command(_train_argv(overrides, s, steps, folder, passed_on)))
-            for name, overrides in rows for s, folder in zip(seeds, folders[name])]
+            for name, overrides in rows for s, folder in zip(_row_seeds(name, seeds), folders[name])
+            if (folder / "checkpoint.npz").exists() or _record(folder, tasks) is None]
     if jobs > 1:                                   # the largest K first, for the load balance
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
     _run_parallel(runs, jobs, stream)
-    checkpoints = {name: [load(f / "checkpoint.npz") for f in folders[name]] for name, _ in rows}
-    return _aggregate(rows, folders), checkpoints
+    records = {name: [_record(f, tasks) for f in folders[name]] for name, _ in rows}
+    incomplete = [str(f) for name, _ in rows for f, r in zip(folders[name], records[name]) if r is None]
+    if incomplete:
+        raise RuntimeError(f"a model's record is incomplete after its training: {incomplete[0]}")
+    return _aggregate(rows, folders), records
+
+
+RECORD_FILES = ("metrics.json", "figures.json")
+
+
+def _record(folder, tasks=None):
+    """A trained model's record in its folder, everything the tables and figures need:
+    metrics.json (`_model_metrics`), figures.json (`_figures_record`) and, with tasks,
+    analysis.json (`_analysis`) of those task counts with every part, of the same model.
+    -> {"metrics", "figures", "analysis" (or None)}, or None if a part is missing."""
+    try:
+        record = {name.split(".")[0]: json.loads((Path(folder) / name).read_text())
+                  for name in RECORD_FILES + (("analysis.json",) if tasks is not None else ())}
+    except (OSError, ValueError):
+        return None
+    if tasks is None:
+        return {**record, "analysis": None}
+    of = record["analysis"].get("of", {})
+    if (of.get("tasks") != dict(TASKS, **tasks) or of.get("model") != record["figures"].get("model")
+            or not ANALYSIS_PARTS <= set(record["analysis"])):
+        return None
+    return record
+
+
+def _figures_record(ckpt, data):
+    """What the figures draw of a trained model, written to its folder's figures.json:
+    its fingerprint, its latent map (`latent_map`, `map_quality`), its curves
+    (`lab.figures.curve_record`) and test evaluations, and its predicted frames of the
+    first test trajectory (`lab.figures.predicted_frames`)."""
+    params, cfg, state = ckpt.state.params, ckpt.cfg, ckpt.state
+    pos, mu = latent_map(params, cfg)
+    return {"model": _fingerprint(params),
+            "map": {"pos": pos.tolist(), "mu": mu.astype(np.float64).tolist(),
+                    "quality": map_quality(pos, mu) if cfg.z_dim == 2 else None},
+            "curves": curve_record(state.curves), "evals": state.evals,
+            "predictions": predicted_frames(params, cfg, data.test)}
 
 
 def _fingerprint(params):
@@ -251,25 +330,32 @@ def _fingerprint(params):
 
 PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
                  "roadmap_plain": "roadmap + iLQR, plain"}
-ANALYSIS_PARTS = {"corner", "anywhere", "diagnosis", "curvature"}
+ANALYSIS_PARTS = {"corner", "anywhere", "diagnosis", "curvature", "episodes"}
 
 
 def _analysis(folder, ckpt, data, tasks=None):
-    """Control on both protocols with every planner, the diagnosis and the curvature of a
-    trained model (`_control_analysis`), cached in folder/analysis.json with the model's
-    fingerprint and the task counts, and made again when either differs or a part is
-    missing. tasks: protocol -> count (default control.TASKS)."""
+    """Control on both protocols with every planner, the diagnosis (`_control_analysis`),
+    the curvature and the control figure's episodes (`lab.figures.control_episodes`) of a
+    trained model, cached in folder/analysis.json with the model's fingerprint and the
+    task counts: made again when either differs, and a missing part made alone.
+    tasks: protocol -> count (default control.TASKS)."""
     params, cfg = ckpt.state.params, ckpt.cfg
     tasks = dict(TASKS, **(tasks or {}))
     path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": tasks}
     try:
-        cached = json.loads(path.read_text())
-        if cached.get("of") == key and ANALYSIS_PARTS <= set(cached):
-            return cached
+        result = json.loads(path.read_text())
+        if result.get("of") != key:
+            result = {"of": key}
     except (OSError, ValueError):
-        pass
-    result = {"of": key, **_control_analysis(params, cfg, data, tasks),
-              "curvature": curvature(params, cfg, np.random.default_rng(0))}
+        result = {"of": key}
+    if ANALYSIS_PARTS <= set(result):
+        return result
+    if not {"corner", "anywhere", "diagnosis"} <= set(result):
+        result.update(_control_analysis(params, cfg, data, tasks))
+    if "curvature" not in result:
+        result["curvature"] = curvature(params, cfg, np.random.default_rng(0))
+    if "episodes" not in result:
+        result["episodes"] = control_episodes(params, cfg, data, result["anywhere"])
     _write_json(path, result)
     return result
 
@@ -382,19 +468,22 @@ def _control_sections(rows, analyses, exact, tasks):
         "states (docs/control.md).\n"]
 
 
-def _write_figures(out, table, checkpoints, data):
-    """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png."""
-    maps, curves, models = {}, {}, {}
-    for name, ckpts in checkpoints.items():
-        first = ckpts[0]
-        pos, mu = latent_map(first.state.params, first.cfg)
-        maps[name] = (pos, mu, map_quality(pos, mu))
-        curves[name] = (first.state.curves, first.state.evals)
-        models[name] = (first.state.params, first.cfg)
+def _write_figures(out, table, records, data):
+    """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png,
+    and with the records' analyses control.png: from the models' records alone."""
+    firsts = {name: rs[0]["figures"] for name, rs in records.items()}
+    maps = {name: (np.asarray(f["map"]["pos"]), np.asarray(f["map"]["mu"]), f["map"]["quality"])
+            for name, f in firsts.items()}
     _figure_latent_maps(maps, out / "latent_maps.png")
-    _figure_curves(curves, out / "curves.png")
+    _figure_curves({name: (f["curves"], f["evals"]) for name, f in firsts.items()},
+                   out / "curves.png")
     _figure_jstep(table, out / "jstep.png")
-    _figure_predictions(models, data.test, out / "predictions.png")
+    _figure_predictions({name: f["predictions"] for name, f in firsts.items()}, data.test,
+                        out / "predictions.png")
+    episodes = {name: rs[0]["analysis"]["episodes"] for name, rs in records.items()
+                if rs[0]["analysis"] is not None}
+    if episodes:
+        _figure_control(episodes, {name: maps[name][:2] for name in episodes}, out / "control.png")
 
 
 def _machine():
@@ -436,46 +525,96 @@ def _protocol_note(record):
             + ".\n")
 
 
-def _report(out, name, title, sections, table, checkpoints, data, record):
-    """Write out/<name>.md and .json, the figures, and print the tables."""
+def _report(out, name, title, sections, table, record):
+    """Write out/<name>.md and .json, and print the tables."""
     text = [f"# {title}\n"] + sections + [_protocol_note(record)]
     (out / f"{name}.md").write_text("\n".join(text))
     _write_json(out / f"{name}.json", table)
     print("\n".join(text))
-    print(f"wrote {out}/{name}.md, {name}.json, latent_maps.png, curves.png, jstep.png, "
-          f"predictions.png, run.json and one folder per model")
+    print(f"wrote {out}/{name}.md, {name}.json, the figures and run.json")
+
+
+PART_TITLES = {
+    "ablation": "Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)",
+    "mean": "The decoder sees the rollout's means (`--decoder-input mean`, the public code's)",
+    "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K)",
+    "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
+}
+
+
+def _part_sections(parts, table):
+    """The Markdown tables of the parts of Table 1 that were run (TABLE1_PARTS), each row
+    after the rows it is read against (its method as Table 1 has it; for the consistency
+    part, also with the means decoded), the paper's numbers beside all but the ablation."""
+    sections = []
+    if "table1" in parts:
+        sections.append(_markdown_table({name: table[name] for name, _ in TABLE1_PARTS["table1"]}))
+    for part in TABLE1_PARTS:
+        if part == "table1" or part not in parts:
+            continue
+        names = []
+        for row, _ in TABLE1_PARTS[part]:
+            base = row.split(",")[0]
+            names += [base] + ([base + ", mean"] if part == "consistency" else []) + [row]
+        shown = {n: table[n] for n in dict.fromkeys(names) if n in table}
+        sections += [f"\n## {PART_TITLES[part]}\n", _markdown_table(shown, paper=part != "ablation")]
+    return sections
+
+
+def _markdown_times(parts, table):
+    """Per part of Table 1 that was run: its models and the sum of their training times
+    (each model's `seconds`, on one BLAS thread while another model trains beside it)."""
+    lines = ["| part | models | training time, summed over its models |", "|---|---|---|"]
+    for part in TABLE1_PARTS:
+        if part in parts:
+            seconds = [r["seconds"] or 0.0 for name, _ in TABLE1_PARTS[part]
+                       for r in table[name]["seeds"]]
+            lines.append(f"| {part} | {len(seconds)} | {sum(seconds) / 60:.0f} min |")
+    return "\n".join(lines) + "\n"
+
+
+def _exact_analysis(out, data, tasks):
+    """`_control_analysis` of `exact_planar_model` on the tasks, cached in
+    out/exact-model.json for those task counts."""
+    path, key = Path(out) / "exact-model.json", dict(TASKS, **tasks)
+    try:
+        cached = json.loads(path.read_text())
+        if cached.get("tasks") == key:
+            return cached["analysis"]
+    except (OSError, ValueError):
+        pass
+    analysis = _control_analysis(*exact_planar_model(), data, tasks)
+    _write_json(path, {"tasks": key, "analysis": analysis})
+    return analysis
 
 
 def command_table1(args, argv):
-    """All six rows of Table 1 and the stability ablation, `args.seeds` seeds each."""
+    """The parts of Table 1 (TABLE1_PARTS) in args.parts, `args.seeds` seeds each: the
+    models in args.models (default args.out), the tables and figures in args.out, made
+    from the models' records."""
     started, out = time.perf_counter(), Path(args.out)
+    models = Path(args.models or args.out)
     out.mkdir(parents=True, exist_ok=True)
     machine = _machine()                         # before any worker runs
     data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
-    rows = table1_rows(not args.no_ablation)
+    rows = table1_rows(args.parts)
     seeds = list(range(args.seeds))
-    folders = _folders(rows, seeds, out)
+    folders = _folders(rows, seeds, models)
     resuming = _resuming(folders)
+    tasks = {"corner": args.control_tasks, "anywhere": args.anywhere_tasks}
     try:
-        table, checkpoints = _compare(rows, seeds, args.steps, out, args.jobs, args)
-        sections = [_markdown_table({name: table[name] for name, _ in TABLE1_ROWS})]
-        if not args.no_ablation:
-            ablation = ("ms-E2C(7)",) + tuple(name for name, _ in ABLATION_ROWS)
-            sections += ["\n## Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)\n",
-                         _markdown_table({name: table[name] for name in ablation}, paper=False)]
-        tasks = {"corner": args.control_tasks, "anywhere": args.anywhere_tasks}
-        analyses = {name: [_analysis(f, c, data, tasks) for f, c in zip(folders[name], checkpoints[name])]
-                    for name, _ in rows}
-        exact = _control_analysis(*exact_planar_model(), data, tasks)
-        sections += _control_sections(rows, analyses, exact, tasks)
-        sections += ["\n## Every model\n", _markdown_runs(table)]
-        _write_figures(out, table, checkpoints, data)
-        _figure_control(checkpoints, out / "control.png", data, analyses)
+        table, records = _compare(rows, seeds, args.steps, models, args.jobs, args, tasks)
+        sections = _part_sections(args.parts, table)
+        analyses = {name: [r["analysis"] for r in records[name]] for name, _ in rows}
+        sections += _control_sections(rows, analyses, _exact_analysis(out, data, tasks), tasks)
+        sections += ["\n## How long each part took\n", _markdown_times(args.parts, table),
+                     "\n## Every model\n", _markdown_runs(table)]
+        _write_figures(out, table, records, data)
     finally:                                     # a stopped run too: its resumption adds to it
         record = _run_record(out, argv, started, resuming, machine, seeds=seeds,
                              steps=args.steps, jobs=args.jobs, train_args=args.train_args,
                              data_n=args.data_n)
-    _report(out, "table1", "Table 1, reproduced", sections, table, checkpoints, data, record)
+    _report(out, "table1", "Table 1, reproduced", sections, table, record)
 
 
 def command_main(args, argv):
@@ -491,10 +630,10 @@ def command_main(args, argv):
     args.train_args = ["--batch", str(MAIN_BATCH)]
     resuming = _resuming(_folders(rows, [args.seed], out))
     try:
-        table, checkpoints = _compare(rows, [args.seed], args.steps, out, jobs, args)
-        _write_figures(out, table, checkpoints, data)
+        table, records = _compare(rows, [args.seed], args.steps, out, jobs, args)
+        _write_figures(out, table, records, data)
     finally:                                     # a stopped run too: its resumption adds to it
         record = _run_record(out, argv, started, resuming, machine, seeds=[args.seed],
                              steps=args.steps, jobs=jobs, train_args=args.train_args, data_n=args.data_n)
     _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
-            [_markdown_table(table)], table, checkpoints, data, record)
+            [_markdown_table(table)], table, record)

@@ -4,7 +4,6 @@ inputs, and one end-to-end `table1` that resumes. Most commands run in-process t
 mse2c.py is what is checked."""
 
 import ast
-import dataclasses
 import json
 import os
 import subprocess
@@ -17,7 +16,8 @@ import pytest
 import control
 import mse2c
 import planar
-from lab import bench, cli, figures, runs
+from lab import bench, cli, runs
+from short_control import shorten
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -289,33 +289,23 @@ def test_control_of_the_exact_model_on_a_task_whose_answer_is_known(tmp_path, ca
 TWO_ROWS = (("E2C", dict(K=1, stability="none")), ("ms-E2C(3)", dict(K=3)))
 
 
-def short_episodes(monkeypatch, steps=4):
-    """Control episodes of `steps` steps and one iLQR iteration in the laboratory (the
-    protocol's 40 steps are tested in test_control.py): the wiring is the same, at a tenth
-    of the cost."""
-    real = control.control_report
-
-    def short(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roadmap=None,
-              protocol="corner"):
-        if settings is None:
-            settings = control.ControlSettings() if roadmap is None else control.ROADMAP_SETTINGS
-        settings = dataclasses.replace(settings, steps=steps, iterations=1)
-        return real(params, cfg, n_tasks, seed, settings, keep, roadmap, protocol)
-
-    episode = control.control_episode
-    monkeypatch.setattr(runs, "control_report", short)
-    monkeypatch.setattr(figures, "control_episode", lambda *args: episode(
-        *args[:5], dataclasses.replace(args[5], steps=steps, iterations=1), *args[6:]))
+def short_workers(monkeypatch):
+    """Short control episodes (tests/short_control.py) here and in table1's workers."""
+    shorten(monkeypatch.setattr)
+    monkeypatch.setattr(runs, "_train_command", lambda argv: [
+        sys.executable, str(ROOT / "tests" / "short_control.py"), *argv])
 
 
 def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_training(
         tmp_path, capsys, monkeypatch):
-    """Two rows x two seeds, three steps each, two at a time, short control episodes. A
-    second invocation loads every model, reuses every analysis, makes the figures again
-    (not drawn: the first invocation's are checked) and adds its time to the record."""
-    monkeypatch.setattr(runs, "TABLE1_ROWS", TWO_ROWS)
-    short_episodes(monkeypatch)
-    args = ["table1", "--no-ablation", "--seeds", "2", "--steps", "3", "--jobs", "2",
+    """Two rows x two seeds, three steps each, two at a time, short control episodes. Each
+    worker writes its model's whole record. A second invocation loads every model, reuses
+    every analysis, makes the figures again (not drawn: the first invocation's are checked)
+    and adds its time to the record. A third, with every checkpoint gone, trains nothing
+    and makes the same tables and figures from the records alone."""
+    monkeypatch.setitem(runs.TABLE1_PARTS, "table1", TWO_ROWS)
+    short_workers(monkeypatch)
+    args = ["table1", "--parts", "table1", "--seeds", "2", "--steps", "3", "--jobs", "2",
             "--out", "t1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1",
             "--anywhere-tasks", "1"]
     status, out, err = run(capsys, *args)
@@ -329,7 +319,10 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
         assert ckpt.state.step == ckpt.steps == 3 and ckpt.info["seed"] == int(folder[-1])
         assert ckpt.cfg.K == (1 if folder.startswith("e2c") else 3)
         metrics = json.loads((out_dir / folder / "metrics.json").read_text())
-        assert metrics["state_loss"] == runs._model_metrics(ckpt, data)["state_loss"]
+        assert metrics["state_loss_public"] == runs._model_metrics(ckpt, data)["state_loss_public"]
+        record = runs._record(out_dir / folder, {"corner": 1, "anywhere": 1})
+        assert record["figures"]["model"] == runs._fingerprint(ckpt.state.params)
+        assert record["analysis"]["of"]["model"] == record["figures"]["model"]
     table = runs._aggregate(TWO_ROWS, runs._folders(TWO_ROWS, [0, 1], out_dir))
     text = (out_dir / "table1.md").read_text()
     assert text.startswith("# Table 1, reproduced\n\n" + runs._markdown_table(table))
@@ -345,18 +338,18 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
     assert record["speed"]["loss_and_grads_ms"] > 0 and record["wall_seconds"] > 0
     assert text.endswith(runs._protocol_note(record))
     assert json.loads((out_dir / "table1.json").read_text()) == json.loads(json.dumps(table))
-    for figure in ("latent_maps.png", "curves.png", "jstep.png", "predictions.png", "control.png"):
-        assert (out_dir / figure).read_bytes().startswith(b"\x89PNG")
+    figures_made = ("latent_maps.png", "curves.png", "jstep.png", "predictions.png", "control.png")
+    pictures = {figure: (out_dir / figure).read_bytes() for figure in figures_made}
+    assert all(picture.startswith(b"\x89PNG") for picture in pictures.values())
 
     kept = {p: p.read_bytes() for f in folders for p in (out_dir / f / "checkpoint.npz",
                                                           out_dir / f / "analysis.json")}
     logs = {f: (out_dir / f / "train.log").stat().st_size for f in folders}
-    drawn = []                                   # the figures again, but not drawn twice
-    monkeypatch.setattr(runs, "_write_figures", lambda out, *rest: drawn.append("figures"))
-    monkeypatch.setattr(runs, "_figure_control", lambda checkpoints, path, *rest, **kw:
-                        drawn.append(path.name))
-    status, out, err = run(capsys, *args)
-    assert (status, err) == (0, "") and drawn == ["figures", "control.png"]
+    with monkeypatch.context() as patch:         # the figures again, but not drawn twice
+        drawn = []
+        patch.setattr(runs, "_write_figures", lambda out, *rest: drawn.append("figures"))
+        status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "") and drawn == ["figures"]
     assert {p: p.read_bytes() for p in kept} == kept                    # nothing trained again
     for folder in folders:
         with open(out_dir / folder / "train.log") as log:
@@ -366,7 +359,44 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
         assert not [line for line in lines if line.startswith("step ")]
     again = json.loads((out_dir / "run.json").read_text())
     assert again["wall_seconds"] > record["wall_seconds"]
-    assert (out_dir / "table1.md").read_text().startswith(text[:text.index("## Control")])
+    made = (out_dir / "table1.md").read_text()
+    assert made.startswith(text[:text.index("Mean ± std over test samples")])
+
+    for folder in folders:                       # the records alone
+        (out_dir / folder / "checkpoint.npz").unlink()
+    logs = {f: (out_dir / f / "train.log").stat().st_size for f in folders}
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "")
+    assert {f: (out_dir / f / "train.log").stat().st_size for f in folders} == logs   # no worker
+    assert not any((out_dir / f / "checkpoint.npz").exists() for f in folders)
+    assert json.loads((out_dir / "table1.json").read_text()) == json.loads(json.dumps(table))
+    from_records = (out_dir / "table1.md").read_text()
+    note = "Mean ± std over test samples"
+    assert from_records[:from_records.index(note)] == text[:text.index(note)]
+    assert {figure: (out_dir / figure).read_bytes() for figure in figures_made} == pictures
+
+
+def test_a_record_is_whole_only_with_every_part_of_one_model_and_the_task_counts(tmp_path):
+    """`_record`: metrics, figures and (with tasks) an analysis of those task counts, with
+    every part, of the model the figures are of; otherwise None (the model is run again)."""
+    tasks = {"corner": 2, "anywhere": 3}
+    analysis = {"of": {"model": "abc", "tasks": tasks}, **{p: {} for p in runs.ANALYSIS_PARTS}}
+    files = {"metrics.json": {"state_loss": 1}, "figures.json": {"model": "abc"},
+             "analysis.json": analysis}
+    for name, value in files.items():
+        (tmp_path / name).write_text(json.dumps(value))
+    assert runs._record(tmp_path, tasks) == {"metrics": {"state_loss": 1},
+                                             "figures": {"model": "abc"}, "analysis": analysis}
+    assert runs._record(tmp_path, None)["analysis"] is None
+    assert runs._record(tmp_path, {"corner": 2, "anywhere": 4}) is None      # other tasks
+    (tmp_path / "figures.json").write_text(json.dumps({"model": "def"}))     # another model
+    assert runs._record(tmp_path, tasks) is None
+    (tmp_path / "figures.json").write_text(json.dumps({"model": "abc"}))
+    del analysis["episodes"]                                                 # a part missing
+    (tmp_path / "analysis.json").write_text(json.dumps(analysis))
+    assert runs._record(tmp_path, tasks) is None
+    (tmp_path / "metrics.json").unlink()
+    assert runs._record(tmp_path, None) is None
 
 
 def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, capsys, monkeypatch):
@@ -374,9 +404,9 @@ def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, cap
     stops table1 with exit 1 and one line naming the model and its log; the other worker,
     with 100000 steps to go, is killed. The run's record is written: a resumed run adds to
     its wall time."""
-    monkeypatch.setattr(runs, "TABLE1_ROWS", (("E2C", dict(K=1, stability="none")),
-                                              ("broken", dict(K=50))))
-    status, out, err = run(capsys, "table1", "--no-ablation", "--seeds", "1", "--steps",
+    monkeypatch.setitem(runs.TABLE1_PARTS, "table1", (("E2C", dict(K=1, stability="none")),
+                                                      ("broken", dict(K=50))))
+    status, out, err = run(capsys, "table1", "--parts", "table1", "--seeds", "1", "--steps",
                            "100000", "--jobs", "2", "--out", "t1", "--data-dir", "cache",
                            "--data-n", "40")
     log = Path("t1") / "broken-seed0" / "train.log"

@@ -83,6 +83,51 @@ def test_metrics_equal_a_direct_computation_sample_by_sample(transition):
         np.testing.assert_allclose(held, reevaluated, rtol=1e-10)
 
 
+@pytest.mark.parametrize("transition", mse2c.TRANSITIONS)
+def test_public_code_metrics_equal_its_forward_pass_sample_by_sample(transition):
+    """The public code's protocol: the state loss at a sample z_t of (1), its noise drawn
+    from PUBLIC_EVAL_SEED frame after frame (trajectory by trajectory); the next state
+    loss one step of the mean from mu_t with the transition at that z_t (nonlinear: from
+    z_t itself, the mean of Q^1)."""
+    cfg, params, data = problem(transition)
+    metrics = mse2c.evaluate(params, cfg, data, horizon=1)
+    N, T = data.u.shape[:2]
+    eps = np.random.default_rng(mse2c.PUBLIC_EVAL_SEED).standard_normal((N * T, cfg.z_dim))
+    decode = lambda z: mse2c.decoder_forward(params, cfg, z[None])[0][0]      # noqa: E731
+    state, following = [], []
+    for n in range(N):
+        for t in range(T):
+            mu, logvar, _ = mse2c.encoder_forward(params, cfg, data.x[n, t][None])
+            mu, std = mu[0], np.exp(0.5 * logvar[0])
+            z = mu + std * eps[n * T + t]
+            state.append(direct_bce(decode(z), data.x[n, t]))
+            if transition == "nonlinear":
+                mean = one_step(params, cfg, z, data.u[n, t])
+            else:
+                A, B, o, _ = mse2c.transition_forward(params, cfg, z[None])
+                mean = A[0] @ mu + B[0] @ data.u[n, t] + o[0]
+            following.append(direct_bce(decode(mean), data.x[n, t + 1]))
+    for key, values in (("state_loss_public", state), ("next_state_loss_public", following)):
+        assert metrics[key]["mean"] == pytest.approx(np.mean(values), rel=1e-10)
+        assert metrics[key]["std"] == pytest.approx(np.std(values), rel=1e-8)
+    # The protocols differ where the sample matters: the state loss always; the next
+    # state loss but for the global transition, whose A, B, o depend on no latent.
+    assert metrics["state_loss_public"]["mean"] != pytest.approx(metrics["state_loss"]["mean"])
+    same = metrics["next_state_loss_public"]["mean"] == pytest.approx(
+        metrics["next_state_loss"]["mean"], rel=1e-12)
+    assert same == (transition == "global")
+
+
+def test_the_protocols_agree_when_the_encoder_is_certain():
+    """With the encoder's variance near 0 the sample is the mean: both protocols agree."""
+    cfg, params, data = problem("locally_linear")
+    last = len(cfg.encoder_hidden)
+    params[f"enc.{last}.b"][cfg.z_dim:] = -80.0          # log-variance heads: sigma ~ 4e-18
+    m = mse2c.evaluate(params, cfg, data, horizon=1)
+    for key in ("state_loss", "next_state_loss"):
+        assert m[key + "_public"]["mean"] == pytest.approx(m[key]["mean"], rel=1e-12)
+
+
 def test_horizon_is_capped_by_the_trajectories():
     cfg, params, data = problem("locally_linear", T=3)
     metrics = mse2c.evaluate(params, cfg, data, horizon=10)

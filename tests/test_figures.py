@@ -2,6 +2,7 @@
 a PNG of the figure's size that is not blank."""
 
 import dataclasses
+import json
 import math
 from types import SimpleNamespace
 
@@ -58,16 +59,18 @@ def test_latent_maps_draw_each_methods_means_in_a_panel_of_its_own(tmp_path):
 def test_curves_draw_each_term_smoothed_and_the_test_losses(tmp_path):
     names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
     rng = np.random.default_rng(0)
-    curves = {label: ({name: list(1 + rng.random(250)) for name in names},
-                      {"step": [50, 100, 150], "state_loss": [9.0, 8.0, 7.0],
-                       "next_state_loss": [12.0, 10.0, 9.0]})
-              for label in ("E2C", "ms-E2C(5)")}
+    runs = {label: ({name: list(1 + rng.random(250)) for name in names},
+                    {"step": [50, 100, 150], "state_loss": [9.0, 8.0, 7.0],
+                     "next_state_loss": [12.0, 10.0, 9.0]})
+            for label in ("E2C", "ms-E2C(5)")}
+    curves = {label: (figures.curve_record(every_step), evals)
+              for label, (every_step, evals) in runs.items()}
     fig = figures._figure_curves(curves, tmp_path / "curves.png")
     assert [ax.get_title() for ax in fig.axes] == list(names) + ["test: state (--), next state (-)"]
     assert all(ax.get_yscale() == "log" for ax in fig.axes)
     for ax, name in zip(fig.axes, names):
         assert [line.get_label() for line in ax.get_lines()] == list(curves)
-        for line, (train_curves, _) in zip(ax.get_lines(), curves.values()):
+        for line, (train_curves, _) in zip(ax.get_lines(), runs.values()):
             expected = np.reshape(train_curves[name], (125, 2)).mean(axis=1)   # width 250 // 100
             np.testing.assert_allclose(line.get_ydata(), expected)
             np.testing.assert_array_equal(line.get_xdata(), np.arange(125) * 2 + 2)
@@ -104,8 +107,8 @@ def test_predictions_draw_the_true_frames_above_each_models_decoded_rollout(tmp_
     rng = np.random.default_rng(1)
     data = SimpleNamespace(x=(rng.random((3, 6, 16)) < 0.3).astype(float),
                            u=rng.uniform(-1, 1, (3, 5, 2)))
-    fig = figures._figure_predictions({"small": (params, cfg)}, data, tmp_path / "p.png",
-                                      index=1, horizon=4)
+    record = figures.predicted_frames(params, cfg, data, index=1, horizon=4)
+    fig = figures._figure_predictions({"small": record}, data, tmp_path / "p.png")
     axes = np.reshape(fig.axes, (2, 5))
     for j in range(5):
         (true,) = axes[0, j].get_images()
@@ -120,7 +123,7 @@ def test_predictions_draw_the_true_frames_above_each_models_decoded_rollout(tmp_
         logits = mse2c.decoder_forward(params, cfg, z)[0][0]
         (image,) = axes[1, j].get_images()
         np.testing.assert_allclose(image.get_array(), (1 / (1 + np.exp(-logits))).reshape(4, 4),
-                                   rtol=1e-12)
+                                   atol=0.5 / 255 + 1e-12)             # rounded to 1/255
     assert axes[1, 0].get_ylabel() == "small" and axes[0, 0].get_ylabel() == "true"
     assert all(isinstance(a, AxesImage) for ax in fig.axes for a in ax.get_images())
     assert_drawn(fig, tmp_path / "p.png")
@@ -137,12 +140,14 @@ def test_control_draws_the_failed_tasks_before_and_after_on_the_world_and_the_la
         *args[:5], dataclasses.replace(args[5], steps=12), *args[6:]))
     params, cfg = control.exact_planar_model()
     walks = planar.sample_trajectories(300, 10, np.random.default_rng(0))[0]
-    checkpoints = {"exact": [SimpleNamespace(state=SimpleNamespace(params=params), cfg=cfg)]}
     starts, goals = control.anywhere_tasks(3, np.random.default_rng(0))
-    analysis = {"anywhere": {"tasks": {"starts": starts.tolist(), "goals": goals.tolist()},
-                             "roadmap_plain": {"failed": [2]}}}
-    fig = figures._figure_control(checkpoints, tmp_path / "c.png", SimpleNamespace(
-        train=SimpleNamespace(x=walks)), {"exact": [analysis]}, methods=("exact", "absent"))
+    anywhere = {"tasks": {"starts": starts.tolist(), "goals": goals.tolist()},
+                "roadmap_plain": {"failed": [2]}}
+    episodes = figures.control_episodes(params, cfg, SimpleNamespace(
+        train=SimpleNamespace(x=walks)), anywhere)
+    assert json.loads(json.dumps(episodes)) == episodes                   # a record: JSON
+    fig = figures._figure_control({"exact": episodes}, {"exact": mse2c.latent_map(params, cfg)},
+                                  tmp_path / "c.png", methods=("exact", "absent"))
     axes = np.reshape(fig.axes, (2, 2))
     for p, when in enumerate(("before", "after")):
         world, latent = axes[0, p], axes[1, p]

@@ -367,6 +367,15 @@ def test_nonlinear_transition_gradient_with_and_without_its_skip(transition_init
                                     transition_init=transition_init, u_dim=u_dim))
 
 
+@pytest.mark.parametrize("term", ["total", "prediction"])
+@pytest.mark.parametrize("transition, K", list(itertools.product(mse2c.TRANSITIONS, (1, 3))))
+def test_decoding_the_means_gradient_matches_directional_differences(transition, K, term):
+    """decoder_input="mean": the K predictions decode Q^j's means, so their gradient flows
+    into the mean rollout (2) (nonlinear: f at the previous sample), not into (4)."""
+    assert_directional(small_config(K=K, transition=transition, decoder_input="mean",
+                                    gersh_eps=0.5), term)
+
+
 # Entry by entry, one small model of each transition: the directional checks above see
 # a wrong gradient through a few projections; these see every entry. K = 2, so the rollout's
 # backward runs over more than one step, and every term is on (gersh_eps = 0.5 makes the
@@ -386,9 +395,11 @@ def tiny_config(**overrides):
                            "gersh_eps": 0.5, **overrides})
 
 
+@pytest.mark.parametrize("decoder_input", mse2c.DECODER_INPUTS)
 @pytest.mark.parametrize("transition", mse2c.TRANSITIONS)
-def test_every_gradient_entry_matches_differences(transition):
-    cfg = tiny_config(transition=transition, **ENTRYWISE_MODELS[transition])
+def test_every_gradient_entry_matches_differences(transition, decoder_input):
+    cfg = tiny_config(transition=transition, decoder_input=decoder_input,
+                      **ENTRYWISE_MODELS[transition])
     params, x, u, noise = generic_problem(cfg)
     _, grads, terms = mse2c.loss_and_grads(params, cfg, x, u, noise)
     errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params,

@@ -165,7 +165,7 @@ def rebuilt_terms(params, cfg, x, u, noise):
         if cfg.transition != "nonlinear":
             A, B, o = (m[0] for m in mse2c.transition_forward(params, cfg, z[None])[:3])
         mean, Sigma, sample = mu[0], np.diag(var[0]), z
-        samples, consistency = [z], 0.0
+        decoded, consistency = [z], 0.0     # what the decoder scores: z_t, then K predictions
         for j in range(1, K + 1):
             a, w = u[n, j - 1], noise["w"][n, j - 1]
             if cfg.transition == "nonlinear":
@@ -181,8 +181,8 @@ def rebuilt_terms(params, cfg, x, u, noise):
                 Sigma = A @ Sigma @ A.T + Sigma_W                      # (3)
                 sample = A @ sample + B @ a + o + cfg.sigma_w * w      # (4)
             consistency += full_kl(mean, Sigma, mu[j], np.diag(var[j]))   # (7)
-            samples.append(sample)
-        logits = mse2c.decoder_forward(params, cfg, np.stack(samples))[0]  # (K+1, D)
+            decoded.append(mean if cfg.decoder_input == "mean" else sample)
+        logits = mse2c.decoder_forward(params, cfg, np.stack(decoded))[0]  # (K+1, D)
         terms["reconstruction"].append(logaddexp_bce(logits[0], x[n, 0]))     # (5)
         terms["prediction"].append(sum(logaddexp_bce(logits[j], x[n, j])
                                        for j in range(1, K + 1)))
@@ -205,6 +205,9 @@ MULTI_STEP_CASES = [  # K, and the model's options besides the small defaults
     (3, dict(transition="nonlinear", u_dim=3)),
     (2, dict(stability="none", decoder="deconv")),
     (2, dict(transition="nonlinear", transition_init="small")),
+    (3, dict(decoder_input="mean", stability="gershgorin")),    # the predictions decode means
+    (3, dict(decoder_input="mean", transition="global", A_form="full")),
+    (3, dict(decoder_input="mean", transition="nonlinear")),
 ]
 
 
@@ -213,7 +216,7 @@ MULTI_STEP_CASES = [  # K, and the model's options besides the small defaults
 def test_multi_step_loss_is_the_papers_loss_written_out(K, options):
     """The K-step loss rebuilt sample by sample: the mean and covariance rollouts (2), (3)
     and the sampled one (4) as matrix products, a Bernoulli term (5) for z_t and every
-    z^_{t+j}, the prior KL (6) and a consistency KL (7) per step by inverse and slogdet,
+    z^_{t+j} (decoder_input="mean": every mean of Q^j), the prior KL (6) and a consistency KL (7) per step by inverse and slogdet,
     the stability term (8) by loops on A_t (and B_t when square). Every term and the
     weighted total agree with the module to 1e-10."""
     cfg = small_config(K=K, lambda_consistency=0.7, lambda_stability=0.3, gersh_eps=0.2,
@@ -230,6 +233,21 @@ def test_multi_step_loss_is_the_papers_loss_written_out(K, options):
     has_stability = cfg.stability != "none" and cfg.transition != "nonlinear"
     assert all(value > 0 for name, value in expected.items() if name != "stability")
     assert (expected["stability"] > 0) == has_stability
+
+
+def test_decoding_the_means_frees_a_linear_model_of_the_rollout_noise():
+    """decoder_input="mean": with a linear transition no term depends on w, the noise of
+    (4); with the samples, the prediction term does. The nonlinear transition's Q^j starts
+    from the previous sample, so its prediction term keeps w."""
+    for transition, depends in (("locally_linear", False), ("global", False), ("nonlinear", True)):
+        for decoder_input in mse2c.DECODER_INPUTS:
+            cfg = small_config(K=3, transition=transition, decoder_input=decoder_input)
+            params, x, u, noise = generic_problem(cfg)
+            other = dict(noise, w=noise["w"] + 1.0)
+            a, b = (mse2c.loss(params, cfg, x, u, n)[1] for n in (noise, other))
+            expect = depends or decoder_input == "sample"
+            assert (a["prediction"] != b["prediction"]) == expect, (transition, decoder_input)
+            assert a["reconstruction"] == b["reconstruction"]
 
 
 @pytest.mark.parametrize("decoder", mse2c.DECODERS)

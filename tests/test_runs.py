@@ -22,14 +22,17 @@ from lab import bench, runs
 
 def write_metrics(folder, state, next_state, jstep, unfolded, affine_r2, diverged=None):
     """A model folder's metrics.json as `train` writes it, with the numbers given:
-    state, next_state: (mean, std); jstep: the j-step means (held; re-evaluated is 10x)."""
+    state, next_state: (mean, std); jstep: the j-step means (held; re-evaluated is 10x);
+    the public code's protocol: state loss 4 more, std 1 more, next state loss 2 less."""
     folder.mkdir(parents=True)
     metrics = {"state_loss": {"mean": state[0], "std": state[1]},
                "next_state_loss": {"mean": next_state[0], "std": next_state[1]},
+               "state_loss_public": {"mean": state[0] + 4, "std": state[1] + 1},
+               "next_state_loss_public": {"mean": next_state[0] - 2, "std": next_state[1]},
                "jstep_held": {"mean": list(jstep), "std": [0.0] * len(jstep)},
                "jstep_reevaluated": {"mean": [10 * j for j in jstep], "std": [0.0] * len(jstep)},
                "unfolded": unfolded, "affine_r2": affine_r2, "steps": 5, "planned_steps": 5,
-               "diverged": diverged, "seconds": 1.0}
+               "diverged": diverged, "seconds": 60.0 * state[0]}
     (folder / "metrics.json").write_text(json.dumps(metrics))
 
 
@@ -58,6 +61,10 @@ def test_aggregate_pools_the_seeds_of_each_method(three_seeds):
         {"mean": 12.0, "std": math.sqrt((9 + 16 + 0) / 3), "seed_std": math.sqrt(8 / 3)})
     assert e2c["next_state_loss"] == pytest.approx(
         {"mean": 24.0, "std": math.sqrt((1 + 4 + 4) / 3), "seed_std": math.sqrt(56 / 3)})
+    assert e2c["state_loss_public"] == pytest.approx(
+        {"mean": 16.0, "std": math.sqrt((16 + 25 + 1) / 3), "seed_std": math.sqrt(8 / 3)})
+    assert e2c["next_state_loss_public"] == pytest.approx(
+        {"mean": 22.0, "std": math.sqrt((1 + 4 + 4) / 3), "seed_std": math.sqrt(56 / 3)})
     assert e2c["jstep_held"] == [3.0, 4.0, 5.0]
     assert e2c["jstep_reevaluated"] == [30.0, 40.0, 50.0]
     assert e2c["unfolded"] == pytest.approx({"mean": 2.46 / 3, "seed_std": np.std([1, 0.96, 0.5])})
@@ -72,11 +79,14 @@ def test_aggregate_pools_the_seeds_of_each_method(three_seeds):
 def test_markdown_table_shows_the_pooled_numbers_beside_the_papers(three_seeds):
     text = runs._markdown_table(runs._aggregate(*three_seeds))
     lines = text.splitlines()
-    assert lines[0] == ("| method | state loss | next state loss | map unfolded | map affine R² "
+    assert lines[0] == ("| method | state loss | next state loss | public code's protocol: "
+                        "state loss | next state loss | map unfolded | map affine R² "
                         "| right maps | paper: state loss | paper: next state loss |")
     assert lines[2] == ("| E2C (1 of 3 diverged) | 12.00 ± 2.89 (± 1.63) | 24.00 ± 1.73 (± 4.32) "
+                        "| 16.00 ± 3.74 (± 1.63) | 22.00 ± 1.73 (± 4.32) "
                         "| 0.820 (± 0.227) | 0.977 (± 0.019) | 1 of 3 | 7.6 ± 2.3 | 10.1 ± 2.7 |")
-    assert lines[3] == ("| mine | 1.00 ± 0.50 (± 0.00) | 1.00 ± 0.50 (± 0.00) | 1.000 (± 0.000) "
+    assert lines[3] == ("| mine | 1.00 ± 0.50 (± 0.00) | 1.00 ± 0.50 (± 0.00) | 5.00 ± 1.50 "
+                        "(± 0.00) | -1.00 ± 0.50 (± 0.00) | 1.000 (± 0.000) "
                         "| 1.000 (± 0.000) | 3 of 3 | - | - |")
     assert len(lines) == 4
     without = runs._markdown_table(runs._aggregate(*three_seeds), paper=False).splitlines()
@@ -85,9 +95,10 @@ def test_markdown_table_shows_the_pooled_numbers_beside_the_papers(three_seeds):
 
 def test_markdown_runs_has_a_row_per_model(three_seeds):
     lines = runs._markdown_runs(runs._aggregate(*three_seeds)).splitlines()
-    assert lines[2:5] == ["| E2C | 0 | 10.00 | 20.00 | 1.000 | 0.990 | - |",
-                          "| E2C | 1 | 12.00 | 22.00 | 0.960 | 0.950 | - |",
-                          "| E2C | 2 | 14.00 | 30.00 | 0.500 | 0.990 | step 7: it ran away |"]
+    assert lines[2:5] == ["| E2C | 0 | 10.00 | 20.00 | 14.00 | 18.00 | 1.000 | 0.990 | - | 10.0 |",
+                          "| E2C | 1 | 12.00 | 22.00 | 16.00 | 20.00 | 0.960 | 0.950 | - | 12.0 |",
+                          "| E2C | 2 | 14.00 | 30.00 | 18.00 | 28.00 | 0.500 | 0.990 | step 7: it "
+                          "ran away | 14.0 |"]
     assert len(lines) == 2 + 6
 
 
@@ -250,18 +261,19 @@ def test_a_failed_worker_stops_the_others_and_is_named_in_one_line(tmp_path):
 
 def test_compare_runs_one_train_per_model_largest_horizon_first(tmp_path, monkeypatch):
     """The processes of a multi-model run: `python mse2c.py train --resume` into each
-    model's folder, with the row's overrides and the options passed on."""
+    model's folder, with the row's overrides and the options passed on; then the records."""
     seen = {}
     monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.update(todo=todo, jobs=jobs))
-    monkeypatch.setattr(runs, "load", lambda path: f"loaded {Path(path).parent.name}")
+    monkeypatch.setattr(runs, "_record", lambda folder, tasks: None if "todo" not in seen
+                        else f"record of {Path(folder).name}")
     monkeypatch.setattr(runs, "_aggregate", lambda rows, folders: folders)
     rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(7)", dict(K=7)))
     args = SimpleNamespace(data_n=40, data_dir="cache", train_args=["--lr", "3e-4"])
-    folders, checkpoints = runs._compare(rows, [0, 1], 5, tmp_path, 2, args)
+    folders, records = runs._compare(rows, [0, 1], 5, tmp_path, 2, args)
     assert folders == {"E2C": [tmp_path / "e2c-seed0", tmp_path / "e2c-seed1"],
                        "ms-E2C(7)": [tmp_path / "ms-e2c-7-seed0", tmp_path / "ms-e2c-7-seed1"]}
-    assert checkpoints == {"E2C": ["loaded e2c-seed0", "loaded e2c-seed1"],
-                           "ms-E2C(7)": ["loaded ms-e2c-7-seed0", "loaded ms-e2c-7-seed1"]}
+    assert records == {"E2C": ["record of e2c-seed0", "record of e2c-seed1"],
+                       "ms-E2C(7)": ["record of ms-e2c-7-seed0", "record of ms-e2c-7-seed1"]}
     assert seen["jobs"] == 2
     assert [name for name, _, _ in seen["todo"]] == ["ms-E2C(7), seed 0", "ms-E2C(7), seed 1",
                                                      "E2C, seed 0", "E2C, seed 1"]
@@ -276,8 +288,27 @@ def test_compare_runs_one_train_per_model_largest_horizon_first(tmp_path, monkey
 def test_slugs_are_folder_names():
     assert [runs._slug(name) for name, _ in runs.table1_rows()] == [
         "non-linear-e2c", "global-e2c", "e2c", "ms-e2c-3", "ms-e2c-5", "ms-e2c-7",
-        "ms-e2c-7-gershgorin", "ms-e2c-7-none"]
-    assert runs.table1_rows(ablation=False) == runs.TABLE1_ROWS
+        "ms-e2c-7-gershgorin", "ms-e2c-7-none", "e2c-mean", "ms-e2c-3-mean", "ms-e2c-5-mean",
+        "ms-e2c-7-mean", "ms-e2c-3-mean-consistency-40", "ms-e2c-7-mean-consistency-40",
+        "e2c-deconv", "ms-e2c-5-deconv"]
+    assert runs.table1_rows(["table1"]) == runs.TABLE1_ROWS
+    assert runs.table1_rows(["mean", "table1"]) == runs.TABLE1_ROWS + runs.MEAN_ROWS
+
+
+def test_the_parts_rows_change_one_thing_each_against_their_method():
+    """Each row of a part is its method's row of Table 1 with the part's change alone."""
+    base = dict(runs.TABLE1_ROWS)
+    for name, overrides in runs.MEAN_ROWS:
+        assert overrides == dict(base[name.split(",")[0]], decoder_input="mean")
+    for name, overrides in runs.CONSISTENCY_ROWS:
+        K = overrides["K"]
+        assert overrides == dict(base[f"ms-E2C({K})"], decoder_input=runs.CONSISTENCY_INPUT,
+                                 lambda_consistency=40.0 / K)
+        assert mse2c.Config(**overrides).lambda_consistency * K == pytest.approx(40.0)
+    for name, overrides in runs.DECONV_ROWS:
+        assert overrides == dict(base[name.split(",")[0]], decoder="deconv")
+    assert runs._row_seeds("E2C, deconv", [0, 1, 2]) == [0]
+    assert runs._row_seeds("E2C, mean", [0, 1, 2]) == [0, 1, 2]
 
 
 # --- resuming, and the analysis cache ------------------------------------
@@ -312,11 +343,14 @@ def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_othe
     monkeypatch.setattr(runs, "_control_analysis", fake_control)
     monkeypatch.setattr(runs, "curvature", lambda params, cfg, rng: {"taylor_error": 0.1, "A_spread": 0.2})
     ckpt = saved_model(tmp_path, 5, 5)
+    monkeypatch.setattr(runs, "control_episodes", lambda params, cfg, data, anywhere:
+                        {"shown": [anywhere["roadmap"]["score"]]})
     first = runs._analysis(tmp_path, ckpt, None, {"anywhere": 3})
     assert first == {"of": {"model": runs._fingerprint(ckpt.state.params),
                             "tasks": {"corner": control.TASKS["corner"], "anywhere": 3}},
                      "corner": {"roadmap": {"score": 0.7}}, "anywhere": {"roadmap": {"score": 0.5}},
-                     "diagnosis": {"passages": {}}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2}}
+                     "diagnosis": {"passages": {}}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2},
+                     "episodes": {"shown": [0.5]}}
     assert json.loads((tmp_path / "analysis.json").read_text()) == first
     assert runs._analysis(tmp_path, ckpt, None, {"anywhere": 3}) == first and made == [3]
     runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})             # another task count
@@ -330,6 +364,36 @@ def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_othe
     (tmp_path / "analysis.json").write_text(json.dumps(older))
     assert "anywhere" in runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
     assert made == [3, 4, 4, 4]
+    older = json.loads((tmp_path / "analysis.json").read_text())
+    del older["episodes"]                                            # a part made alone
+    (tmp_path / "analysis.json").write_text(json.dumps(older))
+    assert runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})["episodes"] == {"shown": [0.5]}
+    assert made == [3, 4, 4, 4]
     (tmp_path / "analysis.json").write_text("{half a fi")
     runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
     assert made == [3, 4, 4, 4, 4]
+
+
+def test_each_parts_time_is_the_sum_of_its_models_training_times(three_seeds, monkeypatch):
+    monkeypatch.setattr(runs, "TABLE1_PARTS", {"table1": (("E2C", {}),), "other": (("mine", {}),),
+                                               "absent": (("none", {}),)})
+    lines = runs._markdown_times(["table1", "other"], runs._aggregate(*three_seeds)).splitlines()
+    assert lines[2:] == ["| table1 | 3 | 36 min |", "| other | 3 | 3 min |"]    # 600+720+840 s
+
+
+def test_each_part_is_shown_beside_the_rows_it_is_read_against(monkeypatch):
+    """The mean part: each method's row then its row with the means decoded; the consistency
+    part: the method, the method with the means decoded, then the part's row; the ablation
+    without the paper's numbers. A row not in the table (not run) is left out."""
+    monkeypatch.setattr(runs, "_markdown_table", lambda t, paper=True: f"{list(t)} {paper}")
+    names = [name for name, _ in runs.table1_rows()]
+    table = {name: {} for name in names if name != "ms-E2C(3), mean"}
+    sections = runs._part_sections(["table1", "ablation", "mean", "consistency"], table)
+    tables = [s for s in sections if not s.startswith("\n## ")]
+    assert tables[0] == f"{[n for n, _ in runs.TABLE1_ROWS]} True"
+    assert tables[1] == "['ms-E2C(7)', 'ms-E2C(7), gershgorin', 'ms-E2C(7), none'] False"
+    assert tables[2] == ("['E2C', 'E2C, mean', 'ms-E2C(3)', 'ms-E2C(5)', 'ms-E2C(5), mean', "
+                         "'ms-E2C(7)', 'ms-E2C(7), mean'] True")
+    assert tables[3] == ("['ms-E2C(3)', 'ms-E2C(3), mean, consistency 40', 'ms-E2C(7)', "
+                         "'ms-E2C(7), mean', 'ms-E2C(7), mean, consistency 40'] True")
+    assert len(tables) == 4 and not any("deconv" in s for s in sections)

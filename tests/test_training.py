@@ -509,3 +509,28 @@ def test_train_checks_all_its_data_before_the_first_step(where, value, message):
     with pytest.raises(ValueError, match=message):
         run(small_f32(), 3, data=data, callback=lambda state, terms: steps.append(state.step))
     assert steps == []
+
+
+def test_the_training_time_survives_a_stop(tmp_path, monkeypatch):
+    """info["seconds"] is the training time so far at every checkpoint: a run stopped after
+    its step-4 checkpoint and resumed ends with the time of both parts (a clock that moves
+    one second per call, so every interval is known)."""
+    ticks = iter(range(10 ** 6))
+    monkeypatch.setattr(mse2c.time, "perf_counter", lambda: float(next(ticks)))
+    cfg, data, path = small_f32(), toy_data(), tmp_path / "ckpt.npz"
+
+    def stop_at_6(state, terms):
+        if state.step == 6:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        mse2c.train(cfg, data, 8, np.random.default_rng(0), _settings(batch=4), verbose=False,
+                    checkpoint=path, checkpoint_every=4, info={"seconds": 100.0},
+                    callback=stop_at_6)
+    first = mse2c.load(path).info["seconds"]
+    assert first > 100.0                                  # the earlier run's 100 s, and more
+    ckpt = mse2c.load(path)
+    mse2c.train(ckpt.cfg, data, 8, None, ckpt.settings, state=ckpt.state, verbose=False,
+                checkpoint=path, info=dict(ckpt.info))
+    final = mse2c.load(path)
+    assert final.state.step == 8 and final.info["seconds"] > first

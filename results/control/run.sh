@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Control on both protocols, with the three planners: the main job's two models (their
-# checkpoints come from `python mse2c.py`), then seed 0 of each of Table 1's six methods,
-# trained into results/control/table1-seed0. Run from anywhere: ./results/control/run.sh
+# Control on both protocols, with the three planners, for the main job's two models (their
+# checkpoints come from `python mse2c.py`). Every model of Table 1 has the same analysis in
+# its record (results/table1/<model>/analysis.json, written by `python mse2c.py table1`).
+# Run from anywhere: ./results/control/run.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OPENBLAS_NUM_THREADS=1
@@ -12,4 +13,3 @@ for model in e2c-seed0 ms-e2c-5-seed0; do           # the two at once
     pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
-python mse2c.py table1 --seeds 1 --no-ablation --jobs 1 --out results/control/table1-seed0

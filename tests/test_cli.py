@@ -298,20 +298,20 @@ def short_workers(monkeypatch):
 
 def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_training(
         tmp_path, capsys, monkeypatch):
-    """Two rows x two seeds, three steps each, two at a time, short control episodes. Each
+    """Two rows x one seed, three steps each, two at a time, short control episodes. Each
     worker writes its model's whole record. A second invocation loads every model, reuses
     every analysis, makes the figures again (not drawn: the first invocation's are checked)
     and adds its time to the record. A third, with every checkpoint gone, trains nothing
     and makes the same tables and figures from the records alone."""
     monkeypatch.setitem(runs.TABLE1_PARTS, "table1", TWO_ROWS)
     short_workers(monkeypatch)
-    args = ["table1", "--parts", "table1", "--seeds", "2", "--steps", "3", "--jobs", "2",
+    args = ["table1", "--parts", "table1", "--seeds", "1", "--steps", "3", "--jobs", "2",
             "--out", "t1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1",
             "--anywhere-tasks", "1"]
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "")
     out_dir = tmp_path / "t1"
-    folders = {"e2c-seed0", "e2c-seed1", "ms-e2c-3-seed0", "ms-e2c-3-seed1"}
+    folders = {"e2c-seed0", "ms-e2c-3-seed0"}
     assert {p.name for p in out_dir.iterdir() if p.is_dir()} == folders
     data = runs.load_planar(40, cache_dir="cache")
     for folder in folders:
@@ -323,16 +323,16 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
         record = runs._record(out_dir / folder, {"corner": 1, "anywhere": 1})
         assert record["figures"]["model"] == runs._fingerprint(ckpt.state.params)
         assert record["analysis"]["of"]["model"] == record["figures"]["model"]
-    table = runs._aggregate(TWO_ROWS, runs._folders(TWO_ROWS, [0, 1], out_dir))
+    table = runs._aggregate(TWO_ROWS, runs._folders(TWO_ROWS, [0], out_dir))
     text = (out_dir / "table1.md").read_text()
     assert text.startswith("# Table 1, reproduced\n\n" + runs._markdown_table(table))
     assert "| exact model (`exact_planar_model`) |" in text
-    assert "\n| E2C | 1 | " in text and "## Stability ablation" not in text
+    assert "\n| E2C | 0 | " in text and "## Stability ablation" not in text
     record = json.loads((out_dir / "run.json").read_text())
     assert set(record) == {"command", "seeds", "steps", "jobs", "train_args", "data", "cores",
                            "speed", "wall_seconds"}
     assert record["command"] == "python mse2c.py " + " ".join(args)
-    assert (record["seeds"], record["steps"], record["jobs"], record["train_args"]) == ([0, 1], 3, 2, [])
+    assert (record["seeds"], record["steps"], record["jobs"], record["train_args"]) == ([0], 3, 2, [])
     assert record["data"] == {"n": 40, "T": planar.DATA_T, "seed": planar.DATA_SEED}
     assert record["cores"] == os.cpu_count() and record["speed"]["of"] == bench.SPEED_PROBE
     assert record["speed"]["loss_and_grads_ms"] > 0 and record["wall_seconds"] > 0

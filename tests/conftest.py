@@ -22,3 +22,10 @@ from hypothesis import settings  # noqa: E402  (after the thread count is set)
 settings.register_profile("reproducible", derandomize=True, database=None, deadline=None)
 settings.register_profile("explore", derandomize=False, deadline=None)
 settings.load_profile("reproducible")
+
+
+def pytest_collection_modifyitems(items):
+    """The notebook's quick run starts now, beside the other tests, when it is selected."""
+    if any(item.name == "test_tutorial_executes_in_quick_mode_without_error" for item in items):
+        import notebook_run
+        notebook_run.start()

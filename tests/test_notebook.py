@@ -4,20 +4,19 @@ from pathlib import Path
 
 import nbformat
 import pytest
-from nbclient import NotebookClient
+
+import notebook_run
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.slow
-def test_tutorial_executes_in_quick_mode_without_error(monkeypatch):
-    monkeypatch.setenv("MSE2C_QUICK", "1")
+def test_tutorial_executes_in_quick_mode_without_error():
+    """Run in a thread from the suite's start (tests/notebook_run.py); waited for here."""
     nb = nbformat.read(ROOT / "tutorial.ipynb", as_version=4)
     assert nb.cells[1].metadata.get("tags") == ["parameters"]
     assert 'QUICK = os.environ.get("MSE2C_QUICK") == "1"' in nb.cells[1].source
-    client = NotebookClient(nb, timeout=600, kernel_name="python3",
-                            resources={"metadata": {"path": str(ROOT)}})
-    client.execute()                       # raises CellExecutionError on any error
+    nb = notebook_run.result()             # raises CellExecutionError on any error
     outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")

@@ -85,3 +85,17 @@ def test_no_tracked_file_tells_the_history_of_the_work():
             text = "\n".join(line for line in text.splitlines() if "image/png" not in line)
         hit = HISTORY.search(text)
         assert hit is None, f"{path.relative_to(ROOT)}: {text[max(0, hit.start() - 60):hit.end() + 60]!r}"
+
+
+def test_no_tracked_file_is_a_link_or_a_default_output():
+    """A clone is self-contained: no symbolic link (git mode 120000) into one machine's
+    folders, and nothing under the folders the commands write by default (data/, runs/)."""
+    listed = subprocess.run(["git", "ls-files", "-s"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout")
+    entries = [line.split(maxsplit=3) for line in listed.stdout.splitlines()]
+    assert len(entries) >= 50
+    links = [name for mode, _, _, name in entries if mode == "120000"]
+    assert links == []
+    outputs = [name for *_, name in entries if name.split("/")[0] in ("data", "runs")]
+    assert outputs == []

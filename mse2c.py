@@ -1430,32 +1430,6 @@ def latent_map(params, cfg):
     return pos, encode(params, cfg, images)[0]
 
 
-def map_quality(pos, mu):
-    """How well a 2-D latent map shows the world: two numbers in [0, 1], 1 at best.
-    pos (M, 2) int valid positions, mu (M, 2) -> {"unfolded": float, "affine_r2": float}.
-    "unfolded": of the grid's unit triangles (p, p + (1, 0), p + (0, 1)) with all corners
-    valid, the share keeping the majority's orientation in latent space (a fold or a tear
-    flips those on one side of it). "affine_r2": the share of the positions' variance that
-    the best affine map from mu explains; 1 on an affine image of the grid, the only map on
-    which a linear latent model can carry the true dynamics, translations."""
-    pos, mu = np.asarray(pos), np.asarray(mu, dtype=np.float64)
-    if mu.ndim != 2 or mu.shape != (len(pos), 2):
-        raise ValueError(f"mu: expected shape ({len(pos)}, 2), a 2-D latent per position, "
-                         f"got {mu.shape}")
-    index = -np.ones((pos[:, 0].max() + 2, pos[:, 1].max() + 2), dtype=np.int64)
-    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
-    right, down = index[pos[:, 0] + 1, pos[:, 1]], index[pos[:, 0], pos[:, 1] + 1]
-    corner = (right >= 0) & (down >= 0)
-    e1, e2 = mu[right[corner]] - mu[corner], mu[down[corner]] - mu[corner]
-    orientation = np.sign(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    unfolded = max(np.mean(orientation > 0), np.mean(orientation < 0))
-    design = np.column_stack([mu, np.ones(len(mu))])
-    fit, *_ = np.linalg.lstsq(design, pos.astype(np.float64), rcond=None)
-    residual = pos - design @ fit
-    r2 = 1.0 - np.sum(residual ** 2) / np.sum((pos - pos.mean(axis=0)) ** 2)
-    return {"unfolded": float(unfolded), "affine_r2": float(r2)}
-
-
 # =============================================================================
 # 9. Argument checks
 # =============================================================================

@@ -5,8 +5,8 @@ image of a grid world with six white circular obstacles and a white disc for the
 (paper, "Planar system"; docs/reference.md, "Planar"). The state is the agent's integer pixel
 position, the action a 2-D displacement in [-3, 3]^2. This file holds the world
 (`render`, `is_valid`, `valid_positions`, `step`), the data (`sample_trajectories`,
-`load_dataset`), the oracle (`shortest_path`) and the pictures (`position_colours`,
-`plot_world`, `plot_trajectory`).
+`load_dataset`), the oracle (`shortest_path`), the pictures (`position_colours`,
+`plot_world`, `plot_trajectory`) and a latent map's score (`map_quality`).
 It leaves out the model and training (mse2c.py) and control (control.py).
 
 Symbols: N trajectories, K steps per trajectory, S = 40 image side, D = S*S = 1600
@@ -665,6 +665,32 @@ def position_colours(pos, cmap="coolwarm"):
     pos = _as_positions(pos)
     x = valid_positions()[:, 0]
     return matplotlib.colormaps[cmap]((pos[..., 0] - x.min()) / (x.max() - x.min()))
+
+
+def map_quality(pos, mu):
+    """How well a 2-D latent map (mse2c.latent_map) shows the world: two numbers in [0, 1],
+    1 at best. pos (M, 2) int valid positions, mu (M, 2) -> {"unfolded": float, "affine_r2": float}.
+    "unfolded": of the grid's unit triangles (p, p + (1, 0), p + (0, 1)) with all corners
+    valid, the share keeping the majority's orientation in latent space (a fold or a tear
+    flips those on one side of it). "affine_r2": the share of the positions' variance that
+    the best affine map from mu explains; 1 on an affine image of the grid, the only map on
+    which a linear latent model can carry the true dynamics, translations."""
+    pos, mu = np.asarray(pos), np.asarray(mu, dtype=np.float64)
+    if mu.ndim != 2 or mu.shape != (len(pos), 2):
+        raise ValueError(f"mu: expected shape ({len(pos)}, 2), a 2-D latent per position, "
+                         f"got {mu.shape}")
+    index = -np.ones((pos[:, 0].max() + 2, pos[:, 1].max() + 2), dtype=np.int64)
+    index[pos[:, 0], pos[:, 1]] = np.arange(len(pos))
+    right, down = index[pos[:, 0] + 1, pos[:, 1]], index[pos[:, 0], pos[:, 1] + 1]
+    corner = (right >= 0) & (down >= 0)
+    e1, e2 = mu[right[corner]] - mu[corner], mu[down[corner]] - mu[corner]
+    orientation = np.sign(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    unfolded = max(np.mean(orientation > 0), np.mean(orientation < 0))
+    design = np.column_stack([mu, np.ones(len(mu))])
+    fit, *_ = np.linalg.lstsq(design, pos.astype(np.float64), rcond=None)
+    residual = pos - design @ fit
+    r2 = 1.0 - np.sum(residual ** 2) / np.sum((pos - pos.mean(axis=0)) ** 2)
+    return {"unfolded": float(unfolded), "affine_r2": float(r2)}
 
 
 def plot_world(ax=None):

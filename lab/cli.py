@@ -82,10 +82,11 @@ def command_train(args, argv):
               state=state, eval_data=data.test, verbose=not args.quiet, checkpoint=path,
               info=info)                        # saved at the end, its "seconds" with it
     ckpt = load(path)
-    metrics = _model_metrics(ckpt, data)
+    latent = latent_map(ckpt.state.params, ckpt.cfg)
+    metrics = _model_metrics(ckpt, data, latent)
     metrics["seconds"] = info.get("seconds")
     _write_json(out / "metrics.json", metrics)
-    _write_json(out / "figures.json", _figures_record(ckpt, data), compact=True)
+    _write_json(out / "figures.json", _figures_record(ckpt, data, latent), compact=True)
     if args.analysis:
         _analysis(out, ckpt, data, {"corner": args.control_tasks, "anywhere": args.anywhere_tasks})
     if not args.quiet:

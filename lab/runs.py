@@ -26,8 +26,7 @@ from control import (TASKS, control_report, curvature, diagnosis, exact_planar_m
 from lab.bench import SPEED_PROBE, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
                          _figure_predictions, control_episodes, curve_record, predicted_frames)
-from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, evaluate,
-                   latent_map, map_quality)
+from mse2c import LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, evaluate, latent_map
 
 MAIN_STEPS, MAIN_BATCH = 7500, 64           # per model in the main job: both models in under
                                             # 10 minutes on 2 cores (docs/training.md)
@@ -90,13 +89,13 @@ def _slug(name):
     return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
 
 
-def _model_metrics(checkpoint, data):
+def _model_metrics(checkpoint, data, latent=None):
     """Everything reported of a trained model: evaluate() on the test split, the latent
-    map's quality, and how the run ended."""
+    map's quality, and how the run ended. latent: its `latent_map`, if already made."""
     cfg, state = checkpoint.cfg, checkpoint.state
     metrics = evaluate(state.params, cfg, data.test)
-    pos, mu = latent_map(state.params, cfg)
-    metrics.update(map_quality(pos, mu) if cfg.z_dim == 2 else {})
+    pos, mu = latent or latent_map(state.params, cfg)
+    metrics.update(planar.map_quality(pos, mu) if cfg.z_dim == 2 else {})
     metrics.update(steps=state.step, planned_steps=checkpoint.steps, diverged=state.diverged)
     return metrics
 
@@ -305,16 +304,15 @@ def _record(folder, tasks=None):
     return record
 
 
-def _figures_record(ckpt, data):
+def _figures_record(ckpt, data, latent=None):
     """What the figures draw of a trained model, written to its folder's figures.json:
-    its fingerprint, its latent map (`latent_map`, `map_quality`), its curves
-    (`lab.figures.curve_record`) and test evaluations, and its predicted frames of the
-    first test trajectory (`lab.figures.predicted_frames`)."""
+    its fingerprint, its latent map (`latent_map`; its quality is in metrics.json), its
+    curves (`lab.figures.curve_record`) and test evaluations, and its predicted frames of
+    the first test trajectory (`lab.figures.predicted_frames`). latent: the map, if made."""
     params, cfg, state = ckpt.state.params, ckpt.cfg, ckpt.state
-    pos, mu = latent_map(params, cfg)
+    pos, mu = latent or latent_map(params, cfg)
     return {"model": _fingerprint(params),
-            "map": {"pos": pos.tolist(), "mu": mu.astype(np.float64).tolist(),
-                    "quality": map_quality(pos, mu) if cfg.z_dim == 2 else None},
+            "map": {"pos": pos.tolist(), "mu": mu.astype(np.float64).tolist()},
             "curves": curve_record(state.curves), "evals": state.evals,
             "predictions": predicted_frames(params, cfg, data.test)}
 
@@ -342,12 +340,7 @@ def _analysis(folder, ckpt, data, tasks=None):
     params, cfg = ckpt.state.params, ckpt.cfg
     tasks = dict(TASKS, **(tasks or {}))
     path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": tasks}
-    try:
-        result = json.loads(path.read_text())
-        if result.get("of") != key:
-            result = {"of": key}
-    except (OSError, ValueError):
-        result = {"of": key}
+    result = _cached_json(path, "of", key) or {"of": key}
     if ANALYSIS_PARTS <= set(result):
         return result
     if not {"corner", "anywhere", "diagnosis"} <= set(result):
@@ -358,6 +351,15 @@ def _analysis(folder, ckpt, data, tasks=None):
         result["episodes"] = control_episodes(params, cfg, data, result["anywhere"])
     _write_json(path, result)
     return result
+
+
+def _cached_json(path, field, key):
+    """The JSON object at path if its `field` is key (what it was made of), else None."""
+    try:
+        cached = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return cached if isinstance(cached, dict) and cached.get(field) == key else None
 
 
 def _control_analysis(params, cfg, data, tasks=None, seed=0):
@@ -472,8 +474,9 @@ def _write_figures(out, table, records, data):
     """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png,
     and with the records' analyses control.png: from the models' records alone."""
     firsts = {name: rs[0]["figures"] for name, rs in records.items()}
-    maps = {name: (np.asarray(f["map"]["pos"]), np.asarray(f["map"]["mu"]), f["map"]["quality"])
-            for name, f in firsts.items()}
+    maps = {name: (np.asarray(firsts[name]["map"]["pos"]), np.asarray(firsts[name]["map"]["mu"]),
+                   {key: rs[0]["metrics"][key] for key in ("unfolded", "affine_r2")})
+            for name, rs in records.items()}
     _figure_latent_maps(maps, out / "latent_maps.png")
     _figure_curves({name: (f["curves"], f["evals"]) for name, f in firsts.items()},
                    out / "curves.png")
@@ -577,12 +580,9 @@ def _exact_analysis(out, data, tasks):
     """`_control_analysis` of `exact_planar_model` on the tasks, cached in
     out/exact-model.json for those task counts."""
     path, key = Path(out) / "exact-model.json", dict(TASKS, **tasks)
-    try:
-        cached = json.loads(path.read_text())
-        if cached.get("tasks") == key:
-            return cached["analysis"]
-    except (OSError, ValueError):
-        pass
+    cached = _cached_json(path, "tasks", key)
+    if cached:
+        return cached["analysis"]
     analysis = _control_analysis(*exact_planar_model(), data, tasks)
     _write_json(path, {"tasks": key, "analysis": analysis})
     return analysis

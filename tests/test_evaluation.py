@@ -164,7 +164,7 @@ def test_map_quality_is_perfect_for_any_affine_image_of_the_grid():
     rng = np.random.default_rng(0)
     for _ in range(5):
         M, c = rng.standard_normal((2, 2)), rng.standard_normal(2)
-        quality = mse2c.map_quality(pos, pos @ M + c)
+        quality = planar.map_quality(pos, pos @ M + c)
         assert quality["unfolded"] == 1.0
         assert quality["affine_r2"] == pytest.approx(1.0, abs=1e-12)
 
@@ -174,10 +174,10 @@ def test_map_quality_sees_a_mirrored_half_and_a_scrambled_map():
     mirrored = pos.copy()
     right = pos[:, 0] >= 6
     mirrored[right, 1] = 11 - mirrored[right, 1]             # the right half flipped in y
-    quality = mse2c.map_quality(pos.astype(int), mirrored)
+    quality = planar.map_quality(pos.astype(int), mirrored)
     assert 0.45 < quality["unfolded"] < 0.6 and quality["affine_r2"] < 0.8
     scrambled = np.random.default_rng(0).permutation(pos)
-    quality = mse2c.map_quality(pos.astype(int), scrambled)
+    quality = planar.map_quality(pos.astype(int), scrambled)
     assert quality["unfolded"] < 0.6 and quality["affine_r2"] < 0.1
 
 
@@ -186,10 +186,10 @@ def test_map_quality_of_a_smooth_bend_keeps_its_orientation_but_loses_r2():
     angle = pos[:, 0] / 19 * np.pi                            # the grid rolled into a half ring
     radius = 5 + pos[:, 1] / 4
     bent = np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])
-    quality = mse2c.map_quality(pos, bent)
+    quality = planar.map_quality(pos, bent)
     assert quality["unfolded"] == 1.0 and quality["affine_r2"] < 0.9
 
 
 def test_map_quality_rejects_a_latent_that_is_not_2d():
     with pytest.raises(ValueError, match=r"mu: expected shape \(144, 2\)"):
-        mse2c.map_quality(grid(), np.zeros((144, 3)))
+        planar.map_quality(grid(), np.zeros((144, 3)))

@@ -134,9 +134,10 @@ def control_episodes(params, cfg, data, anywhere, tasks=3, seed=0):
 def _figure_control(episodes, maps, path, methods=("E2C", "ms-E2C(5)")):
     """For a few methods (seed 0): the paths of `control_episodes` before (plain roadmap
     planner) and after (roadmap planner), on the world and on the latent map.
-    episodes: name -> `control_episodes`; maps: name -> (pos, mu) of `latent_map`."""
+    episodes: name -> `control_episodes`; maps: name -> (pos, mu) of `latent_map`;
+    methods: those drawn, of those in episodes; if none is, the first two there."""
     plt = _pyplot()
-    methods = [m for m in methods if m in episodes]
+    methods = [m for m in methods if m in episodes] or list(episodes)[:2]
     fig, axes = plt.subplots(2, 2 * len(methods), figsize=(4.2 * 2 * len(methods), 8.2),
                              squeeze=False)
     for m, name in enumerate(methods):

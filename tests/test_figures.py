@@ -170,3 +170,7 @@ def test_control_draws_the_failed_tasks_before_and_after_on_the_world_and_the_la
         np.testing.assert_allclose(states.get_offsets(), 0.15 * planar.valid_positions(), atol=1e-9)
     assert_drawn(fig, tmp_path / "c.png")
     assert math.isclose(fig.get_size_inches()[0], 4.2 * 2)
+    # none of the default methods (E2C, ms-E2C(5)) among them, as in `table1 --parts mean`
+    fig = figures._figure_control({"exact": episodes}, {"exact": mse2c.latent_map(params, cfg)},
+                                  tmp_path / "d.png")
+    assert [ax.get_title().split(",")[0] for ax in fig.axes[:2]] == ["exact", "exact"]

@@ -253,11 +253,12 @@ def _resuming(folders):
     return any((f / "checkpoint.npz").exists() for fs in folders.values() for f in fs)
 
 
-def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None):
+def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, records_suffice=True):
     """Train every (row, seed) in its folder of `_folders`, `jobs` at a time, and read
     the records each writes (`_record`). A folder holding a checkpoint goes on from it
     (a finished model is only evaluated again); one without a checkpoint but with its
-    whole record is not run at all: the tables and figures need the records alone.
+    whole record is not run at all when records_suffice (table1: the tables and figures
+    need the records alone), and trained again otherwise (the main job trains).
     args: data_n, data_dir, train_args (passed on to every `train`); tasks: the control
     tasks of each model's analysis (protocol -> count), None for none.
     -> (table of `_aggregate`, name -> [the record of each seed])."""
@@ -269,7 +270,8 @@ def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None):
     runs = [(f"{name}, seed {s}", folder,
              _train_command(_train_argv(overrides, s, steps, folder, passed_on)))
             for name, overrides in rows for s, folder in zip(_row_seeds(name, seeds), folders[name])
-            if (folder / "checkpoint.npz").exists() or _record(folder, tasks) is None]
+            if (folder / "checkpoint.npz").exists() or not records_suffice
+            or _record(folder, tasks) is None]
     if jobs > 1:                                   # the largest K first, for the load balance
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in folders[name]}
@@ -630,7 +632,8 @@ def command_main(args, argv):
     args.train_args = ["--batch", str(MAIN_BATCH)]
     resuming = _resuming(_folders(rows, [args.seed], out))
     try:
-        table, records = _compare(rows, [args.seed], args.steps, out, jobs, args)
+        table, records = _compare(rows, [args.seed], args.steps, out, jobs, args,
+                                  records_suffice=False)
         _write_figures(out, table, records, data)
     finally:                                     # a stopped run too: its resumption adds to it
         record = _run_record(out, argv, started, resuming, machine, seeds=[args.seed],

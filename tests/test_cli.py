@@ -445,3 +445,8 @@ def test_the_main_job_reports_its_two_models_and_its_record(tmp_path, capsys, mo
     assert (tmp_path / "m" / "metrics.md").read_text() == (
         "# The main job: E2C and ms-E2C(5) on Planar\n\n" + runs._markdown_table(table) + "\n"
         + runs._protocol_note(record))
+    for name in ("e2c-seed0", "ms-e2c-5-seed0"):         # a fresh clone: records, no checkpoints
+        (tmp_path / "m" / name / "checkpoint.npz").unlink()
+    status, _, err = run(capsys, *args)
+    assert (status, err) == (0, "")
+    assert mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz").state.step == 3  # trained

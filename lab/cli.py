@@ -53,7 +53,8 @@ def _settings_from_args(args):
 
 
 def command_train(args, argv):
-    """Train one model into args.out: checkpoint.npz, metrics.json, command.txt."""
+    """Train one model into args.out: checkpoint.npz, command.txt, its record
+    (metrics.json, figures.json) and, with --analysis, analysis.json."""
     out = Path(args.out)
     path = out / "checkpoint.npz"
     if args.resume and path.exists():

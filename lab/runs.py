@@ -2,8 +2,10 @@
 
 A command that trains several models runs each as a process of `python mse2c.py train`,
 `jobs` at a time with the cores' BLAS threads shared out between them, each in a folder of
-its own with its log, its command and its metrics. A model already trained in its folder
-is loaded, not trained again, so a stopped run goes on where it stopped.
+its own with its log, its command and its record. A model whose folder holds its
+checkpoint is loaded, not trained again, so a stopped run goes on where it stopped; for
+Table 1 a model whose folder holds its whole record, trained as the run would train it,
+is not run at all.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import hashlib
 import json
 import math
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -57,7 +60,7 @@ MEAN_ROWS = tuple((f"{name}, mean", dict(overrides, decoder_input="mean"))
                   for name, overrides in TABLE1_ROWS if name in ("E2C", "ms-E2C(3)", "ms-E2C(5)",
                                                                   "ms-E2C(7)"))
 CONSISTENCY_INPUT = "mean"                  # the decoder input that does better in MEAN_ROWS
-CONSISTENCY_ROWS = tuple((f"ms-E2C({K}), mean, consistency 40",
+CONSISTENCY_ROWS = tuple((f"ms-E2C({K}), {CONSISTENCY_INPUT}, consistency 40",
                           dict(K=K, decoder_input=CONSISTENCY_INPUT,
                                lambda_consistency=LAMBDA_CONSISTENCY_K1 / K)) for K in (3, 7))
 DECONV_ROWS = (("E2C, deconv", dict(K=1, stability="none", decoder="deconv")),
@@ -257,8 +260,9 @@ def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, recor
     """Train every (row, seed) in its folder of `_folders`, `jobs` at a time, and read
     the records each writes (`_record`). A folder holding a checkpoint goes on from it
     (a finished model is only evaluated again); one without a checkpoint but with its
-    whole record is not run at all when records_suffice (table1: the tables and figures
-    need the records alone), and trained again otherwise (the main job trains).
+    whole record, trained as this run would train it (`_trained_as`), is not run at all
+    when records_suffice (table1: the tables and figures need the records alone), and
+    trained again otherwise (the main job trains).
     args: data_n, data_dir, train_args (passed on to every `train`); tasks: the control
     tasks of each model's analysis (protocol -> count), None for none.
     -> (table of `_aggregate`, name -> [the record of each seed])."""
@@ -267,11 +271,11 @@ def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, recor
     if tasks is not None:
         passed_on += ["--analysis", "--control-tasks", str(tasks["corner"]),
                       "--anywhere-tasks", str(tasks["anywhere"])]
-    runs = [(f"{name}, seed {s}", folder,
-             _train_command(_train_argv(overrides, s, steps, folder, passed_on)))
+    runs = [(f"{name}, seed {s}", folder, _train_command(argv))
             for name, overrides in rows for s, folder in zip(_row_seeds(name, seeds), folders[name])
+            for argv in [_train_argv(overrides, s, steps, folder, passed_on)]
             if (folder / "checkpoint.npz").exists() or not records_suffice
-            or _record(folder, tasks) is None]
+            or _record(folder, tasks) is None or not _trained_as(folder, argv)]
     if jobs > 1:                                   # the largest K first, for the load balance
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in folders[name]}
@@ -282,6 +286,25 @@ def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, recor
     if incomplete:
         raise RuntimeError(f"a model's record is incomplete after its training: {incomplete[0]}")
     return _aggregate(rows, folders), records
+
+
+def _trained_as(folder, argv):
+    """Whether the model in folder was trained as `python mse2c.py` argv would train it: the
+    same Config, TrainSettings, steps, seed and data set, read from its command.txt (where
+    it lives, its data's cache and its analysis's task counts aside)."""
+    from lab.cli import _build_parser, _config_from_args, _settings_from_args  # cli imports us
+    train = _build_parser().commands["train"]
+
+    def training(words):
+        args = train.parse_args(words)
+        return _config_from_args(args), _settings_from_args(args), args.steps, args.seed, args.data_n
+
+    try:
+        recorded = shlex.split((Path(folder) / "command.txt").read_text())
+        return recorded[:3] == ["python", "mse2c.py", "train"] and \
+            training(recorded[3:]) == training(list(argv)[1:])
+    except (OSError, SystemExit, ValueError):      # unreadable, or not a command train takes
+        return False
 
 
 RECORD_FILES = ("metrics.json", "figures.json")
@@ -542,33 +565,29 @@ def _report(out, name, title, sections, table, record):
 PART_TITLES = {
     "ablation": "Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)",
     "mean": "The decoder sees the rollout's means (`--decoder-input mean`, the public code's)",
-    "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K)",
+    "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K), the means decoded",
     "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
 }
 
 
 def _part_sections(parts, table):
     """The Markdown tables of the parts of Table 1 that were run (TABLE1_PARTS), each row
-    after the rows it is read against (its method as Table 1 has it; for the consistency
-    part, also with the means decoded), the paper's numbers beside all but the ablation."""
+    after the rows it is read against, those its name extends ("ms-E2C(3), mean" before
+    "ms-E2C(3), mean, consistency 40"), the paper's numbers beside all but the ablation."""
     sections = []
-    if "table1" in parts:
-        sections.append(_markdown_table({name: table[name] for name, _ in TABLE1_PARTS["table1"]}))
-    for part in TABLE1_PARTS:
-        if part == "table1" or part not in parts:
-            continue
-        names = []
-        for row, _ in TABLE1_PARTS[part]:
-            base = row.split(",")[0]
-            names += [base] + ([base + ", mean"] if part == "consistency" else []) + [row]
+    for part in (p for p in TABLE1_PARTS if p in parts):
+        names = [", ".join(row.split(", ")[:i + 1])
+                 for row, _ in TABLE1_PARTS[part] for i in range(row.count(", ") + 1)]
         shown = {n: table[n] for n in dict.fromkeys(names) if n in table}
-        sections += [f"\n## {PART_TITLES[part]}\n", _markdown_table(shown, paper=part != "ablation")]
+        if part != "table1":
+            sections.append(f"\n## {PART_TITLES[part]}\n")
+        sections.append(_markdown_table(shown, paper=part != "ablation"))
     return sections
 
 
 def _markdown_times(parts, table):
     """Per part of Table 1 that was run: its models and the sum of their training times
-    (each model's `seconds`, on one BLAS thread while another model trains beside it)."""
+    (each model's `seconds`: its wall time, on the cores it shared with the others)."""
     lines = ["| part | models | training time, summed over its models |", "|---|---|---|"]
     for part in TABLE1_PARTS:
         if part in parts:
@@ -580,13 +599,14 @@ def _markdown_times(parts, table):
 
 def _exact_analysis(out, data, tasks):
     """`_control_analysis` of `exact_planar_model` on the tasks, cached in
-    out/exact-model.json for those task counts."""
-    path, key = Path(out) / "exact-model.json", dict(TASKS, **tasks)
-    cached = _cached_json(path, "tasks", key)
+    out/exact-model.json for those task counts and that training split (the roadmap's)."""
+    path = Path(out) / "exact-model.json"
+    key = {"tasks": dict(TASKS, **tasks), "data": _fingerprint(vars(data.train))}
+    cached = _cached_json(path, "of", key)
     if cached:
         return cached["analysis"]
     analysis = _control_analysis(*exact_planar_model(), data, tasks)
-    _write_json(path, {"tasks": key, "analysis": analysis})
+    _write_json(path, {"of": key, "analysis": analysis})
     return analysis
 
 

@@ -1,6 +1,7 @@
 """The tutorial notebook: it runs top to bottom in quick mode, every assertion in it holding,
 and the committed one, with the outputs of a full run, is a lesson whose prose and outputs agree."""
 
+import re
 from pathlib import Path
 
 import nbformat
@@ -107,52 +108,77 @@ def test_each_exercise_check_passes_the_solution_and_fails_a_wrong_answer(wrong)
         exec(check, scope)
 
 
-# Numbers the prose quotes, each beside the output that prints it: (prose, output).
+# Numbers the prose quotes, each beside the outputs that print them: (prose, [outputs]).
+# Every decimal number of a prose fragment must be in its outputs; spacing and line breaks
+# are ignored on both sides.
 PROSE_NUMBERS = [
-    ("-1.637 and -1.063", "eigenvalues of the continuous-stable matrix: [-1.637 -1.063]"),
-    ("Gershgorin loss 2.002", "at the identity: Gershgorin loss 2.002, discrete 0.002"),
-    ("The discrete criterion barely touches it (0.002", "discrete 0.002"),
-    ("`λ_1 = 8` for `K > 1` and\n40 for E2C", "E2C: lambda_1 = 40, lambda_2 = 1"),
-    ("`σ_w = 0.1`, `ε = 1e-3`", "sigma_w = 0.1, eps = 0.001"),
+    ("-1.637 and -1.063", ["eigenvalues of the continuous-stable matrix: [-1.637 -1.063]"]),
+    ("Gershgorin loss 2.002", ["at the identity: Gershgorin loss 2.002, discrete 0.002"]),
+    ("The discrete criterion barely touches it (0.002", ["discrete 0.002"]),
+    ("`λ_1 = 8` for `K > 1` and 40 for E2C", ["E2C: lambda_1 = 40, lambda_2 = 1"]),
+    ("`σ_w = 0.1`, `ε = 1e-3`", ["sigma_w = 0.1, eps = 0.001"]),
     ("starting at `z' = z + 0.15 a` and **held there for the first 2000 steps**",
-     "started at z' = z + 0.15 a, held there for 2000 steps"),
-    ("E2C's is\n  bent into a fan (R² 0.971), ms-E2C(5)'s is nearly affine (R² 0.990)",
-     "12.05 / 12.55      9.33 / 10.04   7.6 / 10.1   1.000, 0.971"),
-    ("one step ahead (13.33\n  against 12.55) and in state loss (12.89 against 12.05",
-     "ms-E2C(5)         12.89 / 13.33     10.55 / 11.15   7.6 /  7.5   1.000, 0.990"),
-    ("in state loss (12.89 against 12.05, where the paper has the two equal\n  at 7.6)",
-     "paper 7.6 / 7.5"),
-    ("E2C's next\n  state loss (10.04 against 10.1), and ms-E2C(3) ahead of E2C (8.97 / 9.71 against\n  9.33 / 10.04)",
-     "ms-E2C(3)                            8.97 /  9.71   7.3 /  8.7"),
-    ("(Global E2C's is 12.92 against 7.6), and ms-E2C's next state loss rises with K (9.71,\n  11.15, 12.16)",
-     "ms-E2C(7)                           11.64 / 12.16   7.7 /  6.3"),
-    ("to state\n  losses in the paper's range (6.15 to 7.27) and ms-E2C(3) and (5) ahead of E2C one step\n  ahead (7.38 and 7.28 against 7.70)",
-     "ms-E2C(5)  samples 10.49 / 11.09   means  6.15 /  7.28"),
-    ("it does not reproduce the paper's fall to 6.3 at\n  K = 7 (8.24)", "ms-E2C(7)  samples 11.55 / 12.07   means  7.27 /  8.24"),
-    ("E2C's loss has\n  grown to 31.0 nats and ms-E2C(5)'s only to 18.4", "E2C: 10 steps ahead, 31.0 nats"),
-    ("the two stay close (16.8 and 17.0)", "ms-E2C(5): 10 steps ahead, 18.4 nats with A_t, B_t, o_t held, 17.0"),
-    ("learns the map (R² 0.989 and 0.990)\n  and leaves the plateau (state loss 22.33 with the discrete criterion, 21.83 with the\n  paper's term",
-     "freeze, discrete       3000 steps   0.989   0.981        0%     100%  1.964    0.000  22.33"),
-    ("(52.76 nats, the same for all four)", "gershgorin             3000 steps   0.001   0.327        0%     100%  0.584    0.000  52.76"),
-    ("(R² 0.047 at most)", "gershgorin, λ2 = 100   3000 steps   0.047   0.170      100%     100%  0.000"),
-    ("median Gersh loss 1.963 with the term,\n  1.964 without", "freeze, gershgorin     3000 steps   0.990   0.981        0%     100%  1.963    0.000  21.83"),
-    ("(here the first 1000 steps, a\nthird of the run)",
-     "3000 steps of 64 windows each, the freeze 1000 steps where there is one"),
+     ["started at z' = z + 0.15 a, held there for 2000 steps"]),
+    ("E2C's is bent into a fan (R² 0.971), ms-E2C(5)'s is nearly affine (R² 0.990)",
+     ["E2C 12.05 / 12.55 9.33 / 10.04 7.6 / 10.1 1.000, 0.971",
+      "ms-E2C(5) 12.89 / 13.33 10.55 / 11.15 7.6 / 7.5 1.000, 0.990"]),
+    ("one step ahead (13.33 against 12.55) and in state loss (12.89 against 12.05, where the "
+     "paper has the two equal at 7.6)",
+     ["E2C 12.05 / 12.55", "ms-E2C(5) 12.89 / 13.33 10.55 / 11.15 7.6 / 7.5"]),
+    ("E2C's next state loss (10.04 against 10.1), and ms-E2C(3) ahead of E2C (8.97 / 9.71 "
+     "against 9.33 / 10.04)", ["E2C 12.05 / 12.55 9.33 / 10.04 7.6 / 10.1", "ms-E2C(3) 8.97 / 9.71"]),
+    ("(Global E2C's is 12.92 against 7.6), and ms-E2C's next state loss rises with K (9.71, "
+     "11.15, 12.16)", ["Global E2C 12.92 / 13.31 7.6 / 10.6", "ms-E2C(3) 8.97 / 9.71",
+                       "10.55 / 11.15", "ms-E2C(7) 11.64 / 12.16"]),
+    ("to state losses in the paper's range (6.15 to 7.27) and ms-E2C(3) and (5) ahead of E2C "
+     "one step ahead (7.38 and 7.28 against 7.70)",
+     ["E2C samples 9.34 / 10.04 means 6.65 / 7.70", "means 6.19 / 7.38",
+      "ms-E2C(5) samples 10.49 / 11.09 means 6.15 / 7.28", "means 7.27 / 8.24"]),
+    ("it does not reproduce the paper's fall to 6.3 at K = 7 (8.24)",
+     ["ms-E2C(7) samples 11.55 / 12.07 means 7.27 / 8.24 paper 7.7 / 6.3"]),
+    ("E2C's loss has grown to 31.0 nats and ms-E2C(5)'s only to 18.4",
+     ["E2C: 10 steps ahead, 31.0 nats", "ms-E2C(5): 10 steps ahead, 18.4 nats"]),
+    ("the two stay close (16.8 and 17.0)", ["E2C: 10 steps ahead, 31.0 nats with A_t, B_t, "
+     "o_t held, 16.8", "ms-E2C(5): 10 steps ahead, 18.4 nats with A_t, B_t, o_t held, 17.0"]),
+    ("learns the map (R² 0.989 and 0.990) and leaves the plateau (state loss 22.33 with the "
+     "discrete criterion, 21.83 with the paper's term",
+     ["freeze, discrete 3000 steps 0.989 0.981 0% 100% 1.964 0.000 22.33",
+      "freeze, gershgorin 3000 steps 0.990 0.981 0% 100% 1.963 0.000 21.83"]),
+    ("(52.76 nats, the same for all four)",
+     ["gershgorin 3000 steps 0.001 0.327 0% 100% 0.584 0.000 52.76",
+      "discrete 3000 steps 0.006 0.595 0% 100% 1.082 0.000 52.76",
+      "none 3000 steps 0.007 0.588 0% 100% 1.068 0.000 52.76",
+      "gershgorin, λ2 = 100 3000 steps 0.047 0.170 100% 100% 0.000 0.000 52.76"]),
+    ("(R² 0.047 at most)", ["gershgorin, λ2 = 100 3000 steps 0.047"]),
+    ("median Gersh loss 1.963 with the term, 1.964 without",
+     ["freeze, discrete 3000 steps 0.989 0.981 0% 100% 1.964",
+      "freeze, gershgorin 3000 steps 0.990 0.981 0% 100% 1.963"]),
+    ("(here the first 1000 steps, a third of the run)",
+     ["3000 steps of 64 windows each, the freeze 1000 steps where there is one"]),
 ]
+
+
+def squashed(text):
+    """text with every run of spaces and line breaks one space."""
+    return " ".join(text.split())
 
 
 def test_the_numbers_the_prose_quotes_are_those_its_cells_print():
     nb = committed()
-    prose = "\n".join(c.source for c in nb.cells if c.cell_type == "markdown")
-    printed = "\n".join(outputs_text(c) for c in nb.cells if c.cell_type == "code")
-    for words, output in PROSE_NUMBERS:
-        assert words in prose, words
-        assert output in printed, output
+    prose = squashed("\n".join(c.source for c in nb.cells if c.cell_type == "markdown"))
+    printed = squashed("\n".join(outputs_text(c) for c in nb.cells if c.cell_type == "code"))
+    for words, outputs in PROSE_NUMBERS:
+        assert squashed(words) in prose, words
+        for output in outputs:
+            assert squashed(output) in printed, output
+        for number in re.findall(r"-?\d+\.\d+", words):
+            assert any(number in output for output in outputs), (number, words)
 
 
 def test_the_results_cell_shows_the_readme_table_as_committed():
-    """The notebook's Table 1 beside the paper prints the README's numbers of today's
-    results/table1/table1.json: remaking Table 1 means running the notebook again."""
+    """The notebook's Table 1 beside the paper prints the state and next state losses of
+    today's results/table1/table1.json (the README's Table 1): remaking Table 1 with other
+    numbers means running the notebook again."""
     import json
     table = json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
     cell = next(c for c in committed().cells if c.cell_type == "code" and "PAPER = {" in c.source)
@@ -160,5 +186,5 @@ def test_the_results_cell_shows_the_readme_table_as_committed():
     lines = {line.split("  ")[0]: line for line in first_table}
     for name in ("Non-linear E2C", "Global E2C", "E2C", "ms-E2C(3)", "ms-E2C(5)", "ms-E2C(7)"):
         row = table[name]
-        assert (f"{row['state_loss']['mean']:6.2f} / {row['next_state_loss']['mean']:5.2f}"
-                in lines[name]), name
+        readme = [f"{row[key]['mean']:.2f}" for key in ("state_loss", "next_state_loss")]
+        assert " / ".join(readme) in squashed(lines[name]), name

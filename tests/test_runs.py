@@ -16,6 +16,7 @@ import pytest
 
 import control
 import mse2c
+import planar
 from helpers import small_config
 from lab import bench, runs
 
@@ -397,3 +398,22 @@ def test_each_part_is_shown_beside_the_rows_it_is_read_against(monkeypatch):
     assert tables[3] == ("['ms-E2C(3)', 'ms-E2C(3), mean, consistency 40', 'ms-E2C(7)', "
                          "'ms-E2C(7), mean', 'ms-E2C(7), mean, consistency 40'] True")
     assert len(tables) == 4 and not any("deconv" in s for s in sections)
+
+
+def test_the_exact_models_analysis_is_cached_for_its_task_counts_and_training_split(
+        tmp_path, monkeypatch):
+    made = []
+    monkeypatch.setattr(runs, "_control_analysis",
+                        lambda params, cfg, data, tasks: made.append(tasks) or {"n": len(made)})
+
+    def split(first_action):
+        u = np.zeros((2, 3, 2), np.float32)
+        u[0, 0, 0] = first_action
+        return SimpleNamespace(train=planar.Trajectories(
+            x=np.zeros((2, 4, 3), np.float32), u=u, pos=np.zeros((2, 4, 2))))
+
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1}
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1}   # cached
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 4}) == {"n": 2}
+    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 3}  # other data
+    assert len(made) == 3

@@ -386,29 +386,6 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
         assert json.loads((out_dir / folder / "metrics.json").read_text())["steps"] == 4
 
 
-def test_a_record_is_whole_only_with_every_part_of_one_model_and_the_task_counts(tmp_path):
-    """`_record`: metrics, figures and (with tasks) an analysis of those task counts, with
-    every part, of the model the figures are of; otherwise None (the model is run again)."""
-    tasks = {"corner": 2, "anywhere": 3}
-    analysis = {"of": {"model": "abc", "tasks": tasks}, **{p: {} for p in runs.ANALYSIS_PARTS}}
-    files = {"metrics.json": {"state_loss": 1}, "figures.json": {"model": "abc"},
-             "analysis.json": analysis}
-    for name, value in files.items():
-        (tmp_path / name).write_text(json.dumps(value))
-    assert runs._record(tmp_path, tasks) == {"metrics": {"state_loss": 1},
-                                             "figures": {"model": "abc"}, "analysis": analysis}
-    assert runs._record(tmp_path, None)["analysis"] is None
-    assert runs._record(tmp_path, {"corner": 2, "anywhere": 4}) is None      # other tasks
-    (tmp_path / "figures.json").write_text(json.dumps({"model": "def"}))     # another model
-    assert runs._record(tmp_path, tasks) is None
-    (tmp_path / "figures.json").write_text(json.dumps({"model": "abc"}))
-    del analysis["episodes"]                                                 # a part missing
-    (tmp_path / "analysis.json").write_text(json.dumps(analysis))
-    assert runs._record(tmp_path, tasks) is None
-    (tmp_path / "metrics.json").unlink()
-    assert runs._record(tmp_path, None) is None
-
-
 def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, capsys, monkeypatch):
     """A model whose training fails (K = 50 > the data's 10 steps: only `train` finds it)
     stops table1 with exit 1 and one line naming the model and its log; the other worker,

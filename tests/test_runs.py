@@ -286,6 +286,19 @@ def test_compare_runs_one_train_per_model_largest_horizon_first(tmp_path, monkey
                        "--lr", "3e-4"]
 
 
+
+def test_compare_asks_each_model_for_its_analysis_and_refuses_a_worker_that_left_no_record(
+        tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.extend(todo))
+    monkeypatch.setattr(runs, "_record", lambda folder, tasks: None)
+    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[])
+    with pytest.raises(RuntimeError, match="incomplete after its training: .*e2c-seed0"):
+        runs._compare((("E2C", dict(K=1)),), [0], 5, tmp_path, 1, args,
+                      tasks={"corner": 2, "anywhere": 3})
+    (_, _, command), = seen
+    assert command[-5:] == ["--analysis", "--control-tasks", "2", "--anywhere-tasks", "3"]
+
 def test_slugs_are_folder_names():
     assert [runs._slug(name) for name, _ in runs.table1_rows()] == [
         "non-linear-e2c", "global-e2c", "e2c", "ms-e2c-3", "ms-e2c-5", "ms-e2c-7",
@@ -417,3 +430,26 @@ def test_the_exact_models_analysis_is_cached_for_its_task_counts_and_training_sp
     assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 4}) == {"n": 2}
     assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 3}  # other data
     assert len(made) == 3
+
+
+def test_a_record_is_whole_only_with_every_part_of_one_model_and_the_task_counts(tmp_path):
+    """`_record`: metrics, figures and (with tasks) an analysis of those task counts, with
+    every part, of the model the figures are of; otherwise None (the model is run again)."""
+    tasks = {"corner": 2, "anywhere": 3}
+    analysis = {"of": {"model": "abc", "tasks": tasks}, **{p: {} for p in runs.ANALYSIS_PARTS}}
+    files = {"metrics.json": {"state_loss": 1}, "figures.json": {"model": "abc"},
+             "analysis.json": analysis}
+    for name, value in files.items():
+        (tmp_path / name).write_text(json.dumps(value))
+    assert runs._record(tmp_path, tasks) == {"metrics": {"state_loss": 1},
+                                             "figures": {"model": "abc"}, "analysis": analysis}
+    assert runs._record(tmp_path, None)["analysis"] is None
+    assert runs._record(tmp_path, {"corner": 2, "anywhere": 4}) is None      # other tasks
+    (tmp_path / "figures.json").write_text(json.dumps({"model": "def"}))     # another model
+    assert runs._record(tmp_path, tasks) is None
+    (tmp_path / "figures.json").write_text(json.dumps({"model": "abc"}))
+    del analysis["episodes"]                                                 # a part missing
+    (tmp_path / "analysis.json").write_text(json.dumps(analysis))
+    assert runs._record(tmp_path, tasks) is None
+    (tmp_path / "metrics.json").unlink()
+    assert runs._record(tmp_path, None) is None

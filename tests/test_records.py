@@ -1,6 +1,7 @@
 """The documents and the committed results: every command they give still parses, every
 link points to a file of the repository, and no tracked file tells the history of the work."""
 
+import json
 import re
 import shlex
 import subprocess
@@ -9,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from lab.cli import _build_parser
+from lab.runs import METRIC_KEYS
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCUMENTS = [ROOT / "README.md", ROOT / "results" / "README.md",
@@ -99,3 +101,28 @@ def test_no_tracked_file_is_a_link_or_a_default_output():
     assert links == []
     outputs = [name for *_, name in entries if name.split("/")[0] in ("data", "runs")]
     assert outputs == []
+
+
+def test_the_readmes_tables_give_the_committed_numbers():
+    """Every row of the README's Table 1 (state / next state loss, ours and the public
+    protocol's, right maps) is results/table1/table1.json's, and every row of
+    table1.json is in it; the main job's rows are results/main/metrics.json's."""
+    readme = (ROOT / "README.md").read_text()
+    pair = r"(\d+\.\d\d) / (\d+\.\d\d)"
+    rows = re.findall(rf"^\| ([^|]+?) \| {pair} \| {pair} \| (\d+) of (\d+) \|", readme, re.M)
+    table = json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
+    assert [row[0] for row in rows] == list(table)
+    for name, *printed in rows:
+        row = table[name]
+        assert printed == [f"{row[key]['mean']:.2f}" for key in METRIC_KEYS] + [
+            str(row["right_maps"]), str(row["runs"])], name
+    main = json.loads((ROOT / "results" / "main" / "metrics.json").read_text())
+    spread = r"(\d+\.\d\d) ± (\d+\.\d\d)"
+    rows = re.findall(rf"^\| ([^|]+?) \| {spread} \| {spread} \| (\d\.\d{{3}}) \| (\d\.\d{{3}}) \|",
+                      readme, re.M)
+    assert [row[0] for row in rows] == list(main)
+    for name, *printed in rows:
+        row = main[name]
+        assert printed == [f"{row[key][part]:.2f}" for key in METRIC_KEYS[:2]
+                           for part in ("mean", "std")] + [
+            f"{row[key]['mean']:.3f}" for key in ("unfolded", "affine_r2")], name

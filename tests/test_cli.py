@@ -302,8 +302,7 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
     worker writes its model's whole record. A second invocation loads every model, reuses
     every analysis, makes the figures again (not drawn: the first invocation's are checked)
     and adds its time to the record. A third, with every checkpoint gone, trains nothing
-    and makes the same tables and figures from the records alone; a fourth, of 4 steps,
-    trains both again: records of another training are not this run's."""
+    and makes the same tables and figures from the records alone."""
     monkeypatch.setitem(runs.TABLE1_PARTS, "table1", TWO_ROWS)
     short_workers(monkeypatch)
     args = ["table1", "--parts", "table1", "--seeds", "1", "--steps", "3", "--jobs", "2",
@@ -376,14 +375,6 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
     assert from_records[:from_records.index(note)] == text[:text.index(note)]
     assert {figure: (out_dir / figure).read_bytes() for figure in figures_made} == pictures
 
-    at = args.index("--steps") + 1                # records of 3 steps are not those of 4
-    with monkeypatch.context() as patch:
-        patch.setattr(runs, "_write_figures", lambda *given: None)
-        status, out, err = run(capsys, *args[:at], "4", *args[at + 1:])
-    assert (status, err) == (0, "")
-    for folder in folders:
-        assert mse2c.load(out_dir / folder / "checkpoint.npz").steps == 4
-        assert json.loads((out_dir / folder / "metrics.json").read_text())["steps"] == 4
 
 
 def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, capsys, monkeypatch):

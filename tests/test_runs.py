@@ -453,3 +453,33 @@ def test_a_record_is_whole_only_with_every_part_of_one_model_and_the_task_counts
     assert runs._record(tmp_path, tasks) is None
     (tmp_path / "metrics.json").unlink()
     assert runs._record(tmp_path, None) is None
+
+
+def test_a_record_stands_for_the_training_its_command_names_and_no_other(tmp_path):
+    """`_trained_as`: the same Config, settings, steps, seed and data set as the command in
+    command.txt; where the model lives, its data's cache and its analysis do not count."""
+    argv = runs._train_argv(dict(K=5), 1, 9000, tmp_path, ["--data-n", "4000", "--data-dir", "data"])
+    assert not runs._trained_as(tmp_path, argv)                       # no command.txt
+    (tmp_path / "command.txt").write_text(
+        "python mse2c.py train --seed 1 --steps 9000 --out elsewhere --resume --K 5 "
+        "--stability discrete --data-n 4000 --data-dir cache --analysis --control-tasks 10\n")
+    assert runs._trained_as(tmp_path, argv)              # "discrete" is Config's default
+    for other in (["--steps", "500"], ["--seed", "2"], ["--K", "3"], ["--data-n", "400"],
+                  ["--lr", "3e-4"], ["--decoder-input", "mean"]):
+        assert not runs._trained_as(tmp_path, argv + other), other
+    (tmp_path / "command.txt").write_text("python mse2c.py train --no-such-option\n")
+    assert not runs._trained_as(tmp_path, argv)
+
+
+def test_compare_trains_again_a_model_whose_record_is_of_another_training(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.extend(todo))
+    monkeypatch.setattr(runs, "_record", lambda folder, tasks: {"metrics": {}})
+    monkeypatch.setattr(runs, "_aggregate", lambda rows, folders: {})
+    monkeypatch.setattr(runs, "_trained_as", lambda folder, argv: "--steps" in argv
+                        and argv[argv.index("--steps") + 1] == "5")
+    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[])
+    runs._compare((("E2C", dict(K=1)),), [0], 5, tmp_path, 1, args)
+    assert seen == []                                                 # its record suffices
+    runs._compare((("E2C", dict(K=1)),), [0], 6, tmp_path, 1, args)
+    assert [name for name, _, _ in seen] == ["E2C, seed 0"]

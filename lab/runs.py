@@ -10,6 +10,7 @@ is not run at all.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -288,15 +289,21 @@ def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, recor
     return _aggregate(rows, folders), records
 
 
+@functools.lru_cache(maxsize=None)
+def _train_parser():
+    """`python mse2c.py train`'s argument parser, built once (lab.cli imports this module)."""
+    from lab.cli import _build_parser
+    return _build_parser().commands["train"]
+
+
 def _trained_as(folder, argv):
     """Whether the model in folder was trained as `python mse2c.py` argv would train it: the
     same Config, TrainSettings, steps, seed and data set, read from its command.txt (where
     it lives, its data's cache and its analysis's task counts aside)."""
-    from lab.cli import _build_parser, _config_from_args, _settings_from_args  # cli imports us
-    train = _build_parser().commands["train"]
+    from lab.cli import _config_from_args, _settings_from_args       # cli imports us
 
     def training(words):
-        args = train.parse_args(words)
+        args = _train_parser().parse_args(words)
         return _config_from_args(args), _settings_from_args(args), args.steps, args.seed, args.data_n
 
     try:

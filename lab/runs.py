@@ -290,26 +290,29 @@ def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, recor
 
 
 @functools.lru_cache(maxsize=None)
-def _train_parser():
-    """`python mse2c.py train`'s argument parser, built once (lab.cli imports this module)."""
-    from lab.cli import _build_parser
-    return _build_parser().commands["train"]
+def _train_cli():
+    """`python mse2c.py train`'s parser, built once, and lab.cli's readers of its arguments
+    (imported here: lab.cli imports this module)."""
+    from lab.cli import _build_parser, _config_from_args, _settings_from_args
+    return _build_parser().commands["train"], _config_from_args, _settings_from_args
+
+
+def _training(words):
+    """What `python mse2c.py train` words would train: (Config, TrainSettings, steps, seed,
+    data_n); SystemExit or ValueError for words train does not take."""
+    parser, config_from, settings_from = _train_cli()
+    args = parser.parse_args(words)
+    return config_from(args), settings_from(args), args.steps, args.seed, args.data_n
 
 
 def _trained_as(folder, argv):
     """Whether the model in folder was trained as `python mse2c.py` argv would train it: the
     same Config, TrainSettings, steps, seed and data set, read from its command.txt (where
     it lives, its data's cache and its analysis's task counts aside)."""
-    from lab.cli import _config_from_args, _settings_from_args       # cli imports us
-
-    def training(words):
-        args = _train_parser().parse_args(words)
-        return _config_from_args(args), _settings_from_args(args), args.steps, args.seed, args.data_n
-
     try:
         recorded = shlex.split((Path(folder) / "command.txt").read_text())
         return recorded[:3] == ["python", "mse2c.py", "train"] and \
-            training(recorded[3:]) == training(list(argv)[1:])
+            _training(recorded[3:]) == _training(list(argv)[1:])
     except (OSError, SystemExit, ValueError):      # unreadable, or not a command train takes
         return False
 

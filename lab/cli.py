@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -27,69 +28,57 @@ from control import TASKS, curvature
 from lab.bench import bench
 from lab.figures import _figure_control, control_episodes
 from lab.runs import (MAIN_STEPS, PLANNER_NAMES, TABLE1_PARTS, _analysis, _control_analysis,
-                      _figures_record, _model_metrics, _train_argv, _write_json, command_main,
-                      command_table1, load_planar, table1_rows)
+                      _figures_record, _model_metrics, _remove_record, _write_json,
+                      checkpoint_training, command_main, command_table1, differences,
+                      load_planar, locked, table1_rows, training_of)
 from mse2c import (A_FORMS, DECODER_INPUTS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
                    SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
-                   TrainSettings, latent_map, load, reference_settings, train)
-
-
-def _config_from_args(args):
-    return Config(K=args.K, transition=args.transition, A_form=args.A_form,
-                  decoder=args.decoder, decoder_input=args.decoder_input,
-                  stability=args.stability, dtype=args.dtype,
-                  lambda_consistency=args.lambda_consistency,
-                  lambda_stability=args.lambda_stability, transition_init=args.transition_init,
-                  B_init=args.B_init, sigma_w=args.sigma_w)
-
-
-def _settings_from_args(args):
-    if args.reference:
-        return reference_settings()
-    return TrainSettings(batch=args.batch, lr=args.lr, schedule=args.schedule,
-                         lr_final=args.lr_final, warmup=args.warmup,
-                         weight_decay=args.weight_decay, clip_norm=args.clip_norm,
-                         freeze_transition=args.freeze_transition)
+                   TrainSettings, latent_map, load, train)
 
 
 def command_train(args, argv):
-    """Train one model into args.out: checkpoint.npz, command.txt, its record
-    (metrics.json, figures.json) and, with --analysis, analysis.json."""
+    """Train one model into args.out, which it holds (`locked`) while it runs:
+    checkpoint.npz, then its record (figures.json, with --analysis analysis.json, then
+    metrics.json, which names the model and the Training it stands for) and command.txt.
+    A fresh run removes the folder's old checkpoint and record before it trains, so a run
+    stopped on the way leaves no record of another model. With --resume, an existing
+    checkpoint must hold the training asked for: one of another training is refused."""
     out = Path(args.out)
     path = out / "checkpoint.npz"
-    if args.resume and path.exists():
+    asked = training_of(vars(args))
+    with locked(out):
+        if args.resume and path.exists():
+            ckpt = load(path)
+            held = checkpoint_training(ckpt)
+            if held != asked:
+                why = ("does not name its seed and data set (written by mse2c.save, not by "
+                       "train)" if held is None else
+                       f"is of another training ({differences(held.record(), asked.record())})")
+                raise ValueError(f"{path} {why}: resume it with the options it was trained "
+                                 "with, or train it afresh without --resume")
+            state, info = ckpt.state, dict(ckpt.info)
+            if not args.quiet:
+                print(f"resuming {path} at step {state.step} of {ckpt.steps}", flush=True)
+        else:
+            _remove_record(out)
+            state = None
+            info = {"seed": args.seed, "data_n": args.data_n, "data_seed": args.data_seed,
+                    "cores": os.cpu_count()}
+        data = load_planar(args.data_n, args.data_seed, args.data_dir)
+        if state is None or (state.step < asked.steps and state.diverged is None):
+            train(asked.cfg, data, asked.steps, None if state else np.random.default_rng(args.seed),
+                  asked.settings, state=state, eval_data=data.test, verbose=not args.quiet,
+                  checkpoint=path, info=info)    # saved at the end, its "seconds" with it
         ckpt = load(path)
-        cfg, settings, steps, state = ckpt.cfg, ckpt.settings, ckpt.steps, ckpt.state
-        info = dict(ckpt.info)                          # {} if not saved by this command
-        default = {"data_n": planar.DATA_N, "data_seed": planar.DATA_SEED}
-        unsaid = [key for key in default if key not in info]
-        if unsaid:                                      # the default data set, said so
-            info.update({key: default[key] for key in unsaid})
-            print(f"{path} does not record its data set: using the default one, "
-                  f"--data-n {info['data_n']} --data-seed {info['data_seed']}", flush=True)
-        info.setdefault("command", "python mse2c.py " + " ".join(argv))
-        args.data_n, args.data_seed = info["data_n"], info["data_seed"]   # its own data
-        if not args.quiet:
-            print(f"resuming {path} at step {state.step} of {steps}", flush=True)
-    else:
-        cfg, settings, steps, state = _config_from_args(args), _settings_from_args(args), args.steps, None
-        info = {"command": "python mse2c.py " + " ".join(argv), "seed": args.seed,
-                "data_n": args.data_n, "data_seed": args.data_seed, "cores": os.cpu_count()}
-    data = load_planar(args.data_n, args.data_seed, args.data_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "command.txt").write_text(info["command"] + "\n")
-    if state is None or (state.step < steps and state.diverged is None):
-        train(cfg, data, steps, None if state else np.random.default_rng(args.seed), settings,
-              state=state, eval_data=data.test, verbose=not args.quiet, checkpoint=path,
-              info=info)                        # saved at the end, its "seconds" with it
-    ckpt = load(path)
-    latent = latent_map(ckpt.state.params, ckpt.cfg)
-    metrics = _model_metrics(ckpt, data, latent)
-    metrics["seconds"] = info.get("seconds")
-    _write_json(out / "metrics.json", metrics)
-    _write_json(out / "figures.json", _figures_record(ckpt, data, latent), compact=True)
-    if args.analysis:
-        _analysis(out, ckpt, data, {"corner": args.control_tasks, "anywhere": args.anywhere_tasks})
+        latent = latent_map(ckpt.state.params, ckpt.cfg)
+        figures = _figures_record(ckpt, data, latent)
+        metrics = {**_model_metrics(ckpt, data, latent), "seconds": ckpt.info.get("seconds"),
+                   "model": figures["model"], "training": asked.record()}
+        _write_json(out / "figures.json", figures, compact=True)
+        if args.analysis:
+            _analysis(out, ckpt, data, {"corner": args.control_tasks, "anywhere": args.anywhere_tasks})
+        _write_json(out / "metrics.json", metrics)      # last: the record is whole
+        (out / "command.txt").write_text(shlex.join(["python", "mse2c.py"] + list(argv)) + "\n")
     if not args.quiet:
         print(_metrics_line(metrics))
     return metrics
@@ -109,11 +98,20 @@ def _metrics_line(metrics):
     return line
 
 
+def _checkpoint_data(ckpt, path, data_dir):
+    """The data set a checkpoint was trained on; for one that does not name it (written by
+    mse2c.save, not by train), the default one, said on stderr."""
+    if not {"data_n", "data_seed"} <= set(ckpt.info):
+        print(f"{path} does not name its data set: using the default one (--data-n "
+              f"{planar.DATA_N}, data seed {planar.DATA_SEED})", file=sys.stderr, flush=True)
+    return load_planar(ckpt.info.get("data_n", planar.DATA_N),
+                       ckpt.info.get("data_seed", planar.DATA_SEED), data_dir)
+
+
 def command_evaluate(args):
     """Evaluate a checkpoint on the test split of the data it was trained on."""
     ckpt = load(args.checkpoint)
-    data = load_planar(ckpt.info.get("data_n", planar.DATA_N), ckpt.info.get("data_seed", planar.DATA_SEED),
-                       args.data_dir)
+    data = _checkpoint_data(ckpt, args.checkpoint, args.data_dir)
     metrics = _model_metrics(ckpt, data)
     print(json.dumps(metrics, indent=1) if args.json else _metrics_line(metrics))
     return metrics
@@ -125,8 +123,7 @@ def command_control(args):
     ones), beside the oracle on the same tasks; the diagnosis and the curvature."""
     ckpt = load(args.checkpoint)
     params, cfg = ckpt.state.params, ckpt.cfg
-    data = load_planar(ckpt.info.get("data_n", planar.DATA_N), ckpt.info.get("data_seed", planar.DATA_SEED),
-                       args.data_dir)                  # its own data; a saved model: ours
+    data = _checkpoint_data(ckpt, args.checkpoint, args.data_dir)
     tasks = {"corner": args.tasks, "anywhere": args.anywhere_tasks}
     report = {**_control_analysis(params, cfg, data, tasks, seed=args.seed),
               "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
@@ -255,8 +252,8 @@ def _build_parser():
     _add_data_options(t, size=True)
     t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
     t.add_argument("--resume", action="store_true",
-                   help="go on from OUT/checkpoint.npz if it exists, with its own config, "
-                   "settings and steps (a finished run is only re-evaluated)")
+                   help="go on from OUT/checkpoint.npz if it exists; it must hold the training "
+                   "these options ask for (a finished run is only re-evaluated)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.add_argument("--analysis", action="store_true",
                    help="also write OUT/analysis.json: control on both protocols, the "
@@ -344,7 +341,8 @@ def _build_parser():
 def _passed_on(train_parser, rest):
     """The options table1 passes on to every `train` (rest, those it does not know itself),
     checked before any work as `train` parses them: exit 2 on one that train does not know
-    either, or one that table1 sets for each model itself. -> rest."""
+    either, or one that table1 sets for each model itself. -> (rest, the options given:
+    their argparse names -> values, for `training_of`)."""
     dests = vars(train_parser.parse_args([]))
     unset = object()
     given, unknown = train_parser.parse_known_args(
@@ -352,26 +350,23 @@ def _passed_on(train_parser, rest):
     if unknown:
         train_parser.error(f"unrecognized arguments: {' '.join(unknown)} (neither table1's "
                            "options nor train's)")
-    for dest, value in vars(given).items():
+    options = {dest: value for dest, value in vars(given).items() if value is not unset}
+    for dest in options:
         option = "--" + dest.replace("_", "-")
-        if value is not unset and option in _SET_BY_TABLE1:
+        if option in _SET_BY_TABLE1:
             train_parser.error(f"argument {option}: table1 sets it for each model itself; "
                                "it is not passed on to train")
-    return list(rest)
+    return list(rest), options
 
 
-def _check_values(parser, train_parser, args, rest):
+def _check_values(parser, args):
     """The values the model's own checks refuse (Config, TrainSettings), found before any
-    work: exit 2. For table1, those of every row's `train` with the options passed on."""
-    if args.command == "train":
-        namespaces = [args]
-    else:                                   # `python mse2c.py train ...` of each row, seed 0
-        namespaces = [train_parser.parse_args(_train_argv(row, 0, args.steps, args.out, rest)[1:])
-                      for _, row in table1_rows(args.parts)]
-    for ns in namespaces:
+    work: exit 2. For table1, those of every row with the options passed on."""
+    asked = [vars(args)] if args.command == "train" else [
+        {**args.train_options, **row} for _, row in table1_rows(args.parts)]
+    for options in asked:
         try:
-            _config_from_args(ns)
-            _settings_from_args(ns)
+            training_of(options)
         except ValueError as error:
             parser.error(str(error))
 
@@ -388,12 +383,12 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = _build_parser()
     args, rest = parser.parse_known_args(argv or ["main"])
-    if args.command == "table1":
-        args.train_args = _passed_on(parser.commands["train"], rest)   # e.g. --lr 3e-4
+    if args.command == "table1":                                       # e.g. --lr 3e-4
+        args.train_args, args.train_options = _passed_on(parser.commands["train"], rest)
     elif rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     if args.command in ("train", "table1"):
-        _check_values(parser, parser.commands["train"], args, rest)
+        _check_values(parser, args)
     try:
         if args.command == "train":
             command_train(args, argv)

@@ -2,35 +2,43 @@
 
 A command that trains several models runs each as a process of `python mse2c.py train`,
 `jobs` at a time with the cores' BLAS threads shared out between them, each in a folder of
-its own with its log, its command and its record. A model whose folder holds its
-checkpoint is loaded, not trained again, so a stopped run goes on where it stopped; for
-Table 1 a model whose folder holds its whole record, trained as the run would train it,
-is not run at all.
+its own with its log, its command and its record. A record says what it is: metrics.json
+holds the model's fingerprint and the Training it stands for (Config, TrainSettings, steps,
+seed, data set), and a run compares that with the Training it asks for (`_plan`). A model
+whose folder holds its checkpoint of that training goes on from it, so a stopped run goes
+on where it stopped; a checkpoint of another training is trained again from the start; for
+Table 1 a model whose folder holds its whole record of that training is not run at all.
 """
 
 from __future__ import annotations
 
-import functools
+import contextlib
+import dataclasses
 import hashlib
 import json
 import math
 import os
 import shlex
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import mse2c
 import planar
+import control
 from control import (TASKS, control_report, curvature, diagnosis, exact_planar_model,
                      latent_roadmap, planners)
 from lab.bench import SPEED_PROBE, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
                          _figure_predictions, control_episodes, curve_record, predicted_frames)
-from mse2c import LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, evaluate, latent_map
+from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, TrainSettings,
+                   evaluate, latent_map, reference_settings)
 
 MAIN_STEPS, MAIN_BATCH = 7500, 64           # per model in the main job: both models in under
                                             # 10 minutes on 2 cores (docs/training.md)
@@ -105,21 +113,115 @@ def _model_metrics(checkpoint, data, latent=None):
 
 
 def _write_json(path, value, compact=False):
-    """JSON with a trailing newline, written atomically; compact: on one line."""
+    """JSON with a trailing newline, written atomically through a temporary file of its
+    own (two writers of one file never share one); compact: on one line."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
     text = json.dumps(value, separators=(",", ":")) if compact else json.dumps(value, indent=1)
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+try:
+    import fcntl
+except ImportError:                         # Windows
+    fcntl = None
+    import msvcrt
+
+
+@contextlib.contextmanager
+def locked(folder):
+    """Hold `folder` for one run: a second run on the same folder (its models, its
+    tables) is refused at once with a RuntimeError of one line, and the hold ends with
+    the run, however it ends (the operating system drops it with the process)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "a+") as f:
+        try:
+            if fcntl is not None:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            else:
+                msvcrt.locking(f.fileno(), msvcrt.LK_NBLCK, 1)
+        except OSError:
+            raise RuntimeError(f"{folder} is in use by another run (it holds {folder / '.lock'}); "
+                               "wait for that run to end, or give this one another folder") from None
+        yield
+
+
+# --- what a model is trained as ------------------------------------------------
+
+@dataclass(frozen=True)
+class Training:
+    """Everything that decides a trained model: its Config, its TrainSettings, its steps,
+    its seed and its data set (n trajectories of planar.DATA_T steps from data_seed).
+    Where it is trained, its data's cache and its analysis do not count."""
+
+    cfg: Config
+    settings: TrainSettings
+    steps: int
+    seed: int
+    data_n: int = planar.DATA_N
+    data_seed: int = planar.DATA_SEED
+
+    def record(self):
+        """As data, the form a model's metrics.json keeps it in (lists, not tuples)."""
+        return json.loads(json.dumps({
+            "config": dataclasses.asdict(self.cfg), "settings": dataclasses.asdict(self.settings),
+            "steps": self.steps, "seed": self.seed,
+            "data": {"n": self.data_n, "T": planar.DATA_T, "seed": self.data_seed}}))
+
+
+def training_of(options):
+    """The Training of `python mse2c.py train` with these options: a dict of its argparse
+    names (`vars` of its parsed arguments, or just those given; `K`, `lr`, `data_n`, ...).
+    What is not given takes the defaults of Config and TrainSettings, which are train's."""
+    def given(cls):
+        return {f.name: options[f.name] for f in dataclasses.fields(cls) if f.name in options}
+
+    settings = reference_settings() if options.get("reference") else TrainSettings(**given(TrainSettings))
+    return Training(Config(**given(Config)), settings, options.get("steps", 20000),
+                    options.get("seed", 0), options.get("data_n", planar.DATA_N),
+                    options.get("data_seed", planar.DATA_SEED))
+
+
+def checkpoint_training(ckpt):
+    """The Training a checkpoint of `train` holds, or None if it does not say (a checkpoint
+    written by mse2c.save without train's info: its seed and data set are unknown)."""
+    info = ckpt.info
+    if not {"seed", "data_n", "data_seed"} <= set(info):
+        return None
+    return Training(ckpt.cfg, ckpt.settings, ckpt.steps, info["seed"], info["data_n"],
+                    info["data_seed"])
+
+
+def differences(held, asked):
+    """Where two Training records differ, in one line: "steps 3, not 6; settings.lr 0.001,
+    not 0.0003"; "" if they do not."""
+    def leaves(value, prefix=""):
+        if isinstance(value, dict):
+            return {k: v for key, item in value.items() for k, v in leaves(item, f"{prefix}{key}.").items()}
+        return {prefix[:-1]: value}
+
+    held, asked = leaves(held), leaves(asked)
+    return "; ".join(f"{key} {held.get(key)}, not {asked.get(key)}"
+                     for key in dict.fromkeys(list(held) + list(asked)) if held.get(key) != asked.get(key))
+
+
+def _option_words(options):
+    """train's options of a dict of their argparse names: {"K": 1} -> ["--K", "1"]."""
+    return [word for key, value in options.items() for word in ("--" + key.replace("_", "-"), str(value))]
 
 
 def _train_argv(overrides, seed, steps, out, settings_args=()):
     """The `python mse2c.py train` arguments of one model."""
-    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
-    for key, value in overrides.items():
-        argv += ["--" + key.replace("_", "-"), str(value)]
-    return argv + list(settings_args)
+    return (["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
+            + _option_words(overrides) + list(settings_args))
 
 
 def _train_command(argv):
@@ -251,89 +353,119 @@ def _folders(rows, seeds, out):
             for name, _ in rows}
 
 
-def _resuming(folders):
-    """Whether a run goes on from an earlier one: some of its folders (of `_folders`) hold
-    a checkpoint already."""
-    return any((f / "checkpoint.npz").exists() for fs in folders.values() for f in fs)
+@dataclass
+class Plan:
+    """What a multi-model run does (`_plan`): runs, the (name, folder, command) of each
+    worker; training, each model folder's Training; folders, name -> [folder of each seed];
+    trains: whether a model trains at all; resumes: whether one goes on from a checkpoint."""
+
+    runs: list
+    training: dict
+    folders: dict
+    trains: bool
+    resumes: bool
 
 
-def _compare(rows, seeds, steps, out, jobs, args, tasks=None, stream=None, records_suffice=True):
-    """Train every (row, seed) in its folder of `_folders`, `jobs` at a time, and read
-    the records each writes (`_record`). A folder holding a checkpoint goes on from it
-    (a finished model is only evaluated again); one without a checkpoint but with its
-    whole record, trained as this run would train it (`_trained_as`), is not run at all
-    when records_suffice (table1: the tables and figures need the records alone), and
-    trained again otherwise (the main job trains).
-    args: data_n, data_dir, train_args (passed on to every `train`); tasks: the control
-    tasks of each model's analysis (protocol -> count), None for none.
-    -> (table of `_aggregate`, name -> [the record of each seed])."""
+RECORD_FILES = ("metrics.json", "figures.json")
+OWN_FILES = RECORD_FILES + ("analysis.json", "command.txt", "checkpoint.npz")   # not train.log
+
+
+def _remove_record(folder):
+    """Remove a model folder's checkpoint and record (its log stays: it is appended to)."""
+    for name in OWN_FILES:
+        (Path(folder) / name).unlink(missing_ok=True)
+
+
+def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, stream=None):
+    """Decide, for every (row, seed) in its folder of `_folders`, what the run does, from
+    what the folder holds against the Training asked for (`training_of` the row, the seed,
+    the steps and args.train_options, the options passed on):
+    - its checkpoint, of that training: go on from it (`train --resume`); a finished one
+      with its whole record (`_record`) is left as it is;
+    - a checkpoint of another training, or of one it does not name: removed with the
+      record, a line says so, and the model is trained from the start;
+    - no checkpoint, but the whole record of that training: left as it is when
+      records_suffice (table1: the tables and figures need the records alone), trained
+      again otherwise (the main job trains on a fresh clone);
+    - nothing of that training: trained.
+    args: data_n, data_dir, train_args and train_options (passed on to every `train`);
+    tasks: the control tasks of each model's analysis (protocol -> count), None for none.
+    -> Plan."""
+    stream = sys.stdout if stream is None else stream
     folders = _folders(rows, seeds, out)
     passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
     if tasks is not None:
         passed_on += ["--analysis", "--control-tasks", str(tasks["corner"]),
                       "--anywhere-tasks", str(tasks["anywhere"])]
-    runs = [(f"{name}, seed {s}", folder, _train_command(argv))
-            for name, overrides in rows for s, folder in zip(_row_seeds(name, seeds), folders[name])
-            for argv in [_train_argv(overrides, s, steps, folder, passed_on)]
-            if (folder / "checkpoint.npz").exists() or not records_suffice
-            or _record(folder, tasks) is None or not _trained_as(folder, argv)]
-    if jobs > 1:                                   # the largest K first, for the load balance
+    runs, training, trains, resumes = [], {}, False, False
+    for name, overrides in rows:
+        for s, folder in zip(_row_seeds(name, seeds), folders[name]):
+            asked = training[folder] = training_of(
+                {**args.train_options, **overrides, "seed": s, "steps": steps, "data_n": args.data_n})
+            path = folder / "checkpoint.npz"
+            if path.exists():
+                ckpt = mse2c.load(path)
+                held = checkpoint_training(ckpt)
+                if held == asked:
+                    if ckpt.state.step < ckpt.steps and ckpt.state.diverged is None:
+                        trains = resumes = True
+                    elif _record(folder, tasks, asked) is not None:
+                        continue                        # finished, and its record whole
+                else:
+                    why = ("does not name its seed and data set" if held is None else
+                           f"is of another training ({differences(held.record(), asked.record())})")
+                    print(f"{folder}: its checkpoint {why}: trained again from the start",
+                          file=stream, flush=True)
+                    _remove_record(folder)
+                    trains = True
+            elif records_suffice and _record(folder, tasks, asked) is not None:
+                continue
+            else:
+                trains = True
+            runs.append((f"{name}, seed {s}", folder,
+                         _train_command(_train_argv(overrides, s, steps, folder, passed_on))))
+    return Plan(runs, training, folders, trains, resumes)
+
+
+def _compare(rows, plan, jobs, tasks=None, stream=None):
+    """Run the workers of a Plan (`_plan`), `jobs` at a time, the largest K first for the
+    load balance, and read every model's record, which must now be whole and of the
+    training asked for. -> (table of `_aggregate`, name -> [the record of each seed])."""
+    runs = list(plan.runs)
+    if jobs > 1:
         horizon = {folder: overrides.get("K", Config.K)
-                   for name, overrides in rows for folder in folders[name]}
+                   for name, overrides in rows for folder in plan.folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
     _run_parallel(runs, jobs, stream)
-    records = {name: [_record(f, tasks) for f in folders[name]] for name, _ in rows}
-    incomplete = [str(f) for name, _ in rows for f, r in zip(folders[name], records[name]) if r is None]
+    records = {name: [_record(f, tasks, plan.training[f]) for f in plan.folders[name]]
+               for name, _ in rows}
+    incomplete = [str(f) for name, _ in rows for f, r in zip(plan.folders[name], records[name])
+                  if r is None]
     if incomplete:
         raise RuntimeError(f"a model's record is incomplete after its training: {incomplete[0]}")
-    return _aggregate(rows, folders), records
+    return _aggregate(rows, plan.folders), records
 
 
-@functools.lru_cache(maxsize=None)
-def _train_cli():
-    """`python mse2c.py train`'s parser, built once, and lab.cli's readers of its arguments
-    (imported here: lab.cli imports this module)."""
-    from lab.cli import _build_parser, _config_from_args, _settings_from_args
-    return _build_parser().commands["train"], _config_from_args, _settings_from_args
-
-
-def _training(words):
-    """What `python mse2c.py train` words would train: (Config, TrainSettings, steps, seed,
-    data_n); SystemExit or ValueError for words train does not take."""
-    parser, config_from, settings_from = _train_cli()
-    args = parser.parse_args(words)
-    return config_from(args), settings_from(args), args.steps, args.seed, args.data_n
-
-
-def _trained_as(folder, argv):
-    """Whether the model in folder was trained as `python mse2c.py` argv would train it: the
-    same Config, TrainSettings, steps, seed and data set, read from its command.txt (where
-    it lives, its data's cache and its analysis's task counts aside)."""
-    try:
-        recorded = shlex.split((Path(folder) / "command.txt").read_text())
-        return recorded[:3] == ["python", "mse2c.py", "train"] and \
-            _training(recorded[3:]) == _training(list(argv)[1:])
-    except (OSError, SystemExit, ValueError):      # unreadable, or not a command train takes
-        return False
-
-
-RECORD_FILES = ("metrics.json", "figures.json")
-
-
-def _record(folder, tasks=None):
+def _record(folder, tasks=None, training=None):
     """A trained model's record in its folder, everything the tables and figures need:
-    metrics.json (`_model_metrics`), figures.json (`_figures_record`) and, with tasks,
-    analysis.json (`_analysis`) of those task counts with every part, of the same model.
-    -> {"metrics", "figures", "analysis" (or None)}, or None if a part is missing."""
+    metrics.json (`_model_metrics`, with the model's fingerprint and its Training),
+    figures.json (`_figures_record`) and, with tasks, analysis.json (`_analysis`) of those
+    task counts and the planners' settings, with every part; all of one model and, given
+    a Training, of that training. -> {"metrics", "figures", "analysis" (or None)}, or None
+    if a part is missing or of another model or training."""
     try:
         record = {name.split(".")[0]: json.loads((Path(folder) / name).read_text())
                   for name in RECORD_FILES + (("analysis.json",) if tasks is not None else ())}
     except (OSError, ValueError):
         return None
+    model = record["metrics"].get("model")
+    if model is None or record["figures"].get("model") != model:
+        return None
+    if training is not None and record["metrics"].get("training") != training.record():
+        return None
     if tasks is None:
         return {**record, "analysis": None}
-    of = record["analysis"].get("of", {})
-    if (of.get("tasks") != dict(TASKS, **tasks) or of.get("model") != record["figures"].get("model")
+    if (record["analysis"].get("of") != _analysis_key(model, tasks)
             or not ANALYSIS_PARTS <= set(record["analysis"])):
         return None
     return record
@@ -366,15 +498,33 @@ PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
 ANALYSIS_PARTS = {"corner", "anywhere", "diagnosis", "curvature", "episodes"}
 
 
+def _planner_settings():
+    """What decides a model's control results besides the model, its data and the task
+    counts: each planner's ControlSettings (`control.planners`) and control's constants.
+    Part of the key of every analysis cache, so that a change to any of them makes the
+    analyses again."""
+    return json.loads(json.dumps({
+        "planners": {name: dataclasses.asdict(settings)
+                     for name, (settings, _) in planners(None).items()},
+        "line_search": control.LINE_SEARCH, "whole_moves": control.WHOLE_MOVES,
+        "min_moves": control.MIN_MOVES, "task_seed": 0}))
+
+
+def _analysis_key(model, tasks):
+    """The key of a model's analysis.json: its fingerprint, the task counts (protocol ->
+    count, over control.TASKS) and the planners' settings (`_planner_settings`)."""
+    return {"model": model, "tasks": dict(TASKS, **(tasks or {})), "planners": _planner_settings()}
+
+
 def _analysis(folder, ckpt, data, tasks=None):
     """Control on both protocols with every planner, the diagnosis (`_control_analysis`),
     the curvature and the control figure's episodes (`lab.figures.control_episodes`) of a
-    trained model, cached in folder/analysis.json with the model's fingerprint and the
-    task counts: made again when either differs, and a missing part made alone.
-    tasks: protocol -> count (default control.TASKS)."""
+    trained model, cached in folder/analysis.json with `_analysis_key` (the model, the
+    task counts, the planners' settings): made again when it differs, and a missing part
+    made alone. tasks: protocol -> count (default control.TASKS)."""
     params, cfg = ckpt.state.params, ckpt.cfg
     tasks = dict(TASKS, **(tasks or {}))
-    path, key = Path(folder) / "analysis.json", {"model": _fingerprint(params), "tasks": tasks}
+    path, key = Path(folder) / "analysis.json", _analysis_key(_fingerprint(params), tasks)
     result = _cached_json(path, "of", key) or {"of": key}
     if ANALYSIS_PARTS <= set(result):
         return result
@@ -466,7 +616,7 @@ def _markdown_diagnosis(rows, analyses, exact):
         cells.append(" / ".join(f"{np.mean([e['diagnosis'][r]['coverage'] for e in entries]):.2f}"
                                 for r in ("passages", "rooms")))
         for key in ("taylor_error", "A_spread"):
-            values = [e["curvature"][key] for e in entries] if "curvature" in entries[0] else [0.0]
+            values = [e["curvature"][key] for e in entries]
             cells.append("-" if any(v is None for v in values) else f"{np.mean(values):.4f}")
         return f"| {name} | " + " | ".join(cells) + " |"
 
@@ -531,20 +681,24 @@ def _machine():
             "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}}
 
 
-def _run_record(out, argv, started, resuming, machine, **settings):
+def _run_record(out, argv, started, plan, machine, **settings):
     """Write out/run.json, what it takes to make the result again: the command, its
     settings (seeds, steps, jobs, train_args; data_n, with the data set's T and seed), the
-    machine (`_machine`) and the wall time since `started` (a time.perf_counter()). A run
-    `resuming` the models of an earlier one (`_resuming`) whose record, in out, is of the
-    same command adds its wall time to the recorded one. -> the record."""
-    path, command = out / "run.json", " ".join(["python mse2c.py"] + list(argv))
+    machine (`_machine`) and the wall time since `started` (a time.perf_counter()). The
+    record is of the run that made the models: a run of the same command that trains
+    nothing (`plan.trains`) leaves the earlier record as it is, and one that goes on from
+    an earlier one's checkpoints (`plan.resumes`) adds its time to it. -> the record."""
+    path, command = out / "run.json", shlex.join(["python", "mse2c.py"] + list(argv))
     data_n = settings.pop("data_n")
     try:
         previous = json.loads(path.read_text())
     except (OSError, ValueError):
         previous = {}
-    earlier = previous.get("wall_seconds", 0.0) if (
-        resuming and previous.get("command") == command) else 0.0
+    same = isinstance(previous, dict) and previous.get("command") == command \
+        and "wall_seconds" in previous
+    if same and not plan.trains:
+        return previous
+    earlier = previous["wall_seconds"] if same and plan.resumes else 0.0
     record = {"command": command, **settings,
               "data": {"n": data_n, "T": planar.DATA_T, "seed": planar.DATA_SEED},
               **machine, "wall_seconds": round(earlier + time.perf_counter() - started, 1)}
@@ -597,25 +751,32 @@ def _part_sections(parts, table):
 
 def _markdown_times(parts, table):
     """Per part of Table 1 that was run: its models and the sum of their training times
-    (each model's `seconds`: its wall time, on the cores it shared with the others)."""
+    (each model's `seconds`: its wall time, on the cores it shared with the others); the
+    models whose record holds no time are counted, not taken as zero."""
     lines = ["| part | models | training time, summed over its models |", "|---|---|---|"]
     for part in TABLE1_PARTS:
         if part in parts:
-            seconds = [r["seconds"] or 0.0 for name, _ in TABLE1_PARTS[part]
-                       for r in table[name]["seeds"]]
-            lines.append(f"| {part} | {len(seconds)} | {sum(seconds) / 60:.0f} min |")
+            seconds = [r["seconds"] for name, _ in TABLE1_PARTS[part] for r in table[name]["seeds"]]
+            known = [t for t in seconds if t is not None]
+            unknown = len(seconds) - len(known)
+            lines.append(f"| {part} | {len(seconds)} | {sum(known) / 60:.0f} min"
+                         + (f", and {unknown} without a recorded time" if unknown else "") + " |")
     return "\n".join(lines) + "\n"
 
 
 def _exact_analysis(out, data, tasks):
-    """`_control_analysis` of `exact_planar_model` on the tasks, cached in
-    out/exact-model.json for those task counts and that training split (the roadmap's)."""
+    """`_control_analysis` and the curvature of `exact_planar_model` on the tasks, cached
+    in out/exact-model.json for those task counts, that training split (the roadmap's) and
+    the planners' settings (`_planner_settings`)."""
     path = Path(out) / "exact-model.json"
-    key = {"tasks": dict(TASKS, **tasks), "data": _fingerprint(vars(data.train))}
+    key = {"tasks": dict(TASKS, **tasks), "data": _fingerprint(vars(data.train)),
+           "planners": _planner_settings()}
     cached = _cached_json(path, "of", key)
     if cached:
         return cached["analysis"]
-    analysis = _control_analysis(*exact_planar_model(), data, tasks)
+    params, cfg = exact_planar_model()
+    analysis = {**_control_analysis(params, cfg, data, tasks),
+                "curvature": curvature(params, cfg, np.random.default_rng(0))}
     _write_json(path, {"of": key, "analysis": analysis})
     return analysis
 
@@ -623,50 +784,55 @@ def _exact_analysis(out, data, tasks):
 def command_table1(args, argv):
     """The parts of Table 1 (TABLE1_PARTS) in args.parts, `args.seeds` seeds each: the
     models in args.models (default args.out), the tables and figures in args.out, made
-    from the models' records."""
+    from the models' records. Both folders are held (`locked`) while it runs."""
     started, out = time.perf_counter(), Path(args.out)
     models = Path(args.models or args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    machine = _machine()                         # before any worker runs
-    data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
-    rows = table1_rows(args.parts)
-    seeds = list(range(args.seeds))
-    folders = _folders(rows, seeds, models)
-    resuming = _resuming(folders)
-    tasks = {"corner": args.control_tasks, "anywhere": args.anywhere_tasks}
-    try:
-        table, records = _compare(rows, seeds, args.steps, models, args.jobs, args, tasks)
-        sections = _part_sections(args.parts, table)
-        analyses = {name: [r["analysis"] for r in records[name]] for name, _ in rows}
-        sections += _control_sections(rows, analyses, _exact_analysis(out, data, tasks), tasks)
-        sections += ["\n## How long each part took\n", _markdown_times(args.parts, table),
-                     "\n## Every model\n", _markdown_runs(table)]
-        _write_figures(out, table, records, data)
-    finally:                                     # a stopped run too: its resumption adds to it
-        record = _run_record(out, argv, started, resuming, machine, seeds=seeds,
-                             steps=args.steps, jobs=args.jobs, train_args=args.train_args,
-                             data_n=args.data_n)
-    _report(out, "table1", "Table 1, reproduced", sections, table, record)
+    with contextlib.ExitStack() as hold:
+        for folder in dict.fromkeys([out, models]):
+            hold.enter_context(locked(folder))
+        machine = _machine()                     # before any worker runs
+        data = load_planar(args.data_n, cache_dir=args.data_dir)  # made once, before the workers
+        rows = table1_rows(args.parts)
+        seeds = list(range(args.seeds))
+        tasks = {"corner": args.control_tasks, "anywhere": args.anywhere_tasks}
+        plan = _plan(rows, seeds, args.steps, models, args, tasks)
+        try:
+            table, records = _compare(rows, plan, args.jobs, tasks)
+            sections = _part_sections(args.parts, table)
+            analyses = {name: [r["analysis"] for r in records[name]] for name, _ in rows}
+            sections += _control_sections(rows, analyses, _exact_analysis(out, data, tasks), tasks)
+            sections += ["\n## How long each part took\n", _markdown_times(args.parts, table),
+                         "\n## Every model\n", _markdown_runs(table)]
+            _write_figures(out, table, records, data)
+        finally:                                 # a stopped run too: its resumption adds to it
+            record = _run_record(out, argv, started, plan, machine, seeds=seeds,
+                                 steps=args.steps, jobs=args.jobs, train_args=args.train_args,
+                                 data_n=args.data_n)
+        _report(out, "table1", "Table 1, reproduced", sections, table, record)
+
+
+MAIN_ROWS = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
 
 
 def command_main(args, argv):
-    """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
+    """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out, which
+    is held (`locked`) while it runs."""
     started, out = time.perf_counter(), Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    machine = _machine()                         # before any worker runs
-    data = load_planar(args.data_n, cache_dir=args.data_dir)
-    rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
-    jobs = min(2, os.cpu_count() or 1)
-    print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for {args.steps} steps "
-          f"of {MAIN_BATCH} windows each; progress every 30 s, output in {out}/", flush=True)
-    args.train_args = ["--batch", str(MAIN_BATCH)]
-    resuming = _resuming(_folders(rows, [args.seed], out))
-    try:
-        table, records = _compare(rows, [args.seed], args.steps, out, jobs, args,
-                                  records_suffice=False)
-        _write_figures(out, table, records, data)
-    finally:                                     # a stopped run too: its resumption adds to it
-        record = _run_record(out, argv, started, resuming, machine, seeds=[args.seed],
-                             steps=args.steps, jobs=jobs, train_args=args.train_args, data_n=args.data_n)
-    _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
-            [_markdown_table(table)], table, record)
+    with locked(out):
+        machine = _machine()                     # before any worker runs
+        data = load_planar(args.data_n, cache_dir=args.data_dir)
+        jobs = min(2, os.cpu_count() or 1)
+        print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for {args.steps} steps "
+              f"of {MAIN_BATCH} windows each; progress every 30 s, output in {out}/", flush=True)
+        args.train_options = {"batch": MAIN_BATCH}
+        args.train_args = _option_words(args.train_options)
+        plan = _plan(MAIN_ROWS, [args.seed], args.steps, out, args, records_suffice=False)
+        try:
+            table, records = _compare(MAIN_ROWS, plan, jobs)
+            _write_figures(out, table, records, data)
+        finally:                                 # a stopped run too: its resumption adds to it
+            record = _run_record(out, argv, started, plan, machine, seeds=[args.seed],
+                                 steps=args.steps, jobs=jobs, train_args=args.train_args,
+                                 data_n=args.data_n)
+        _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
+                [_markdown_table(table)], table, record)

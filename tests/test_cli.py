@@ -6,6 +6,7 @@ mse2c.py is what is checked."""
 import ast
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -134,12 +135,31 @@ def test_table1_refuses_an_unknown_option_before_any_work(tmp_path, capsys, monk
     assert not (tmp_path / "t1").exists()
 
 
-def test_table1_passes_train_options_on_to_every_model(capsys):
+def test_table1_reads_the_options_it_passes_on_as_train_does(capsys):
+    """The options passed on, as words for the workers and as values for the Training
+    each model is asked for: parsed by train's own parser (3e-4 a float, --reference a
+    flag), only those given."""
     parser = cli._build_parser()
     args, rest = parser.parse_known_args(["table1", "--lr", "3e-4", "--reference", "--dtype",
                                           "float64"])
-    assert cli._passed_on(parser.commands["train"], rest) == ["--lr", "3e-4", "--reference", "--dtype",
-                                                       "float64"]
+    words, options = cli._passed_on(parser.commands["train"], rest)
+    assert words == ["--lr", "3e-4", "--reference", "--dtype", "float64"]
+    assert options == {"lr": 3e-4, "reference": True, "dtype": "float64"}
+
+
+@pytest.mark.parametrize("passed_on", [[], ["--lr", "3e-4", "--batch", "16"], ["--reference"],
+                                       ["--sigma-w", "0.2", "--freeze-transition", "0"]])
+def test_the_training_a_run_asks_for_is_the_one_its_worker_trains(passed_on):
+    """For every row of Table 1 and the main job: `training_of` the row and the options
+    passed on (what `_plan` asks a record for) is the Training that train's parser gives
+    the worker's own command line (what the worker records)."""
+    parser = cli._build_parser()
+    words, given = cli._passed_on(parser.commands["train"], passed_on)
+    for _, row in runs.table1_rows() + runs.MAIN_ROWS:
+        argv = runs._train_argv(row, 2, 7, "out", ["--data-n", "40"] + words)
+        worker = runs.training_of(vars(parser.parse_args(argv)))
+        asked = runs.training_of({**given, **row, "seed": 2, "steps": 7, "data_n": 40})
+        assert worker == asked and worker.record() == asked.record(), row
 
 
 def test_python_mse2c_py_hands_over_to_the_laboratory():
@@ -175,11 +195,11 @@ def test_imports_run_one_way_and_nothing_runs_at_import():
 
 def test_train_k_1_gets_e2cs_consistency_weight_and_global_e2c_its_own():
     parser = cli._build_parser()
-    e2c = cli._config_from_args(parser.parse_args(["train", "--K", "1"]))
+    e2c = runs.training_of(vars(parser.parse_args(["train", "--K", "1"]))).cfg
     assert e2c.lambda_consistency == mse2c.LAMBDA_CONSISTENCY_K1 == 40.0
     (name, overrides), = [row for row in runs.TABLE1_ROWS if row[0] == "Global E2C"]
     argv = runs._train_argv(overrides, 0, 5, "out")
-    assert cli._config_from_args(parser.parse_args(argv)).lambda_consistency == 100.0
+    assert runs.training_of(vars(parser.parse_args(argv))).cfg.lambda_consistency == 100.0
 
 
 # --- each command on tiny inputs --------------------------------------------------------
@@ -195,6 +215,8 @@ def test_train_evaluate_and_resume(tmp_path, capsys):
     run_dir = tmp_path / "run"
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert (run_dir / "command.txt").read_text() == "python mse2c.py " + " ".join(args) + "\n"
+    assert metrics["training"] == runs.training_of(vars(cli._build_parser().parse_args(args))).record()
+    assert metrics["training"]["steps"] == 12 and metrics["training"]["config"]["K"] == 2
     assert metrics["steps"] == 12 and metrics["diverged"] is None and metrics["seconds"] > 0
     assert len(metrics["jstep_held"]["mean"]) == 10
     ckpt = mse2c.load(run_dir / "checkpoint.npz")
@@ -203,7 +225,8 @@ def test_train_evaluate_and_resume(tmp_path, capsys):
         "seed": 1, "data_n": 40, "data_seed": 0, "cores": os.cpu_count()}
     data = runs.load_planar(40, cache_dir="cache")
     recomputed = json.loads(json.dumps(runs._model_metrics(ckpt, data)))
-    assert recomputed == {k: v for k, v in metrics.items() if k != "seconds"}
+    assert metrics["model"] == runs._fingerprint(ckpt.state.params)
+    assert recomputed == {k: v for k, v in metrics.items() if k not in ("seconds", "model", "training")}
 
     status, out, err = run(capsys, "evaluate", str(run_dir / "checkpoint.npz"), "--json",
                            "--data-dir", "cache")
@@ -217,6 +240,49 @@ def test_train_evaluate_and_resume(tmp_path, capsys):
     assert out.splitlines()[0] == f"resuming {Path('run') / 'checkpoint.npz'} at step 12 of 12"
     assert "step " not in out.replace("at step", "")                  # nothing retrained
     assert (run_dir / "checkpoint.npz").read_bytes() == before
+    assert json.loads((run_dir / "metrics.json").read_text()) == metrics
+
+
+@pytest.mark.parametrize("changed, said", [
+    (["--steps", "6", "--lr", "3e-4"], "settings.lr 0.001, not 0.0003; steps 3, not 6"),
+    (["--data-seed", "1"], "data.seed 0, not 1"), (["--data-n", "44"], "data.n 40, not 44"),
+    (["--seed", "2"], "seed 0, not 2"),
+    (["--K", "2"], "config.K 1, not 2; config.lambda_consistency 40.0, not 8.0")])
+def test_resume_refuses_a_checkpoint_of_another_training_in_one_line(tmp_path, capsys, changed, said):
+    """`train --resume` over a checkpoint trained otherwise trains nothing and says what
+    differs; its checkpoint and record stay as they were."""
+    args = ["train", "--K", "1", "--steps", "3", "--data-n", "40", "--data-dir", "cache",
+            "--out", "run", "--quiet"]
+    assert run(capsys, *args)[0] == 0
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir()}
+    status, out, err = run(capsys, *args, "--resume", *changed)
+    assert (status, out) == (1, "")
+    assert err == (f"mse2c: error: {Path('run') / 'checkpoint.npz'} is of another training "
+                   f"({said}): resume it with the options it was trained with, or train it "
+                   "afresh without --resume\n")
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir()} == before
+
+
+def test_a_stopped_retrain_leaves_no_record_of_the_old_model(tmp_path, capsys, monkeypatch):
+    """A fresh train into a folder that holds another model removes that model's checkpoint
+    and record before it trains: stopped on the way (here before its first checkpoint), it
+    leaves nothing that a run could take for the model it was asked to train."""
+    short = ["train", "--K", "1", "--steps", "3", "--data-n", "40", "--data-dir", "cache",
+             "--out", "run", "--quiet"]
+    assert run(capsys, *short, "--analysis", "--control-tasks", "1", "--anywhere-tasks", "1")[0] == 0
+    old = runs.training_of(vars(cli._build_parser().parse_args(short)))
+    assert runs._record(tmp_path / "run", None, old) is not None
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt                      # as a kill on the way would stop it
+
+    monkeypatch.setattr(cli, "train", stopped)
+    longer = [w if w != "3" else "5000" for w in short]
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(longer)
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock"]
+    for training in (old, runs.training_of(vars(cli._build_parser().parse_args(longer)))):
+        assert runs._record(tmp_path / "run", None, training) is None
 
 
 def saved_exact_model(path, info=None):
@@ -228,25 +294,28 @@ def saved_exact_model(path, info=None):
     return params, cfg
 
 
-def test_resuming_a_checkpoint_that_does_not_record_its_data_uses_the_default_and_says_so(
+def test_a_checkpoint_that_does_not_name_its_data_is_evaluated_on_the_default_and_said(
         tmp_path, capsys, monkeypatch):
-    """A checkpoint written by mse2c.save without info (in a notebook, say) names no data
-    set: `train --resume` takes the default one, says so, and does not stop on it."""
+    """A checkpoint written by mse2c.save without info (in a notebook, say) names no seed
+    and no data set: `evaluate` takes the default data set and says so on stderr; `train
+    --resume` cannot tell what it would go on with, and refuses in one line."""
     monkeypatch.setattr(planar, "DATA_N", 40)               # the default, small for the test
     saved_exact_model(tmp_path / "run" / "checkpoint.npz")
     before = (tmp_path / "run" / "checkpoint.npz").read_bytes()
-    status, out, err = run(capsys, "train", "--resume", "--out", "run", "--data-dir", "cache")
-    assert (status, err) == (0, "")
-    assert out.splitlines()[0] == (f"{Path('run') / 'checkpoint.npz'} does not record its data "
-                                   "set: using the default one, --data-n 40 --data-seed 0")
-    assert (tmp_path / "run" / "checkpoint.npz").read_bytes() == before   # 0 of 0 steps
-    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    status, out, err = run(capsys, "evaluate", str(Path("run") / "checkpoint.npz"), "--json",
+                           "--data-dir", "cache")
+    assert status == 0
+    assert err == (f"{Path('run') / 'checkpoint.npz'} does not name its data set: using the "
+                   "default one (--data-n 40, data seed 0)\n")
     expected = runs._model_metrics(mse2c.load(tmp_path / "run" / "checkpoint.npz"),
                                    runs.load_planar(40, 0, "cache"))
-    assert metrics["state_loss"] == expected["state_loss"]
-    assert metrics["unfolded"] == 1.0 and metrics["affine_r2"] == pytest.approx(1.0)
-    assert (tmp_path / "run" / "command.txt").read_text() == \
-        "python mse2c.py train --resume --out run --data-dir cache\n"
+    assert json.loads(out)["state_loss"] == expected["state_loss"]
+    status, out, err = run(capsys, "train", "--resume", "--out", "run", "--data-dir", "cache")
+    assert (status, out) == (1, "")
+    assert err.startswith(f"mse2c: error: {Path('run') / 'checkpoint.npz'} does not name its "
+                          "seed and data set (written by mse2c.save, not by train): resume it")
+    assert (tmp_path / "run" / "checkpoint.npz").read_bytes() == before
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".lock", "checkpoint.npz"]
 
 
 def test_control_of_the_exact_model_on_a_task_whose_answer_is_known(tmp_path, capsys):
@@ -296,30 +365,39 @@ def short_workers(monkeypatch):
         sys.executable, str(ROOT / "tests" / "short_control.py"), *argv])
 
 
-def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_training(
+def test_tiny_table1_writes_its_tables_figures_and_records_and_trains_only_what_they_lack(
         tmp_path, capsys, monkeypatch):
-    """Two rows x one seed, three steps each, two at a time, short control episodes. Each
-    worker writes its model's whole record. A second invocation loads every model, reuses
-    every analysis, makes the figures again (not drawn: the first invocation's are checked)
-    and adds its time to the record. A third, with every checkpoint gone, trains nothing
-    and makes the same tables and figures from the records alone."""
+    """Two rows x one seed, three steps each, two at a time, short control episodes, into a
+    folder whose name has a space, with --lr 3e-4 passed on. Each worker writes its model's
+    whole record, naming the training asked for. A second invocation runs no worker and
+    leaves run.json as it was; a third, with every checkpoint gone, trains nothing and
+    makes the same tables and figures from the records alone; a fourth, asking for four
+    steps, trains both models again."""
     monkeypatch.setitem(runs.TABLE1_PARTS, "table1", TWO_ROWS)
     short_workers(monkeypatch)
     args = ["table1", "--parts", "table1", "--seeds", "1", "--steps", "3", "--jobs", "2",
-            "--out", "t1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1",
-            "--anywhere-tasks", "1"]
+            "--out", "t 1", "--data-dir", "cache", "--data-n", "40", "--control-tasks", "1",
+            "--anywhere-tasks", "1", "--lr", "3e-4"]
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "")
-    out_dir = tmp_path / "t1"
+    out_dir = tmp_path / "t 1"
     folders = {"e2c-seed0", "ms-e2c-3-seed0"}
     assert {p.name for p in out_dir.iterdir() if p.is_dir()} == folders
     data = runs.load_planar(40, cache_dir="cache")
     for folder in folders:
         ckpt = mse2c.load(out_dir / folder / "checkpoint.npz")
         assert ckpt.state.step == ckpt.steps == 3 and ckpt.info["seed"] == int(folder[-1])
-        assert ckpt.cfg.K == (1 if folder.startswith("e2c") else 3)
+        assert ckpt.cfg.K == (1 if folder.startswith("e2c") else 3) and ckpt.settings.lr == 3e-4
         metrics = json.loads((out_dir / folder / "metrics.json").read_text())
         assert metrics["state_loss_public"] == runs._model_metrics(ckpt, data)["state_loss_public"]
+        assert metrics["training"] == runs.checkpoint_training(ckpt).record()
+        assert metrics["training"]["settings"]["lr"] == 3e-4
+        command = shlex.split((out_dir / folder / "command.txt").read_text())
+        assert command[:3] == ["python", "mse2c.py", "train"]
+        assert command[command.index("--out") + 1] == str(Path("t 1") / folder)
+        assert command[command.index("--lr") + 1] == "3e-4" and "--analysis" in command
+        assert runs.training_of(vars(cli._build_parser().parse_args(command[2:]))).record() == \
+            metrics["training"]                            # the command makes it again
         record = runs._record(out_dir / folder, {"corner": 1, "anywhere": 1})
         assert record["figures"]["model"] == runs._fingerprint(ckpt.state.params)
         assert record["analysis"]["of"]["model"] == record["figures"]["model"]
@@ -331,8 +409,9 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
     record = json.loads((out_dir / "run.json").read_text())
     assert set(record) == {"command", "seeds", "steps", "jobs", "train_args", "data", "cores",
                            "speed", "wall_seconds"}
-    assert record["command"] == "python mse2c.py " + " ".join(args)
-    assert (record["seeds"], record["steps"], record["jobs"], record["train_args"]) == ([0], 3, 2, [])
+    assert record["command"] == shlex.join(["python", "mse2c.py"] + args)
+    assert (record["seeds"], record["steps"], record["jobs"]) == ([0], 3, 2)
+    assert record["train_args"] == ["--lr", "3e-4"]
     assert record["data"] == {"n": 40, "T": planar.DATA_T, "seed": planar.DATA_SEED}
     assert record["cores"] == os.cpu_count() and record["speed"]["of"] == bench.SPEED_PROBE
     assert record["speed"]["loss_and_grads_ms"] > 0 and record["wall_seconds"] > 0
@@ -342,39 +421,39 @@ def test_tiny_table1_writes_its_tables_figures_and_record_and_resumes_without_tr
     pictures = {figure: (out_dir / figure).read_bytes() for figure in figures_made}
     assert all(picture.startswith(b"\x89PNG") for picture in pictures.values())
 
-    kept = {p: p.read_bytes() for f in folders for p in (out_dir / f / "checkpoint.npz",
-                                                          out_dir / f / "analysis.json")}
-    logs = {f: (out_dir / f / "train.log").stat().st_size for f in folders}
+    def model_files():
+        return {p: p.read_bytes() for f in folders for p in sorted((out_dir / f).iterdir())}
+
+    kept = model_files()
     with monkeypatch.context() as patch:         # the figures again, but not drawn twice
         drawn = []
         patch.setattr(runs, "_write_figures", lambda out, *rest: drawn.append("figures"))
         status, out, err = run(capsys, *args)
     assert (status, err) == (0, "") and drawn == ["figures"]
-    assert {p: p.read_bytes() for p in kept} == kept                    # nothing trained again
-    for folder in folders:
-        with open(out_dir / folder / "train.log") as log:
-            log.seek(logs[folder])
-            lines = log.read().splitlines()
-        assert lines[0] == f"resuming {Path('t1') / folder / 'checkpoint.npz'} at step 3 of 3"
-        assert not [line for line in lines if line.startswith("step ")]
-    again = json.loads((out_dir / "run.json").read_text())
-    assert again["wall_seconds"] > record["wall_seconds"]
-    made = (out_dir / "table1.md").read_text()
-    assert made.startswith(text[:text.index("Mean ± std over test samples")])
+    assert model_files() == kept                 # no worker ran: logs, records, checkpoints
+    assert json.loads((out_dir / "run.json").read_text()) == record
+    assert (out_dir / "table1.md").read_text() == text
 
     for folder in folders:                       # the records alone
         (out_dir / folder / "checkpoint.npz").unlink()
-    logs = {f: (out_dir / f / "train.log").stat().st_size for f in folders}
+    kept = model_files()
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "")
-    assert {f: (out_dir / f / "train.log").stat().st_size for f in folders} == logs   # no worker
-    assert not any((out_dir / f / "checkpoint.npz").exists() for f in folders)
+    assert model_files() == kept
     assert json.loads((out_dir / "table1.json").read_text()) == json.loads(json.dumps(table))
-    from_records = (out_dir / "table1.md").read_text()
-    note = "Mean ± std over test samples"
-    assert from_records[:from_records.index(note)] == text[:text.index(note)]
+    assert (out_dir / "table1.md").read_text() == text
     assert {figure: (out_dir / figure).read_bytes() for figure in figures_made} == pictures
 
+    longer = [w if w != "3" else "4" for w in args]
+    with monkeypatch.context() as patch:
+        patch.setattr(runs, "_write_figures", lambda out, *rest: None)
+        status, out, err = run(capsys, *longer)
+    assert (status, err) == (0, "")
+    for folder in folders:
+        metrics = json.loads((out_dir / folder / "metrics.json").read_text())
+        assert metrics["steps"] == metrics["training"]["steps"] == 4
+        assert mse2c.load(out_dir / folder / "checkpoint.npz").state.step == 4
+    assert "4 steps each" in (out_dir / "table1.md").read_text()
 
 
 def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, capsys, monkeypatch):
@@ -384,6 +463,11 @@ def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, cap
     its wall time."""
     monkeypatch.setitem(runs.TABLE1_PARTS, "table1", (("E2C", dict(K=1, stability="none")),
                                                       ("broken", dict(K=50))))
+    monkeypatch.setattr(runs, "_train_command", lambda argv: [     # each worker names its pid
+        sys.executable, "-c", f"import os, sys, runpy; sys.path.insert(0, {str(ROOT)!r}); out = sys.argv[sys.argv.index('--out') + 1]; "
+        "os.makedirs(out, exist_ok=True); open(os.path.join(out, 'worker.pid'), 'w').write("
+        "str(os.getpid())); sys.argv = ['mse2c.py'] + sys.argv[1:]; "
+        f"runpy.run_path({str(ROOT / 'mse2c.py')!r}, run_name='__main__')", *argv])
     status, out, err = run(capsys, "table1", "--parts", "table1", "--seeds", "1", "--steps",
                            "100000", "--jobs", "2", "--out", "t1", "--data-dir", "cache",
                            "--data-n", "40")
@@ -395,25 +479,34 @@ def test_a_failed_table1_worker_ends_the_run_in_one_line_naming_it(tmp_path, cap
     assert not (tmp_path / "t1" / "e2c-seed0" / "metrics.json").exists()
     record = json.loads((tmp_path / "t1" / "run.json").read_text())     # for its resumption
     assert record["wall_seconds"] > 0 and record["steps"] == 100000
-    folder = str(tmp_path / "t1" / "e2c-seed0")
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            command = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        assert "t1/e2c-seed0" not in command and folder not in command, command
+    pid = int((tmp_path / "t1" / "e2c-seed0" / "worker.pid").read_text())
+    with pytest.raises(ProcessLookupError):               # the other worker: killed, reaped
+        os.kill(pid, 0)
 
 
-def test_the_main_job_reports_its_two_models_and_its_record(tmp_path, capsys, monkeypatch):
+def test_a_table1_on_a_folder_another_run_holds_is_refused_in_one_line(tmp_path, capsys):
+    with runs.locked(tmp_path / "t1"):
+        status, out, err = run(capsys, "table1", "--parts", "table1", "--seeds", "1", "--steps",
+                               "3", "--out", "t1", "--data-dir", "cache", "--data-n", "40")
+    assert (status, out) == (1, "")
+    assert err == (f"mse2c: error: {Path('t1')} is in use by another run (it holds "
+                   f"{Path('t1') / '.lock'}); wait for that run to end, or give this one "
+                   "another folder\n")
+    assert sorted(p.name for p in (tmp_path / "t1").iterdir()) == [".lock"]
+
+
+def test_the_main_job_reports_its_two_models_and_trains_what_it_is_asked(
+        tmp_path, capsys, monkeypatch):
     """E2C and ms-E2C(5), 3 steps each on tiny data (figures not drawn: see test_figures):
-    metrics.md holds their table and the note of run.json."""
+    metrics.md holds their table and the note of run.json. Run again, it trains nothing
+    and leaves run.json as it was; asked for 4 steps over the 3-step checkpoints, it trains
+    both again, and says so; on a fresh clone (records, no checkpoints) it trains."""
     drawn = []
     monkeypatch.setattr(runs, "_write_figures", lambda out, *rest: drawn.append(out))
     args = ["main", "--steps", "3", "--data-n", "40", "--data-dir", "cache", "--out", "m"]
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "") and drawn == [Path("m")]
-    rows = (("E2C", {}), ("ms-E2C(5)", {}))
-    table = runs._aggregate(rows, runs._folders(rows, [0], tmp_path / "m"))
+    table = runs._aggregate(runs.MAIN_ROWS, runs._folders(runs.MAIN_ROWS, [0], tmp_path / "m"))
     ckpt = mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz")
     assert (ckpt.cfg.K, ckpt.settings.batch) == (5, runs.MAIN_BATCH)
     record = json.loads((tmp_path / "m" / "run.json").read_text())
@@ -423,8 +516,22 @@ def test_the_main_job_reports_its_two_models_and_its_record(tmp_path, capsys, mo
     assert (tmp_path / "m" / "metrics.md").read_text() == (
         "# The main job: E2C and ms-E2C(5) on Planar\n\n" + runs._markdown_table(table) + "\n"
         + runs._protocol_note(record))
-    for name in ("e2c-seed0", "ms-e2c-5-seed0"):         # a fresh clone: records, no checkpoints
-        (tmp_path / "m" / name / "checkpoint.npz").unlink()
-    status, _, err = run(capsys, *args)
+    logs = {name: (tmp_path / "m" / name / "train.log").read_text()
+            for name in ("e2c-seed0", "ms-e2c-5-seed0")}
+    assert run(capsys, *args)[0] == 0                    # finished: nothing to do
+    assert json.loads((tmp_path / "m" / "run.json").read_text()) == record
+    assert {name: (tmp_path / "m" / name / "train.log").read_text() for name in logs} == logs
+    longer = [w if w != "3" else "4" for w in args]
+    status, out, err = run(capsys, *longer)
     assert (status, err) == (0, "")
-    assert mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz").state.step == 3  # trained
+    for name in logs:
+        folder = Path("m") / name
+        assert (f"{folder}: its checkpoint is of another training (steps 3, not 4): trained "
+                "again from the start") in out.splitlines()
+        assert mse2c.load(tmp_path / folder / "checkpoint.npz").state.step == 4
+        assert json.loads((tmp_path / folder / "metrics.json").read_text())["steps"] == 4
+    for name in logs:                                    # a fresh clone: records, no checkpoints
+        (tmp_path / "m" / name / "checkpoint.npz").unlink()
+    status, _, err = run(capsys, *longer)
+    assert (status, err) == (0, "")
+    assert mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz").state.step == 4  # trained

@@ -604,22 +604,34 @@ def test_whole_move_plan_takes_the_move_the_model_rates_best_and_never_a_blocked
     assert tuple(moved[0]) != (0.0, 0.0)                       # nowhere else
 
 
-def test_a_controller_that_remembers_blocked_moves_never_repeats_one():
+def test_a_controller_that_remembers_blocked_moves_never_repeats_one(monkeypatch):
     """Plain iLQR with the exact model from (14, 8) to (26, 8): the straight move right runs
     into the wall. Without the memory it is tried again and again; with it, never twice
-    from the same image. Both count what the world blocked."""
+    from the same image. Both count what the world blocked: the moves the world itself
+    reports blocked (planar.step's second output), recorded here as the episode runs."""
     params, cfg = control.exact_planar_model()
     start, goal = np.array([14, 8]), np.array([26, 8])
     settings = control.ControlSettings(steps=12, iterations=2)
+    world, moves = planar.step, []
+
+    def watched(pos, u):                               # every move the episode makes
+        new, blocked = world(pos, u)
+        moves.append((tuple(np.asarray(pos)), tuple(np.rint(u).astype(int)), bool(blocked)))
+        return new, blocked
+
+    monkeypatch.setattr(planar, "step", watched)
     forgetful = control.control_episode(params, cfg, start, goal, np.random.default_rng(0),
                                         settings)
-    assert forgetful["blocked"] >= 8 and forgetful["repeated"] == forgetful["blocked"] - 1
-    blocked_moves = sum(not np.array_equal(a, b) is False for a, b in
-                        zip(forgetful["path"][:-1], forgetful["path"][1:]))
-    assert blocked_moves >= forgetful["blocked"]               # it stood still each time
+    assert len(moves) == settings.steps
+    blocked = [(pos, move) for pos, move, was in moves if was]
+    assert forgetful["blocked"] == len(blocked) >= 8
+    assert forgetful["repeated"] == len(blocked) - len(set(blocked))
+    moves.clear()
     careful = control.control_episode(params, cfg, start, goal, np.random.default_rng(0),
                                       dataclasses.replace(settings, remember_blocked=True))
-    assert careful["blocked"] >= 1 and careful["repeated"] == 0
+    blocked = [(pos, move) for pos, move, was in moves if was]
+    assert careful["blocked"] == len(blocked) >= 1
+    assert len(set(blocked)) == len(blocked) and careful["repeated"] == 0
 
 
 def test_a_task_runs_the_same_alone_as_in_the_report():
@@ -634,8 +646,9 @@ def test_a_task_runs_the_same_alone_as_in_the_report():
                                     settings)
     np.testing.assert_array_equal(alone["path"], report["episodes"][2]["path"])
     np.testing.assert_array_equal(alone["plan"], report["episodes"][2]["plan"])
-    assert report["model"]["failed"] == [i for i, e in enumerate(report["episodes"])
-                                         if not e["ends_in_goal"]]
+    far = [i for i, e in enumerate(report["episodes"])          # measured from the paths
+           if np.hypot(*(e["path"][-1] - goals[i])) > settings.goal_radius]
+    assert report["model"]["failed"] == far
 
 
 def test_ilqr_gives_a_plan_whose_model_is_not_finite_no_gains_and_the_others_theirs():

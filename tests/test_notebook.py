@@ -163,6 +163,15 @@ def squashed(text):
     return " ".join(text.split())
 
 
+def numbers(text):
+    """The decimal numbers in text, whole: "17.62" holds 17.62, not 7.6."""
+    return re.findall(r"-?\d+\.\d+", text)
+
+
+def test_numbers_are_matched_whole():
+    assert "7.6" not in numbers("E2C 17.62 / 7.65") and "7.65" in numbers("E2C 17.62 / 7.65")
+
+
 def test_the_numbers_the_prose_quotes_are_those_its_cells_print():
     nb = committed()
     prose = squashed("\n".join(c.source for c in nb.cells if c.cell_type == "markdown"))
@@ -172,7 +181,7 @@ def test_the_numbers_the_prose_quotes_are_those_its_cells_print():
         for output in outputs:
             assert squashed(output) in printed, output
         for number in re.findall(r"-?\d+\.\d+", words):
-            assert any(number in output for output in outputs), (number, words)
+            assert any(number in numbers(output) for output in outputs), (number, words)
 
 
 def test_the_results_cell_shows_the_readme_table_as_committed():
@@ -183,8 +192,9 @@ def test_the_results_cell_shows_the_readme_table_as_committed():
     table = json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
     cell = next(c for c in committed().cells if c.cell_type == "code" and "PAPER = {" in c.source)
     first_table = outputs_text(cell).split("\n\n")[0].splitlines()
-    lines = {line.split("  ")[0]: line for line in first_table}
     for name in ("Non-linear E2C", "Global E2C", "E2C", "ms-E2C(3)", "ms-E2C(5)", "ms-E2C(7)"):
+        line, = [line for line in first_table if re.match(re.escape(name) + r"\s+\d", line)]
         row = table[name]
         readme = [f"{row[key]['mean']:.2f}" for key in ("state_loss", "next_state_loss")]
-        assert " / ".join(readme) in squashed(lines[name]), name
+        pairs = re.findall(r"(-?\d+\.\d+) / +(-?\d+\.\d+)", line)   # ..., README's, paper's
+        assert list(pairs[-2]) == readme and len(pairs) in (2, 3), name

@@ -1,14 +1,19 @@
 """The documents and the committed results: every command they give still parses, every
 link points to a file of the repository, and no tracked file tells the history of the work."""
 
+import io
 import json
 import re
 import shlex
 import subprocess
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
+import control
+import planar
+from lab import runs
 from lab.cli import _build_parser
 from lab.runs import METRIC_KEYS
 
@@ -126,3 +131,52 @@ def test_the_readmes_tables_give_the_committed_numbers():
         assert printed == [f"{row[key][part]:.2f}" for key in METRIC_KEYS[:2]
                            for part in ("mean", "std")] + [
             f"{row[key]['mean']:.3f}" for key in ("unfolded", "affine_r2")], name
+
+
+def committed_plan(rows, seeds, steps, out, train_options=None, tasks=control.TASKS):
+    """_plan of a documented command over the committed records (no checkpoints in a clone)."""
+    args = SimpleNamespace(data_n=planar.DATA_N, data_dir="data", train_args=[],
+                           train_options=train_options or {})
+    return runs._plan(rows, seeds, steps, ROOT / out, args, tasks, stream=io.StringIO())
+
+
+def test_table1_is_made_again_from_the_committed_records_without_training():
+    """`python mse2c.py table1 --seeds 3 --out results/table1` on a clone: every model's
+    record is whole and of the training the command asks for, so no worker runs; the table
+    made from the records is the committed table1.json, and seed 0's the committed
+    results/table1/seed0/table1.json."""
+    rows = runs.table1_rows()
+    plan = committed_plan(rows, [0, 1, 2], 9000, "results/table1")
+    assert (plan.runs, plan.trains) == ([], False)
+    table = json.loads(json.dumps(runs._aggregate(rows, plan.folders)))
+    assert table == json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
+    seed0 = committed_plan(rows, [0], 9000, "results/table1")
+    assert seed0.runs == []
+    assert json.loads(json.dumps(runs._aggregate(rows, seed0.folders))) == json.loads(
+        (ROOT / "results" / "table1" / "seed0" / "table1.json").read_text())
+
+
+def test_the_main_jobs_table_is_made_from_its_committed_records():
+    """results/main's records are of the main job's training (its rows, 7500 steps of 64,
+    seed 0), and its metrics.json is their table."""
+    plan = committed_plan(runs.MAIN_ROWS, [0], runs.MAIN_STEPS, "results/main",
+                          train_options={"batch": runs.MAIN_BATCH}, tasks=None)
+    assert (plan.runs, plan.trains) == ([], False)
+    table = json.loads(json.dumps(runs._aggregate(runs.MAIN_ROWS, plan.folders)))
+    assert table == json.loads((ROOT / "results" / "main" / "metrics.json").read_text())
+
+
+def test_each_committed_models_command_makes_its_record_again():
+    """The command.txt of every model of Table 1 and the main job is `train` with the very
+    training its metrics.json names, and names its own folder."""
+    folders = sorted(p.parent for p in ROOT.glob("results/*/*/metrics.json")
+                     if p.parts[-3] in ("table1", "main") and p.parent.name != "seed0")
+    assert len(folders) >= 46
+    parser = _build_parser().commands["train"]
+    for folder in folders:
+        words = shlex.split((folder / "command.txt").read_text())
+        args = parser.parse_args(words[3:])
+        metrics = json.loads((folder / "metrics.json").read_text())
+        assert runs.training_of(vars(args)).record() == metrics["training"], folder
+        assert Path(args.out) == folder.relative_to(ROOT), folder
+        assert args.analysis == (folder / "analysis.json").exists(), folder

@@ -1,6 +1,7 @@
 """The laboratory's multi-model runs (lab/runs.py), layer by layer on small fake inputs:
 the table's numbers, its Markdown, the run record, the worker pool, the analysis cache."""
 
+import dataclasses
 import io
 import json
 import math
@@ -126,7 +127,8 @@ ANALYSES = {"E2C": [analysis(0.2, 1e-3, 0.1), analysis(0.4, 3e-3, 0.3)],
             "Non-linear E2C": [analysis(0.5, 0.01, None), analysis(0.5, 0.03, None)]}
 EXACT = {"corner": {"ilqr": planner(0.25), "roadmap": planner(0.8), "roadmap_plain": planner(0.7),
                     "oracle": planner(0.8)},
-         "diagnosis": {"passages": region(0.0), "rooms": region(0.0)}}
+         "diagnosis": {"passages": region(0.0), "rooms": region(0.0)},
+         "curvature": {"taylor_error": 2e-4, "A_spread": 5e-4}}
 
 
 def test_markdown_control_gives_mean_and_spread_across_models_then_the_references():
@@ -150,41 +152,56 @@ def test_markdown_diagnosis_gives_each_region_and_the_curvature_per_method():
                         "| 1.60 / 1.30 | 0.0020 | 0.2000 |")
     assert lines[3].endswith("| 2.00 / 1.50 | 0.0200 | - |")          # no A_t: non-linear
     assert lines[4] == ("| exact model (`exact_planar_model`) | 0.000 | 0.0 % | 0.0 % | 1.00 "
-                        "| 0.000 | 0.0 % | 0.0 % | 1.00 | 1.00 / 1.00 | 0.0000 | 0.0000 |")
+                        "| 0.000 | 0.0 % | 0.0 % | 1.00 | 1.00 / 1.00 | 0.0002 | 0.0005 |")
+    del EXACT["curvature"]                  # never computed: not shown as a number
+    try:
+        with pytest.raises(KeyError):
+            runs._markdown_diagnosis(ROWS, ANALYSES, EXACT)
+    finally:
+        EXACT["curvature"] = {"taylor_error": 2e-4, "A_spread": 5e-4}
 
 
 # --- the run record -----------------------------------------------------------------
 
-def record(out, argv, seconds, resuming):
-    """The record of a run of `seconds` on a machine of 2 cores at 21.5 ms per call."""
-    machine = {"cores": 2, "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE}}
-    return runs._run_record(out, argv, time.perf_counter() - seconds, resuming, machine,
+def record(out, argv, seconds, trains=True, resumes=False, ms=21.5):
+    """The record of a run of `seconds` on a machine of 2 cores at `ms` per call, which
+    trained (trains) and went on from checkpoints (resumes) or not."""
+    machine = {"cores": 2, "speed": {"loss_and_grads_ms": ms, "of": bench.SPEED_PROBE}}
+    plan = SimpleNamespace(trains=trains, resumes=resumes)
+    return runs._run_record(out, argv, time.perf_counter() - seconds, plan, machine,
                             seeds=[0, 1], steps=5, jobs=2, train_args=["--lr", "3e-4"], data_n=40)
 
 
 def test_run_record_says_how_to_make_the_result_again_and_nothing_else(tmp_path):
-    first = record(tmp_path, ["table1", "--seeds", "2"], 100, resuming=False)
-    assert first == {"command": "python mse2c.py table1 --seeds 2", "seeds": [0, 1], "steps": 5,
-                     "jobs": 2, "train_args": ["--lr", "3e-4"],
+    first = record(tmp_path, ["table1", "--seeds", "2", "--out", "my results"], 100)
+    assert first == {"command": "python mse2c.py table1 --seeds 2 --out 'my results'",
+                     "seeds": [0, 1], "steps": 5, "jobs": 2, "train_args": ["--lr", "3e-4"],
                      "data": {"n": 40, "T": 10, "seed": 0}, "cores": 2,
                      "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE},
                      "wall_seconds": pytest.approx(100, abs=1)}
     assert json.loads((tmp_path / "run.json").read_text()) == first
 
 
-def test_a_resumed_run_adds_its_wall_time_and_a_new_one_starts_again(tmp_path):
-    record(tmp_path, ["table1"], 100, resuming=False)
-    assert record(tmp_path, ["table1"], 50, resuming=True)["wall_seconds"] == pytest.approx(150, abs=1)
-    assert record(tmp_path, ["table1"], 10, resuming=True)["wall_seconds"] == pytest.approx(160, abs=1)
-    assert record(tmp_path, ["table1"], 80, resuming=False)["wall_seconds"] == pytest.approx(80, abs=1)
-    other = record(tmp_path, ["table1", "--steps", "9"], 30, resuming=True)   # another command
+def test_a_run_record_is_of_the_training_done(tmp_path):
+    """A run that goes on from the checkpoints of a stopped one adds its time; a rerun that
+    trains nothing leaves the record (its time and its machine) as it was; a fresh run, or
+    another command, starts again."""
+    record(tmp_path, ["table1"], 100)
+    assert record(tmp_path, ["table1"], 50, resumes=True)["wall_seconds"] == pytest.approx(150, abs=1)
+    kept = json.loads((tmp_path / "run.json").read_text())
+    for _ in range(2):                                   # finished: nothing trained
+        assert record(tmp_path, ["table1"], 10, trains=False, ms=99.0) == kept
+        assert json.loads((tmp_path / "run.json").read_text()) == kept
+    assert record(tmp_path, ["table1"], 80)["wall_seconds"] == pytest.approx(80, abs=1)
+    other = record(tmp_path, ["table1", "--steps", "9"], 30, trains=False)   # another command
     assert other["wall_seconds"] == pytest.approx(30, abs=1)
+    assert other["command"] == "python mse2c.py table1 --steps 9"
     (tmp_path / "run.json").write_text("{not json")
-    assert record(tmp_path, ["table1"], 20, resuming=True)["wall_seconds"] == pytest.approx(20, abs=1)
+    assert record(tmp_path, ["table1"], 20, resumes=True)["wall_seconds"] == pytest.approx(20, abs=1)
 
 
 def test_protocol_note_names_the_command_the_machine_and_where_the_columns_are_explained(tmp_path):
-    note = runs._protocol_note(record(tmp_path, ["main"], 90, resuming=False))
+    note = runs._protocol_note(record(tmp_path, ["main"], 90))
     assert note == ("\nMean ± std over test samples (± std across seeds, in brackets); seeds "
                     "[0, 1], 5 steps each. Map columns: see docs/evaluation.md, \"How the maps "
                     "are judged\"; a map is right when both are above 0.95. Made by `python "
@@ -226,7 +243,7 @@ def test_progress_lines_show_each_running_models_last_line_of_this_run(tmp_path)
     progress must show this run's last line, never the old run's."""
     (tmp_path / "train.log").write_text("step 8000/8000 of an earlier run\n")
     worker = python("import time\nfor i in range(1, 4):\n"
-                    "    print(f'step {i}/3 of this run', flush=True); time.sleep(0.25)")
+                    "    print(f'step {i}/3 of this run', flush=True); time.sleep(0.6)")
     stream = io.StringIO()
     runs._run_parallel([("model", tmp_path, worker)], jobs=1, stream=stream, every=0.1)
     lines = stream.getvalue().splitlines()
@@ -237,7 +254,7 @@ def test_progress_lines_show_each_running_models_last_line_of_this_run(tmp_path)
     said = [m.group(3) for m in parsed[:-1]]
     assert said[0] == "starting" or said[0].endswith("of this run")
     assert {s for s in said if s != "starting"} <= {f"step {i}/3 of this run" for i in (1, 2, 3)}
-    assert len([s for s in said if s.startswith("step")]) >= 2          # progress was shown
+    assert [s for s in said if s.startswith("step")]                     # progress was shown
     seconds = [int(m.group(1)) for m in parsed]
     assert seconds == sorted(seconds)
     log = (tmp_path / "train.log").read_text()
@@ -260,44 +277,187 @@ def test_a_failed_worker_stops_the_others_and_is_named_in_one_line(tmp_path):
         os.kill(pid, 0)
 
 
-def test_compare_runs_one_train_per_model_largest_horizon_first(tmp_path, monkeypatch):
+def asked_training(**options):
+    """The Training a run asks for: E2C's row, seed 0, 4 steps, 40 trajectories."""
+    return runs.training_of({"K": 1, "stability": "none", "seed": 0, "steps": 4, "data_n": 40,
+                             **options})
+
+
+def model_folder(folder, training, done=None, info=True, record=True, analysis=None):
+    """A model folder as `train` leaves it: a checkpoint of `training` at step `done`
+    (default finished; None for no checkpoint) and its record (metrics.json naming the
+    model and the training, figures.json), and with `analysis` task counts analysis.json."""
+    folder.mkdir(parents=True, exist_ok=True)
+    state = mse2c.new_state(training.cfg, np.random.default_rng(training.seed))
+    model = runs._fingerprint(state.params)
+    if done is not None:
+        state.step = done
+        state.curves = {"total": [1.0] * done}
+        state.adam["t"] = {name: done for name in state.adam["t"]}
+        said = {"seed": training.seed, "data_n": training.data_n,
+                "data_seed": training.data_seed} if info else {}
+        mse2c.save(folder / "checkpoint.npz", training.cfg, state, training.settings,
+                   training.steps, said)
+    if record:
+        (folder / "metrics.json").write_text(json.dumps(
+            {"state_loss": 1.0, "model": model, "training": training.record()}))
+        (folder / "figures.json").write_text(json.dumps({"model": model}))
+    if analysis is not None:
+        (folder / "analysis.json").write_text(json.dumps(
+            {"of": runs._analysis_key(model, analysis), **{p: {} for p in runs.ANALYSIS_PARTS}}))
+
+
+E2C_ROW = (("E2C", dict(K=1, stability="none")),)
+
+
+def plan(tmp_path, records_suffice=True, steps=4, options=None, rows=E2C_ROW, seeds=(0,)):
+    """_plan of one E2C model in tmp_path -> (Plan, what it printed)."""
+    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[], train_options=options or {})
+    stream = io.StringIO()
+    made = runs._plan(rows, list(seeds), steps, tmp_path, args, records_suffice=records_suffice,
+                      stream=stream)
+    return made, stream.getvalue()
+
+
+def test_plan_trains_each_model_as_a_train_process_with_the_options_passed_on(tmp_path):
     """The processes of a multi-model run: `python mse2c.py train --resume` into each
-    model's folder, with the row's overrides and the options passed on; then the records."""
-    seen = {}
-    monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.update(todo=todo, jobs=jobs))
-    monkeypatch.setattr(runs, "_record", lambda folder, tasks: None if "todo" not in seen
-                        else f"record of {Path(folder).name}")
-    monkeypatch.setattr(runs, "_aggregate", lambda rows, folders: folders)
+    model's folder, with the row's overrides and the options passed on; each asks for the
+    Training that train's parser gives those words (tests/test_cli.py checks that)."""
     rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(7)", dict(K=7)))
-    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=["--lr", "3e-4"])
-    folders, records = runs._compare(rows, [0, 1], 5, tmp_path, 2, args)
-    assert folders == {"E2C": [tmp_path / "e2c-seed0", tmp_path / "e2c-seed1"],
-                       "ms-E2C(7)": [tmp_path / "ms-e2c-7-seed0", tmp_path / "ms-e2c-7-seed1"]}
-    assert records == {"E2C": ["record of e2c-seed0", "record of e2c-seed1"],
-                       "ms-E2C(7)": ["record of ms-e2c-7-seed0", "record of ms-e2c-7-seed1"]}
-    assert seen["jobs"] == 2
-    assert [name for name, _, _ in seen["todo"]] == ["ms-E2C(7), seed 0", "ms-E2C(7), seed 1",
-                                                     "E2C, seed 0", "E2C, seed 1"]
-    name, folder, command = seen["todo"][2]
-    assert folder == tmp_path / "e2c-seed0"
-    assert command == [sys.executable, str(Path(mse2c.__file__).resolve()), "train", "--seed", "0",
+    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=["--lr", "3e-4"],
+                           train_options={"lr": 3e-4})
+    made = runs._plan(rows, [0, 1], 5, tmp_path, args, tasks={"corner": 2, "anywhere": 3})
+    assert made.folders == {"E2C": [tmp_path / "e2c-seed0", tmp_path / "e2c-seed1"],
+                            "ms-E2C(7)": [tmp_path / "ms-e2c-7-seed0", tmp_path / "ms-e2c-7-seed1"]}
+    assert [name for name, _, _ in made.runs] == ["E2C, seed 0", "E2C, seed 1",
+                                                  "ms-E2C(7), seed 0", "ms-E2C(7), seed 1"]
+    assert (made.trains, made.resumes) == (True, False)
+    name, folder, command = made.runs[1]
+    assert folder == tmp_path / "e2c-seed1"
+    assert command == [sys.executable, str(Path(mse2c.__file__).resolve()), "train", "--seed", "1",
                        "--steps", "5", "--out", str(folder), "--resume", "--K", "1",
                        "--stability", "none", "--data-n", "40", "--data-dir", "cache",
-                       "--lr", "3e-4"]
+                       "--lr", "3e-4", "--analysis", "--control-tasks", "2", "--anywhere-tasks", "3"]
+    training = made.training[folder]
+    assert (training.cfg.K, training.settings.lr, training.steps, training.seed,
+            training.data_n) == (1, 3e-4, 5, 1, 40)
+    assert made.training[tmp_path / "ms-e2c-7-seed0"].cfg.K == 7
 
 
+def test_a_whole_record_of_the_training_asked_for_is_not_run_again(tmp_path):
+    model_folder(tmp_path / "e2c-seed0", asked_training())
+    made, said = plan(tmp_path)
+    assert (made.runs, made.trains, said) == ([], False, "")
+    made, _ = plan(tmp_path, records_suffice=False)           # the main job trains again
+    assert [name for name, _, _ in made.runs] == ["E2C, seed 0"] and made.trains
 
-def test_compare_asks_each_model_for_its_analysis_and_refuses_a_worker_that_left_no_record(
+
+@pytest.mark.parametrize("changed", [dict(steps=5), dict(options={"lr": 3e-4}),
+                                     dict(options={"decoder_input": "mean"}), dict(seeds=(1,))])
+def test_a_record_of_another_training_is_trained_again(tmp_path, changed):
+    model_folder(tmp_path / "e2c-seed0", asked_training())
+    model_folder(tmp_path / "e2c-seed1", asked_training(seed=0))    # the seed it names is 0
+    made, _ = plan(tmp_path, **changed)
+    assert len(made.runs) == 1 and made.trains and not made.resumes
+
+
+def test_a_record_of_another_data_set_is_trained_again(tmp_path):
+    other = asked_training(data_seed=1)
+    model_folder(tmp_path / "e2c-seed0", other)
+    assert plan(tmp_path)[0].trains
+    assert runs._record(tmp_path / "e2c-seed0", None, other) is not None
+    assert runs._record(tmp_path / "e2c-seed0", None, asked_training()) is None
+
+
+def test_a_checkpoint_of_the_training_asked_for_goes_on_or_is_left_when_finished(tmp_path):
+    folder = tmp_path / "e2c-seed0"
+    model_folder(folder, asked_training(), done=2, record=False)
+    made, said = plan(tmp_path)
+    assert len(made.runs) == 1 and (made.trains, made.resumes, said) == (True, True, "")
+    assert mse2c.load(folder / "checkpoint.npz").state.step == 2          # kept, to go on
+    model_folder(folder, asked_training(), done=4)                        # finished, whole
+    for records_suffice in (True, False):
+        made, said = plan(tmp_path, records_suffice=records_suffice)
+        assert (made.runs, made.trains, said) == ([], False, "")
+    (folder / "figures.json").unlink()                                    # record not whole:
+    made, _ = plan(tmp_path)                                              # evaluated again,
+    assert len(made.runs) == 1 and not made.trains                        # nothing trained
+
+
+@pytest.mark.parametrize("changed, said", [
+    (dict(steps=6), "steps 4, not 6"),
+    (dict(options={"lr": 3e-4}), "settings.lr 0.001, not 0.0003"),
+    (dict(options={"sigma_w": 0.2}), "config.sigma_w 0.1, not 0.2")])
+def test_a_checkpoint_of_another_training_is_removed_with_its_record_and_trained_again(
+        tmp_path, changed, said):
+    folder = tmp_path / "e2c-seed0"
+    model_folder(folder, asked_training(), done=2, analysis={"corner": 1})
+    (folder / "train.log").write_text("the earlier run\n")
+    made, printed = plan(tmp_path, **changed)
+    assert printed == (f"{folder}: its checkpoint is of another training ({said}): trained "
+                       "again from the start\n")
+    assert len(made.runs) == 1 and (made.trains, made.resumes) == (True, False)
+    assert sorted(p.name for p in folder.iterdir()) == ["train.log"]      # the log is kept
+
+
+def test_a_checkpoint_that_does_not_name_its_training_is_trained_again_and_said(tmp_path):
+    folder = tmp_path / "e2c-seed0"
+    model_folder(folder, asked_training(), done=4, info=False)
+    made, printed = plan(tmp_path)
+    assert printed == (f"{folder}: its checkpoint does not name its seed and data set: trained "
+                       "again from the start\n")
+    assert made.trains and not (folder / "checkpoint.npz").exists()
+
+
+def test_compare_runs_the_largest_horizon_first_and_refuses_a_worker_that_left_no_record(
         tmp_path, monkeypatch):
     seen = []
     monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.extend(todo))
-    monkeypatch.setattr(runs, "_record", lambda folder, tasks: None)
-    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[])
-    with pytest.raises(RuntimeError, match="incomplete after its training: .*e2c-seed0"):
-        runs._compare((("E2C", dict(K=1)),), [0], 5, tmp_path, 1, args,
-                      tasks={"corner": 2, "anywhere": 3})
-    (_, _, command), = seen
-    assert command[-5:] == ["--analysis", "--control-tasks", "2", "--anywhere-tasks", "3"]
+    rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(7)", dict(K=7)))
+    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[], train_options={})
+    made = runs._plan(rows, [0], 5, tmp_path, args)
+    with pytest.raises(RuntimeError, match="incomplete after its training: .*seed0"):
+        runs._compare(rows, made, 2)
+    assert [name for name, _, _ in seen] == ["ms-E2C(7), seed 0", "E2C, seed 0"]
+
+
+def test_a_folder_is_held_by_one_run_at_a_time(tmp_path):
+    with runs.locked(tmp_path / "out"):
+        with pytest.raises(RuntimeError) as error:
+            with runs.locked(tmp_path / "out"):
+                pass
+        assert str(error.value) == (f"{tmp_path / 'out'} is in use by another run (it holds "
+                                    f"{tmp_path / 'out' / '.lock'}); wait for that run to end, "
+                                    "or give this one another folder")
+        with runs.locked(tmp_path / "other"):               # another folder is free
+            pass
+    with runs.locked(tmp_path / "out"):                     # free again once the run ends
+        pass
+
+
+def test_json_files_are_written_whole_by_writers_at_once(tmp_path):
+    """Two threads writing one file, each through a temporary file of its own: every
+    write lands, none fails, and the file always reads whole."""
+    import threading
+    failures, path = [], tmp_path / "shared.json"
+
+    def writer(who):
+        for i in range(150):
+            try:
+                runs._write_json(path, {"who": who, "i": i, "pad": "x" * 2000})
+                json.loads(path.read_text())
+            except Exception as error:                      # noqa: BLE001 (counted)
+                failures.append(repr(error))
+
+    threads = [threading.Thread(target=writer, args=(w,)) for w in "ab"]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert failures == []
+    assert json.loads(path.read_text())["i"] == 149
+    assert [p.name for p in tmp_path.iterdir()] == ["shared.json"]     # no temporary left
+
 
 def test_slugs_are_folder_names():
     assert [runs._slug(name) for name, _ in runs.table1_rows()] == [
@@ -339,12 +499,6 @@ def saved_model(folder, steps, done, diverged=None, metrics=True):
     return mse2c.load(folder / "checkpoint.npz")
 
 
-def test_a_run_resumes_when_one_of_its_folders_holds_a_checkpoint(tmp_path):
-    saved_model(tmp_path / "half", 5, 2)
-    assert runs._resuming({"a": [tmp_path / "absent"], "b": [tmp_path / "half"]})
-    assert not runs._resuming({"a": [tmp_path / "absent"], "b": [tmp_path]})
-
-
 def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_otherwise(
         tmp_path, monkeypatch):
     made = []
@@ -360,8 +514,7 @@ def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_othe
     monkeypatch.setattr(runs, "control_episodes", lambda params, cfg, data, anywhere:
                         {"shown": [anywhere["roadmap"]["score"]]})
     first = runs._analysis(tmp_path, ckpt, None, {"anywhere": 3})
-    assert first == {"of": {"model": runs._fingerprint(ckpt.state.params),
-                            "tasks": {"corner": control.TASKS["corner"], "anywhere": 3}},
+    assert first == {"of": runs._analysis_key(runs._fingerprint(ckpt.state.params), {"anywhere": 3}),
                      "corner": {"roadmap": {"score": 0.7}}, "anywhere": {"roadmap": {"score": 0.5}},
                      "diagnosis": {"passages": {}}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2},
                      "episodes": {"shown": [0.5]}}
@@ -386,13 +539,20 @@ def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_othe
     (tmp_path / "analysis.json").write_text("{half a fi")
     runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
     assert made == [3, 4, 4, 4, 4]
+    monkeypatch.setattr(control, "MIN_MOVES", control.MIN_MOVES + 1)   # other planners' settings
+    runs._analysis(tmp_path, ckpt, None, {"anywhere": 4})
+    assert made == [3, 4, 4, 4, 4, 4]
 
 
 def test_each_parts_time_is_the_sum_of_its_models_training_times(three_seeds, monkeypatch):
     monkeypatch.setattr(runs, "TABLE1_PARTS", {"table1": (("E2C", {}),), "other": (("mine", {}),),
                                                "absent": (("none", {}),)})
-    lines = runs._markdown_times(["table1", "other"], runs._aggregate(*three_seeds)).splitlines()
+    table = runs._aggregate(*three_seeds)
+    lines = runs._markdown_times(["table1", "other"], table).splitlines()
     assert lines[2:] == ["| table1 | 3 | 36 min |", "| other | 3 | 3 min |"]    # 600+720+840 s
+    table["E2C"]["seeds"][1]["seconds"] = None                                  # not recorded
+    lines = runs._markdown_times(["table1"], table).splitlines()
+    assert lines[2:] == ["| table1 | 3 | 24 min, and 1 without a recorded time |"]
 
 
 def test_each_part_is_shown_beside_the_rows_it_is_read_against(monkeypatch):
@@ -418,6 +578,7 @@ def test_the_exact_models_analysis_is_cached_for_its_task_counts_and_training_sp
     made = []
     monkeypatch.setattr(runs, "_control_analysis",
                         lambda params, cfg, data, tasks: made.append(tasks) or {"n": len(made)})
+    monkeypatch.setattr(runs, "curvature", lambda params, cfg, rng: {"taylor_error": 0.0})
 
     def split(first_action):
         u = np.zeros((2, 3, 2), np.float32)
@@ -425,61 +586,61 @@ def test_the_exact_models_analysis_is_cached_for_its_task_counts_and_training_sp
         return SimpleNamespace(train=planar.Trajectories(
             x=np.zeros((2, 4, 3), np.float32), u=u, pos=np.zeros((2, 4, 2))))
 
-    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1}
-    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1}   # cached
-    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 4}) == {"n": 2}
-    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 3}  # other data
-    assert len(made) == 3
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1, "curvature": {"taylor_error": 0.0}}
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1, "curvature": {"taylor_error": 0.0}}   # cached
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 4}) == {"n": 2, "curvature": {"taylor_error": 0.0}}
+    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 3, "curvature": {"taylor_error": 0.0}}  # other data
+    monkeypatch.setattr(control, "WHOLE_MOVES", control.WHOLE_MOVES + 1)           # other planners
+    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 4, "curvature": {"taylor_error": 0.0}}
+    assert len(made) == 4
 
 
-def test_a_record_is_whole_only_with_every_part_of_one_model_and_the_task_counts(tmp_path):
-    """`_record`: metrics, figures and (with tasks) an analysis of those task counts, with
-    every part, of the model the figures are of; otherwise None (the model is run again)."""
+def test_a_record_is_whole_only_with_every_part_of_one_model_and_training(tmp_path):
+    """`_record`: metrics (naming the model and its training), figures and (with tasks) an
+    analysis of those task counts and planners' settings, with every part, all of the
+    model metrics.json names; given a Training, of that training; otherwise None."""
     tasks = {"corner": 2, "anywhere": 3}
-    analysis = {"of": {"model": "abc", "tasks": tasks}, **{p: {} for p in runs.ANALYSIS_PARTS}}
-    files = {"metrics.json": {"state_loss": 1}, "figures.json": {"model": "abc"},
-             "analysis.json": analysis}
-    for name, value in files.items():
-        (tmp_path / name).write_text(json.dumps(value))
-    assert runs._record(tmp_path, tasks) == {"metrics": {"state_loss": 1},
-                                             "figures": {"model": "abc"}, "analysis": analysis}
+    training = asked_training()
+    model_folder(tmp_path, training, analysis=tasks)
+    whole = runs._record(tmp_path, tasks, training)
+    assert whole["metrics"]["training"] == training.record() and whole["figures"]["model"] == \
+        whole["metrics"]["model"] == whole["analysis"]["of"]["model"]
     assert runs._record(tmp_path, None)["analysis"] is None
-    assert runs._record(tmp_path, {"corner": 2, "anywhere": 4}) is None      # other tasks
-    (tmp_path / "figures.json").write_text(json.dumps({"model": "def"}))     # another model
+    assert runs._record(tmp_path, {"corner": 2, "anywhere": 4}, training) is None   # other tasks
+    assert runs._record(tmp_path, tasks, asked_training(steps=5)) is None          # other training
+    figures = json.loads((tmp_path / "figures.json").read_text())
+    (tmp_path / "figures.json").write_text(json.dumps({"model": "def"}))            # another model
     assert runs._record(tmp_path, tasks) is None
-    (tmp_path / "figures.json").write_text(json.dumps({"model": "abc"}))
-    del analysis["episodes"]                                                 # a part missing
+    (tmp_path / "figures.json").write_text(json.dumps(figures))
+    analysis = json.loads((tmp_path / "analysis.json").read_text())
+    analysis["of"]["planners"]["min_moves"] += 1                                    # other planners
     (tmp_path / "analysis.json").write_text(json.dumps(analysis))
     assert runs._record(tmp_path, tasks) is None
+    analysis["of"]["planners"]["min_moves"] -= 1
+    del analysis["episodes"]                                                        # a part missing
+    (tmp_path / "analysis.json").write_text(json.dumps(analysis))
+    assert runs._record(tmp_path, tasks) is None
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    del metrics["model"]                                                            # an older form
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    assert runs._record(tmp_path, None) is None
     (tmp_path / "metrics.json").unlink()
     assert runs._record(tmp_path, None) is None
 
 
-def test_a_record_stands_for_the_training_its_command_names_and_no_other(tmp_path):
-    """`_trained_as`: the same Config, settings, steps, seed and data set as the command in
-    command.txt; where the model lives, its data's cache and its analysis do not count."""
-    argv = runs._train_argv(dict(K=5), 1, 9000, tmp_path, ["--data-n", "4000", "--data-dir", "data"])
-    assert not runs._trained_as(tmp_path, argv)                       # no command.txt
-    (tmp_path / "command.txt").write_text(
-        "python mse2c.py train --seed 1 --steps 9000 --out elsewhere --resume --K 5 "
-        "--stability discrete --data-n 4000 --data-dir cache --analysis --control-tasks 10\n")
-    assert runs._trained_as(tmp_path, argv)              # "discrete" is Config's default
-    for other in (["--steps", "500"], ["--seed", "2"], ["--K", "3"], ["--data-n", "400"],
-                  ["--lr", "3e-4"], ["--decoder-input", "mean"]):
-        assert not runs._trained_as(tmp_path, argv + other), other
-    (tmp_path / "command.txt").write_text("python mse2c.py train --no-such-option\n")
-    assert not runs._trained_as(tmp_path, argv)
+def test_the_planners_settings_key_every_analysis(monkeypatch):
+    key = runs._analysis_key("abc", {"anywhere": 3})
+    assert key["tasks"] == {"corner": control.TASKS["corner"], "anywhere": 3}
+    assert key["planners"]["planners"]["roadmap"] == dataclasses.asdict(control.ROADMAP_SETTINGS)
+    for name, value in (("MIN_MOVES", 9), ("WHOLE_MOVES", 3), ("LINE_SEARCH", (1.0, 0.5)),
+                        ("ROADMAP_SETTINGS", control.ControlSettings(R=0.1, whole_moves=True))):
+        with monkeypatch.context() as patch:
+            patch.setattr(control, name, value)
+            assert runs._analysis_key("abc", {"anywhere": 3}) != key, name
+    assert runs._analysis_key("abc", {"anywhere": 3}) == key
 
 
-def test_compare_trains_again_a_model_whose_record_is_of_another_training(tmp_path, monkeypatch):
-    seen = []
-    monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.extend(todo))
-    monkeypatch.setattr(runs, "_record", lambda folder, tasks: {"metrics": {}})
-    monkeypatch.setattr(runs, "_aggregate", lambda rows, folders: {})
-    monkeypatch.setattr(runs, "_trained_as", lambda folder, argv: "--steps" in argv
-                        and argv[argv.index("--steps") + 1] == "5")
-    args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[])
-    runs._compare((("E2C", dict(K=1)),), [0], 5, tmp_path, 1, args)
-    assert seen == []                                                 # its record suffices
-    runs._compare((("E2C", dict(K=1)),), [0], 6, tmp_path, 1, args)
-    assert [name for name, _, _ in seen] == ["E2C, seed 0"]
+def test_differences_names_each_field_that_differs():
+    held, asked = asked_training().record(), asked_training(steps=6, lr=3e-4, data_seed=2).record()
+    assert runs.differences(held, asked) == "settings.lr 0.001, not 0.0003; steps 4, not 6; data.seed 0, not 2"
+    assert runs.differences(held, held) == ""

@@ -9,7 +9,7 @@ autodiff. Read it top to bottom with the paper open:
     2. Primitives                  linear, ReLU, 2-D convolution, 2-D transposed convolution
     3. Losses                      Bernoulli NLL, Gaussian KLs, Gershgorin stability
     4. The model                   parameters, networks, the K-step rollout, loss_and_grads
-    5. Gradient check              centred differences in float64
+    5. Gradient check              centred differences in float64, term by term
     6. Optimiser                   Adam
     7. Training                    the loop, divergence, checkpoints
     8. Evaluation                  the paper's metrics, j-step losses, the latent map
@@ -56,6 +56,7 @@ import math
 import os
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
@@ -926,8 +927,9 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
 
 def check_gradients(f, params, grads, h=1e-5, keys=None):
     """Compare analytic gradients with centred differences, entry by entry, in float64.
-    f: params -> float, the loss; params: float64 arrays, perturbed in place and restored;
-    grads: the analytic gradients, same keys and shapes; h > 0, the step; keys: default all.
+    f: params -> the loss, a float or (total, terms) as `loss` gives it; params: float64
+    arrays (a model of Config(dtype="float64")), perturbed in place and restored; grads:
+    the analytic gradients, same keys and shapes; h > 0, the step; keys: default all.
     -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
     Each entry's error is scaled by its tensor's largest gradient, not by itself: an entry
     near zero has a relative error of order round-off / h whatever the code."""
@@ -936,24 +938,41 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     if isinstance(keys, str) or not set(keys) <= set(params) & set(grads):
         raise ValueError(f"keys: expected a list of names present in params and grads, "
                          f"got {keys!r}")
+    def value():                                 # f may give (total, terms), as loss does
+        out = f(params)
+        return out[0] if isinstance(out, tuple) else out
+
     errors = {}
     for key in keys:
         p, analytic = params[key], np.asarray(grads[key], dtype=np.float64)
         if p.dtype != np.float64 or analytic.shape != p.shape:
             raise ValueError(f"params[{key!r}], grads[{key!r}]: expected float64 parameters "
-                             f"and a gradient of the same shape, got {p.dtype} {p.shape} and "
-                             f"{analytic.shape}")
+                             f"(Config(dtype='float64')) and a gradient of the same shape, got "
+                             f"{p.dtype} {p.shape} and {analytic.shape}")
         numeric = np.empty(p.shape)
         for index in np.ndindex(p.shape):
             old = p[index]
             p[index] = old + h
-            up = f(params)
+            up = value()
             p[index] = old - h
-            down = f(params)
+            down = value()
             p[index] = old
             numeric[index] = (up - down) / (2 * h)
         scale = max(np.max(np.abs(analytic)), np.max(np.abs(numeric)))
         errors[key] = 0.0 if scale == 0 else float(np.max(np.abs(analytic - numeric)) / scale)
+    return errors
+
+
+def check_gradients_by_term(params, cfg, x, u, noise, h=1e-5, keys=None):
+    """`check_gradients` of each loss term alone (weights: that term 1, the others 0), so
+    that a wrong gradient of a small term is not hidden by a large one. Arguments as
+    `loss_and_grads`, then h and keys as `check_gradients`. -> {term: {key: error}}."""
+    errors = {}
+    for term in LOSS_TERMS:
+        alone = {name: float(name == term) for name in LOSS_TERMS}
+        grads = loss_and_grads(params, cfg, x, u, noise, alone)[1]
+        errors[term] = check_gradients(lambda p: loss(p, cfg, x, u, noise, alone), params,
+                                       grads, h, keys)
     return errors
 
 
@@ -1141,7 +1160,11 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     x, u = _check_train_data(state.params, cfg, data)
     params, adam, run_rng, weight = state.params, state.adam, state.rng, _weights(cfg, None)
     first_step, started = state.step, time.perf_counter()
-    last_line, since_line = started, []
+    last_line, since_line, evaluating = started, [], 0.0
+    if verbose and state.step < steps <= settings.freeze_transition:
+        print(f"the transition holds its start for all {steps} steps (the first "
+              f"{settings.freeze_transition} are frozen, TrainSettings.freeze_transition): "
+              "this run does not train it", flush=True)
     earlier = 0.0 if info is None else info.get("seconds", 0.0)
 
     def save_checkpoint():
@@ -1182,9 +1205,11 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
             state.curves.setdefault(name, []).append(value)
         if eval_data is not None and settings.eval_every and (
                 step % settings.eval_every == 0 or step == steps):
+            began = time.perf_counter()              # not counted in the examples per second
             record = {"step": step, **_quick_eval(params, cfg, eval_data)}
             for name, value in record.items():
                 state.evals.setdefault(name, []).append(value)
+            evaluating += time.perf_counter() - began
         if callback is not None:
             callback(state, terms)
         since_line.append(terms)
@@ -1192,8 +1217,8 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
         if verbose and (now - last_line > 5.0 or step == steps):
             rate = (step - first_step) / (now - started)
             print(_progress_line(step, steps, since_line, len(since_line) * settings.batch
-                                 / (now - last_line), (steps - step) / rate), flush=True)
-            last_line, since_line = now, []
+                                 / (now - last_line - evaluating), (steps - step) / rate), flush=True)
+            last_line, since_line, evaluating = now, [], 0.0
         if checkpoint is not None and (step % checkpoint_every == 0 or step == steps):
             save_checkpoint()
     if checkpoint is not None and state.diverged is not None:
@@ -1268,6 +1293,8 @@ def load(path):
     A missing, truncated, tampered or foreign file raises CheckpointError naming it."""
     path = Path(path)
     try:
+        if path.exists() and not zipfile.is_zipfile(path):   # NumPy would suggest pickles
+            raise ValueError("it is not a .npz archive")
         with np.load(path, allow_pickle=False) as f:
             arrays = {name: f[name] for name in f.files}
         meta = json.loads(str(arrays.pop("meta")))
@@ -1394,6 +1421,9 @@ def evaluate(params, cfg, data, horizon=10):
     -> {"state_loss": {"mean", "std"}, "next_state_loss": {...}, "state_loss_public": {...},
     "next_state_loss_public": {...}, "jstep_held": {"mean": [J], "std": [J]},
     "jstep_reevaluated": {...}}, mean and std over test samples."""
+    if hasattr(data, "train"):
+        raise ValueError("data: expected one split, such as data.test, got a whole data set "
+                         f"({type(data).__name__}): give the split to score")
     x, u = _windows(data)
     N, T, D, Z = x.shape[0], x.shape[1] - 1, cfg.x_dim, cfg.z_dim
     mu, logvar = (m.reshape(N, T + 1, Z) for m in encode(params, cfg, x.reshape(-1, D)))
@@ -1504,12 +1534,13 @@ def _as_positive_int(name, value, or_else=""):
 
 
 def _as_float(name, value, zero_ok=False):
-    """A positive (or, with zero_ok, non-negative) finite float as a Python float: a NumPy
-    float64 scalar would promote float32 arrays, a Python float does not."""
-    if not (isinstance(value, (float, np.floating)) and math.isfinite(value)
-            and (value >= 0.0 if zero_ok else value > 0.0)):
+    """A positive (or, with zero_ok, non-negative) finite number as a Python float: a NumPy
+    float64 scalar would promote float32 arrays, a Python float does not. An int is one."""
+    if isinstance(value, bool) or not (isinstance(value, (int, float, np.integer, np.floating))
+                                       and math.isfinite(value)
+                                       and (value >= 0 if zero_ok else value > 0)):
         raise ValueError(f"{name}: expected a {'non-negative' if zero_ok else 'positive'} "
-                         f"finite float, got {value!r}")
+                         f"finite number, got {value!r}")
     return float(value)
 
 
@@ -1568,7 +1599,7 @@ def _check_inputs(params, cfg, x, u, noise):
         if not isinstance(p, np.ndarray) or p.shape != shape or p.dtype != dtype:
             got = (p.shape, p.dtype) if isinstance(p, np.ndarray) else type(p).__name__
             raise ValueError(f"params[{name!r}]: expected an array of shape {shape} and dtype "
-                             f"{dtype}, got {got}")
+                             f"{dtype} (cfg.dtype), got {got}")
         if not np.all(np.isfinite(p)):
             raise ValueError(f"params[{name!r}]: expected finite values, got "
                              f"{np.sum(~np.isfinite(p))} non-finite entries")

@@ -456,7 +456,11 @@ def _write_cache(path, key, u, pos):
         raise
 
 
-def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir="data", test_fraction=0.25, dtype=np.float32):
+DATA_DIR = Path(__file__).resolve().parent / "data"   # the cache, beside this file
+
+
+def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir=None, test_fraction=0.25,
+                 dtype=np.float32):
     """The Planar data set for (n, K, seed), sampled once and then read from a cache.
 
     The n trajectories are ``sample_trajectories(n, K, np.random.default_rng(seed),
@@ -465,7 +469,8 @@ def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir="data", test_frac
 
     The cache is the file
     ``<cache_dir>/planar_n{n}_K{K}_seed{seed}_test{test_fraction}_{dtype}_v{CACHE_VERSION}.npz``;
-    `cache_dir` defaults to ``data`` in the current directory. It stores `u`,
+    `cache_dir` defaults to ``data`` beside this file (DATA_DIR, None), wherever the
+    caller runs, so a notebook in another folder reads the same cache. It stores `u`,
     `pos` and a key naming everything the content depends on (format version, n, K,
     seed, test_fraction, dtype, the world's constants). On load the stored key is
     compared with the expected one and the arrays are checked against it; on any
@@ -482,8 +487,8 @@ def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir="data", test_frac
         Actions per trajectory.
     seed : int >= 0
         Seed of the generator that samples the data.
-    cache_dir : str or os.PathLike
-        Directory of the cache files (created if missing).
+    cache_dir : str, os.PathLike or None
+        Directory of the cache files (created if missing); None: DATA_DIR.
     test_fraction : float in (0, 1)
         Share of the trajectories in the test split; both splits must be non-empty.
     dtype : floating dtype
@@ -506,7 +511,7 @@ def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir="data", test_frac
         raise ValueError(f"test_fraction must be in (0, 1) and leave both splits non-empty "
                          f"for n={n}; got {test_fraction!r}")
     key = _cache_key(n, K, seed, test_fraction, dtype)
-    path = Path(cache_dir) / (f"planar_n{n}_K{K}_seed{seed}_test{float(test_fraction)!r}_"
+    path = Path(DATA_DIR if cache_dir is None else cache_dir) / (f"planar_n{n}_K{K}_seed{seed}_test{float(test_fraction)!r}_"
                               f"{dtype.name}_v{CACHE_VERSION}.npz")
     cached = _read_cache(path, key, n, K, dtype)
     if cached is None:

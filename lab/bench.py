@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import platform
 import time
 
 import numpy as np
@@ -81,3 +82,27 @@ def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
             params, cfg, x, u, noise)[1], state, lr=1e-6), repeats)
         print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f} "
               f"{step * 1e3:9.1f}")
+
+
+def _cpu_model():
+    """The CPU's model name, as the operating system gives it ("" if it says none)."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def machine():
+    """What a run's float32 numbers depend on besides the code and its settings: numpy's
+    version, the BLAS library numpy calls, its version, the kernel it runs (OpenBLAS picks
+    it by CPU, or takes OPENBLAS_CORETYPE) and its threads, read by threadpoolctl; and the
+    CPU's model. Two runs that differ on another machine differ here too, or not."""
+    import threadpoolctl
+    blas = next((i for i in threadpoolctl.threadpool_info() if i.get("user_api") == "blas"), {})
+    return {"numpy": np.__version__,
+            "blas": {"library": blas.get("internal_api"), "version": blas.get("version"),
+                     "kernel": blas.get("architecture"), "threads": blas.get("num_threads")},
+            "cpu": _cpu_model()}

@@ -25,12 +25,13 @@ import numpy as np
 import mse2c
 import planar
 from control import TASKS, curvature
-from lab.bench import bench
+from lab.bench import bench, machine
 from lab.figures import _figure_control, control_episodes
-from lab.runs import (MAIN_STEPS, PLANNER_NAMES, TABLE1_PARTS, _analysis, _control_analysis,
-                      _figures_record, _model_metrics, _remove_record, _write_json,
-                      checkpoint_training, command_main, command_table1, differences,
-                      load_planar, locked, table1_rows, training_of)
+from lab.runs import (MAIN_STEPS, PLANNER_NAMES, SPREAD_KERNELS, TABLE1_PARTS, _analysis,
+                      _control_analysis, _figures_record, _model_metrics, _remove_record,
+                      _write_json, checkpoint_training, command_main, command_spread,
+                      command_table1, differences, load_planar, locked, table1_rows,
+                      training_of)
 from mse2c import (A_FORMS, DECODER_INPUTS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
                    SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
                    TrainSettings, latent_map, load, train)
@@ -73,7 +74,7 @@ def command_train(args, argv):
         latent = latent_map(ckpt.state.params, ckpt.cfg)
         figures = _figures_record(ckpt, data, latent)
         metrics = {**_model_metrics(ckpt, data, latent), "seconds": ckpt.info.get("seconds"),
-                   "model": figures["model"], "training": asked.record()}
+                   "model": figures["model"], "training": asked.record(), "machine": machine()}
         _write_json(out / "figures.json", figures, compact=True)
         if args.analysis:
             _analysis(out, ckpt, data, {"corner": args.control_tasks, "anywhere": args.anywhere_tasks})
@@ -328,13 +329,31 @@ def _build_parser():
     q.add_argument("--out", default="results/main", help="output folder (default results/main)")
     _add_data_options(q, size=True)
 
+    w = sub.add_parser("spread", help="the main job's models over seeds and BLAS kernels",
+                       description="Train the main job's two models at its settings for "
+                       "seeds 0 .. SEEDS-1 under each OpenBLAS kernel of --kernels "
+                       "(OPENBLAS_CORETYPE, one BLAS thread a model), each with its record in "
+                       "OUT/<kernel>/, and write OUT/spread.md and spread.json: every model's "
+                       "metrics and map measures, and the band (min to max) of each. "
+                       "Resumable: a whole record of its training and kernel is kept.")
+    w.add_argument("--seeds", type=_positive_int, default=10, help="seeds per kernel (default 10)")
+    w.add_argument("--kernels", nargs="+", default=list(SPREAD_KERNELS),
+                   help="OpenBLAS kernels (default: " + " ".join(SPREAD_KERNELS) + ")")
+    w.add_argument("--steps", type=_positive_int, default=MAIN_STEPS,
+                   help=f"steps per model (default {MAIN_STEPS}, the main job's)")
+    w.add_argument("--out", default="results/spread", help="output folder (default results/spread)")
+    w.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="models trained at once, one BLAS thread each (default: the cores)")
+    _add_data_options(w, size=True)
+
     b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
     b.add_argument("--N", type=_positive_int, default=128)
     b.add_argument("--K", type=_positive_int, default=5)
     b.add_argument("--repeats", type=_positive_int, default=20)
     b.add_argument("--decode-chunk", type=_positive_int, default=None,
                    help="images per decoder pass (default: 64 for deconv, all for mlp)")
-    parser.commands = {"train": t, "evaluate": e, "control": c, "table1": r, "main": q, "bench": b}
+    parser.commands = {"train": t, "evaluate": e, "control": c, "table1": r, "main": q,
+                       "spread": w, "bench": b}
     return parser
 
 
@@ -400,6 +419,8 @@ def main(argv=None):
             command_table1(args, argv)
         elif args.command == "main":
             command_main(args, argv)
+        elif args.command == "spread":
+            command_spread(args, argv)
         else:
             bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
     except (ValueError, RuntimeError, OSError) as error:

@@ -176,16 +176,20 @@ def _figure_control(episodes, maps, path, methods=("E2C", "ms-E2C(5)")):
 def predicted_frames(params, cfg, data, index=0, horizon=10):
     """What the predictions figure draws of a model: its reconstruction of s_0 of test
     trajectory `index` and its predicted frames j = 1..horizon (the held mean rollout,
-    decoded), as pixel probabilities rounded to 1/255. -> {"index", "frames": base64 of
-    (J + 1, D) uint8}."""
+    decoded), as pixel probabilities rounded to 1/255. A model whose rollout runs away
+    (one that diverged) predicts frames that are not finite: drawn black, and counted.
+    -> {"index", "shape", "frames": base64 of (J + 1, D) uint8, "not_finite": frames}."""
     x, u = data.x[index:index + 1], data.u[index:index + 1, :horizon]
-    mu = encode(params, cfg, x[0, :1])[0]
-    z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
-    logits, _ = decoder_forward(params, cfg, z)
-    p = 0.5 + 0.5 * np.tanh(0.5 * logits.astype(np.float64))                  # sigmoid
-    pixels = np.round(255 * p).astype(np.uint8)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mu = encode(params, cfg, x[0, :1])[0]
+        z = np.concatenate([mu[:, None], predict_means(params, cfg, mu, u)], axis=1)[0]
+        logits, _ = decoder_forward(params, cfg, z)
+        p = 0.5 + 0.5 * np.tanh(0.5 * logits.astype(np.float64))              # sigmoid
+    finite = np.all(np.isfinite(p), axis=1)
+    pixels = np.round(255 * np.where(finite[:, None], p, 0.0)).astype(np.uint8)
     return {"index": index, "shape": list(pixels.shape),
-            "frames": base64.b64encode(pixels.tobytes()).decode()}
+            "frames": base64.b64encode(pixels.tobytes()).decode(),
+            "not_finite": int(np.sum(~finite))}
 
 
 def _frames(record):

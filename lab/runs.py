@@ -34,7 +34,7 @@ import planar
 import control
 from control import (TASKS, control_report, curvature, diagnosis, exact_planar_model,
                      latent_roadmap, planners)
-from lab.bench import SPEED_PROBE, speed_ms
+from lab.bench import SPEED_PROBE, machine, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
                          _figure_predictions, control_episodes, curve_record, predicted_frames)
 from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, TrainSettings,
@@ -237,8 +237,9 @@ def _lines_since(path, start):
 
 
 def _run_parallel(runs, jobs, stream=None, every=30.0):
-    """Run the process `command` for each (name, folder, command) in runs, `jobs` at a
-    time, sharing the cores' BLAS threads, each writing to <folder>/train.log (appended
+    """Run the process `command` for each (name, folder, command) in runs, or (name,
+    folder, command, env) with variables to set for it (OPENBLAS_CORETYPE, say), `jobs` at
+    a time, sharing the cores' BLAS threads, each writing to <folder>/train.log (appended
     to: the log may hold earlier runs). Every `every` seconds, a line per running model:
     "[<seconds> s] <name>: <its last line of this run>", the first at the start. A run that
     fails stops them all: the others are killed, and a RuntimeError of one line names it,
@@ -251,10 +252,11 @@ def _run_parallel(runs, jobs, stream=None, every=30.0):
     try:
         while pending or running:
             while pending and len(running) < jobs:
-                name, folder, command = pending.pop(0)
+                name, folder, command, *own = pending.pop(0)
                 Path(folder).mkdir(parents=True, exist_ok=True)
                 log = open(Path(folder) / "train.log", "a")
-                process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
+                process = subprocess.Popen(command, env=dict(env, **(own[0] if own else {})),
+                                           stdout=log, stderr=subprocess.STDOUT)
                 running[process] = (name, folder, log, log.tell())   # where this run's log starts
             for process in [p for p in running if p.poll() is not None]:
                 name, folder, log, start = running.pop(process)
@@ -675,10 +677,11 @@ def _write_figures(out, table, records, data):
 
 
 def _machine():
-    """The machine a run is made on, measured before it trains: its cores, and its speed
-    (`lab.bench.speed_ms`, SPEED_PROBE)."""
+    """The machine a run is made on, measured before it trains: its cores, its speed
+    (`lab.bench.speed_ms`, SPEED_PROBE), numpy, the BLAS library, its kernel and threads,
+    and the CPU (`lab.bench.machine`; each model's metrics.json names its own)."""
     return {"cores": os.cpu_count(),
-            "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}}
+            "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}, **machine()}
 
 
 def _run_record(out, argv, started, plan, machine, **settings):
@@ -708,22 +711,27 @@ def _run_record(out, argv, started, plan, machine, **settings):
 
 def _protocol_note(record):
     """The paragraph under a run's tables: how to read them, and how they were made."""
-    return (f"\nMean ± std over test samples (± std across seeds, in brackets); seeds "
+    how = (f"Each model's mean over the test samples, under each OpenBLAS kernel of "
+           f"{record['kernels']} with one BLAS thread a model" if "kernels" in record else
+           "Mean ± std over test samples (± std across seeds, in brackets)")
+    return (f"\n{how}; seeds "
             f"{record['seeds']}, {record['steps']} steps each. Map columns: see "
             f"docs/evaluation.md, \"How the maps are judged\"; a map is right when both are "
             f"above 0.95. Made by `{record['command']}` in {record['wall_seconds'] / 60:.1f} "
             f"min on {record['cores']} cores" + ("" if record["speed"] is None else
             f", at {record['speed']['loss_and_grads_ms']:.1f} ms per {record['speed']['of']}")
+            + ("" if "blas" not in record else f"; numpy {record['numpy']}, "
+               f"{record['blas']['library']} {record['blas']['version']}, {record['cpu']}")
             + ".\n")
 
 
-def _report(out, name, title, sections, table, record):
+def _report(out, name, title, sections, table, record, figures=True):
     """Write out/<name>.md and .json, and print the tables."""
     text = [f"# {title}\n"] + sections + [_protocol_note(record)]
     (out / f"{name}.md").write_text("\n".join(text))
     _write_json(out / f"{name}.json", table)
     print("\n".join(text))
-    print(f"wrote {out}/{name}.md, {name}.json, the figures and run.json")
+    print(f"wrote {out}/{name}.md, {name}.json, " + ("the figures and " if figures else "") + "run.json")
 
 
 PART_TITLES = {
@@ -811,7 +819,10 @@ def command_table1(args, argv):
         _report(out, "table1", "Table 1, reproduced", sections, table, record)
 
 
-MAIN_ROWS = (("E2C", dict(K=1, stability="none")), ("ms-E2C(5)", dict(K=5)))
+# The main job's rows: each model's step sees 128 windows' images at most (E2C 128 of 2
+# frames, ms-E2C(5) 64 of 6), and E2C, the cheaper step, is done within ms-E2C(5)'s time.
+MAIN_ROWS = (("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH)),
+             ("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH)))
 
 
 def command_main(args, argv):
@@ -823,9 +834,9 @@ def command_main(args, argv):
         data = load_planar(args.data_n, cache_dir=args.data_dir)
         jobs = min(2, os.cpu_count() or 1)
         print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for {args.steps} steps "
-              f"of {MAIN_BATCH} windows each; progress every 30 s, output in {out}/", flush=True)
-        args.train_options = {"batch": MAIN_BATCH}
-        args.train_args = _option_words(args.train_options)
+              f"each (of {2 * MAIN_BATCH} and {MAIN_BATCH} windows); progress every 30 s, "
+              f"output in {out}/", flush=True)
+        args.train_args, args.train_options = [], {}
         plan = _plan(MAIN_ROWS, [args.seed], args.steps, out, args, records_suffice=False)
         try:
             table, records = _compare(MAIN_ROWS, plan, jobs)
@@ -836,3 +847,123 @@ def command_main(args, argv):
                                  data_n=args.data_n)
         _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
                 [_markdown_table(table)], table, record)
+
+
+# --- the main job's spread over seeds and BLAS kernels -------------------------------
+
+SPREAD_KERNELS = ("Haswell", "Sandybridge")   # OpenBLAS's AVX2 and AVX kernels
+SPREAD_KEYS = ("state_loss", "next_state_loss", "unfolded", "affine_r2")
+
+
+def _kernel_run(kernel):
+    """The BLAS kernel a process runs when asked for `kernel` (OPENBLAS_CORETYPE), as
+    `lab.bench.machine` reads it, or None if it fails (a kernel the CPU cannot run stops
+    it with an illegal instruction). OpenBLAS takes a name it does not know, or one of a
+    family, for another: "Zen" runs "Haswell"."""
+    probe = [sys.executable, "-c", "import sys; sys.path.insert(0, sys.argv[1]); import numpy as "
+             "np; np.ones((64, 64), np.float32) @ np.ones((64, 64), np.float32); from lab.bench "
+             "import machine; print(machine()['blas']['kernel'])", str(Path(__file__).resolve().parent.parent)]
+    done = subprocess.run(probe, env=dict(os.environ, OPENBLAS_CORETYPE=kernel),
+                          capture_output=True, text=True)
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def _spread_table(records):
+    """The spread of the main job's models: records, name -> kernel -> [the metrics.json of
+    each seed]. -> name -> {"runs": per kernel, per seed, the state and next state loss
+    (means), the map's two measures; "band": per measure [min, max] over every kernel and
+    seed; "right_maps": how many maps are right (both measures above 0.95); "of": how many
+    models}."""
+    def value(metrics, key):
+        return metrics[key]["mean"] if isinstance(metrics[key], dict) else metrics[key]
+
+    table = {}
+    for name, kernels in records.items():
+        every = [m for ms in kernels.values() for m in ms]
+        table[name] = {
+            "runs": {kernel: [{key: value(m, key) for key in SPREAD_KEYS} for m in ms]
+                     for kernel, ms in kernels.items()},
+            "band": {key: [min(value(m, key) for m in every), max(value(m, key) for m in every)]
+                     for key in SPREAD_KEYS},
+            "right_maps": sum(m["unfolded"] > 0.95 and m["affine_r2"] > 0.95 for m in every),
+            "of": len(every)}
+    return table
+
+
+def _markdown_spread(table):
+    """The spread table: a row per model and seed, each kernel's numbers side by side,
+    then each model's band."""
+    kernels = list(next(iter(table.values()))["runs"])
+    head = "| method | seed | " + " | ".join(f"{k}: state / next state loss | unfolded | affine R²"
+                                            for k in kernels) + " |"
+    lines = [head, "|---|---|" + "---|---|---|" * len(kernels)]
+    for name, entry in table.items():
+        for seed in range(len(entry["runs"][kernels[0]])):
+            cells = [f"{r['state_loss']:.2f} / {r['next_state_loss']:.2f} | {r['unfolded']:.3f} | "
+                     f"{r['affine_r2']:.3f}" for r in (entry["runs"][k][seed] for k in kernels)]
+            lines.append(f"| {name} | {seed} | " + " | ".join(cells) + " |")
+    lines += ["", "| method | state loss | next state loss | map unfolded | map affine R² | right maps |",
+              "|---|---|---|---|---|---|"]
+    for name, entry in table.items():
+        b = entry["band"]
+        lines.append(f"| {name} | {b['state_loss'][0]:.2f} to {b['state_loss'][1]:.2f} | "
+                     f"{b['next_state_loss'][0]:.2f} to {b['next_state_loss'][1]:.2f} | "
+                     f"{b['unfolded'][0]:.3f} to {b['unfolded'][1]:.3f} | "
+                     f"{b['affine_r2'][0]:.3f} to {b['affine_r2'][1]:.3f} | "
+                     f"{entry['right_maps']} of {entry['of']} |")
+    return "\n".join(lines) + "\n"
+
+
+def command_spread(args, argv):
+    """The main job's two models at its settings for seeds 0 .. args.seeds - 1 under each
+    OpenBLAS kernel of args.kernels (OPENBLAS_CORETYPE, one BLAS thread a model, as the
+    main job runs them), each in out/<kernel>/<model>-seed<s> with its record; spread.md
+    and spread.json: every model's metrics and map measures, and the band of each. A
+    model whose record is whole, of its training and its kernel, is not trained again."""
+    started, out = time.perf_counter(), Path(args.out)
+    with locked(out):
+        for k in args.kernels:
+            ran = _kernel_run(k)
+            if ran != k:
+                raise RuntimeError(f"--kernels {k}: " + (
+                    f"this CPU ({machine()['cpu']}) cannot run it" if ran is None else
+                    f"OpenBLAS runs its {ran} kernel when asked for it") + "; give kernels it runs")
+        machine_now = _machine()                 # before any worker runs
+        load_planar(args.data_n, cache_dir=args.data_dir)    # made once, before the workers
+        seeds = list(range(args.seeds))
+        args.train_args, args.train_options = [], {}
+        for k in args.kernels:                   # a record made under another kernel goes
+            for folders in _folders(MAIN_ROWS, seeds, out / k).values():
+                for f in folders:
+                    try:
+                        made = json.loads((f / "metrics.json").read_text())["machine"]["blas"]["kernel"]
+                    except (OSError, ValueError, KeyError, TypeError):
+                        continue                 # no record: _plan trains it
+                    if made != k:
+                        print(f"{f}: its record was made under the {made} kernel: trained again",
+                              flush=True)
+                        _remove_record(f)
+        plans = {k: _plan(MAIN_ROWS, seeds, args.steps, out / k, args) for k in args.kernels}
+        runs = [(f"{name} ({k})", folder, command, {"OPENBLAS_CORETYPE": k})
+                for k, plan in plans.items() for name, folder, command in plan.runs]
+        horizon = {f: o.get("K", Config.K) for plan in plans.values()
+                   for name, o in MAIN_ROWS for f in plan.folders[name]}
+        runs.sort(key=lambda run: -horizon[run[1]])
+        summary = Plan(runs, {}, {}, any(p.trains for p in plans.values()),
+                       any(p.resumes for p in plans.values()))
+        try:
+            _run_parallel(runs, args.jobs)
+            records = {name: {k: [_record(f, None, plan.training[f]) for f in plan.folders[name]]
+                              for k, plan in plans.items()} for name, _ in MAIN_ROWS}
+            missing = [str(f) for k, plan in plans.items() for name, _ in MAIN_ROWS
+                       for f, r in zip(plan.folders[name], records[name][k]) if r is None]
+            if missing:
+                raise RuntimeError(f"a model's record is incomplete after its training: {missing[0]}")
+            table = _spread_table({name: {k: [r["metrics"] for r in rs] for k, rs in kernels.items()}
+                                   for name, kernels in records.items()})
+        finally:
+            record = _run_record(out, argv, started, summary, machine_now, seeds=seeds,
+                                 steps=args.steps, jobs=args.jobs, train_args=[],
+                                 kernels=list(args.kernels), data_n=args.data_n)
+        _report(out, "spread", "The main job over seeds and BLAS kernels",
+                [_markdown_spread(table)], table, record, figures=False)

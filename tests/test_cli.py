@@ -50,7 +50,7 @@ def in_tmp(tmp_path, monkeypatch):
 # --- the options and the exit statuses -------------------------------------------------
 
 @pytest.mark.parametrize("command", [[], ["train"], ["evaluate"], ["control"], ["table1"],
-                                     ["main"], ["bench"]])
+                                     ["main"], ["spread"], ["bench"]])
 def test_help_explains_every_option(command, capsys):
     code, out, err = run(capsys, *command, "--help")
     assert code == 0 and err == ""
@@ -95,8 +95,8 @@ TINY = ["--steps", "1", "--data-n", "8", "--data-dir", "cache"]
     (["train", "--K", "0"], 2, "argument --K: expected a positive integer, got 0"),
     (["train", "--transition", "linear"], 2, "argument --transition: invalid choice: 'linear'"),
     (["train", "--steps", "ten"], 2, "argument --steps: invalid _positive_int value: 'ten'"),
-    (["train", "--lr", "-1", *TINY], 2, "lr: expected a positive finite float, got -1.0"),
-    (["train", "--sigma-w", "0", *TINY], 2, "sigma_w: expected a positive finite float"),
+    (["train", "--lr", "-1", *TINY], 2, "lr: expected a positive finite number, got -1.0"),
+    (["train", "--sigma-w", "0", *TINY], 2, "sigma_w: expected a positive finite number"),
     (["train", "--bogus"], 2, "unrecognized arguments: --bogus"),
     (["train", "--ste", "3"], 2, "unrecognized arguments: --ste 3"),        # no abbreviations
     (["frobnicate"], 2, "invalid choice: 'frobnicate'"),
@@ -104,7 +104,7 @@ TINY = ["--steps", "1", "--data-n", "8", "--data-dir", "cache"]
     (["table1", "--lrr", "3", *TINY[2:]], 2, "unrecognized arguments: --lrr 3 (neither table1's"),
     (["table1", "--seed", "3"], 2, "argument --seed: table1 sets it for each model itself"),
     (["table1", "--K", "3"], 2, "argument --K: table1 sets it for each model itself"),
-    (["table1", "--lr", "0"], 2, "lr: expected a positive finite float, got 0.0"),
+    (["table1", "--lr", "0"], 2, "lr: expected a positive finite number, got 0.0"),
     (["evaluate", "no/such/file.npz"], 1, "no/such/file.npz: no such checkpoint"),
     (["control", "no/such/file.npz"], 1, "no/such/file.npz: no such checkpoint"),
     (["evaluate", damaged], 1, "bad.npz: not a readable mse2c checkpoint"),
@@ -147,7 +147,7 @@ def test_table1_reads_the_options_it_passes_on_as_train_does(capsys):
     assert options == {"lr": 3e-4, "reference": True, "dtype": "float64"}
 
 
-@pytest.mark.parametrize("passed_on", [[], ["--lr", "3e-4", "--batch", "16"], ["--reference"],
+@pytest.mark.parametrize("passed_on", [[], ["--lr", "3e-4", "--warmup", "16"], ["--reference"],
                                        ["--sigma-w", "0.2", "--freeze-transition", "0"]])
 def test_the_training_a_run_asks_for_is_the_one_its_worker_trains(passed_on):
     """For every row of Table 1 and the main job: `training_of` the row and the options
@@ -226,7 +226,8 @@ def test_train_evaluate_and_resume(tmp_path, capsys):
     data = runs.load_planar(40, cache_dir="cache")
     recomputed = json.loads(json.dumps(runs._model_metrics(ckpt, data)))
     assert metrics["model"] == runs._fingerprint(ckpt.state.params)
-    assert recomputed == {k: v for k, v in metrics.items() if k not in ("seconds", "model", "training")}
+    assert recomputed == {k: v for k, v in metrics.items()
+                          if k not in ("seconds", "model", "training", "machine")}
 
     status, out, err = run(capsys, "evaluate", str(run_dir / "checkpoint.npz"), "--json",
                            "--data-dir", "cache")
@@ -396,6 +397,8 @@ def test_tiny_table1_writes_its_tables_figures_and_records_and_trains_only_what_
         assert command[:3] == ["python", "mse2c.py", "train"]
         assert command[command.index("--out") + 1] == str(Path("t 1") / folder)
         assert command[command.index("--lr") + 1] == "3e-4" and "--analysis" in command
+        assert metrics["machine"]["blas"]["threads"] == 1            # one a worker, two at once
+        assert metrics["machine"]["numpy"] == np.__version__
         assert runs.training_of(vars(cli._build_parser().parse_args(command[2:]))).record() == \
             metrics["training"]                            # the command makes it again
         record = runs._record(out_dir / folder, {"corner": 1, "anywhere": 1})
@@ -408,7 +411,7 @@ def test_tiny_table1_writes_its_tables_figures_and_records_and_trains_only_what_
     assert "\n| E2C | 0 | " in text and "## Stability ablation" not in text
     record = json.loads((out_dir / "run.json").read_text())
     assert set(record) == {"command", "seeds", "steps", "jobs", "train_args", "data", "cores",
-                           "speed", "wall_seconds"}
+                           "speed", "numpy", "blas", "cpu", "wall_seconds"}
     assert record["command"] == shlex.join(["python", "mse2c.py"] + args)
     assert (record["seeds"], record["steps"], record["jobs"]) == ([0], 3, 2)
     assert record["train_args"] == ["--lr", "3e-4"]
@@ -509,10 +512,13 @@ def test_the_main_job_reports_its_two_models_and_trains_what_it_is_asked(
     table = runs._aggregate(runs.MAIN_ROWS, runs._folders(runs.MAIN_ROWS, [0], tmp_path / "m"))
     ckpt = mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz")
     assert (ckpt.cfg.K, ckpt.settings.batch) == (5, runs.MAIN_BATCH)
+    ckpt = mse2c.load(tmp_path / "m" / "e2c-seed0" / "checkpoint.npz")
+    assert (ckpt.cfg.K, ckpt.settings.batch) == (1, 2 * runs.MAIN_BATCH)
     record = json.loads((tmp_path / "m" / "run.json").read_text())
     assert record["command"] == "python mse2c.py " + " ".join(args)
     assert (record["seeds"], record["steps"]) == ([0], 3)
-    assert record["train_args"] == ["--batch", str(runs.MAIN_BATCH)]
+    assert record["train_args"] == []
+    assert record["blas"]["threads"] >= 1 and record["numpy"] == np.__version__
     assert (tmp_path / "m" / "metrics.md").read_text() == (
         "# The main job: E2C and ms-E2C(5) on Planar\n\n" + runs._markdown_table(table) + "\n"
         + runs._protocol_note(record))
@@ -535,3 +541,43 @@ def test_the_main_job_reports_its_two_models_and_trains_what_it_is_asked(
     status, _, err = run(capsys, *longer)
     assert (status, err) == (0, "")
     assert mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz").state.step == 4  # trained
+
+
+def test_the_spread_trains_each_seed_under_each_kernel_once(tmp_path, capsys, monkeypatch):
+    """`spread` over one seed and the kernel this machine runs: each model's record names
+    that kernel; run again it trains nothing; a record made under another kernel is
+    trained again, and said. A kernel OpenBLAS does not run as asked is refused."""
+    kernel = bench.machine()["blas"]["kernel"]
+    if bench.machine()["blas"]["library"] != "openblas" or not kernel:
+        pytest.skip("the kernels are OpenBLAS's")
+    monkeypatch.setattr(runs, "_write_figures", lambda *args: None)
+    args = ["spread", "--seeds", "1", "--steps", "3", "--kernels", kernel, "--data-n", "40",
+            "--data-dir", "cache", "--out", "sp"]
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "")
+    table = json.loads((tmp_path / "sp" / "spread.json").read_text())
+    assert list(table) == ["E2C", "ms-E2C(5)"] and table["E2C"]["of"] == 1
+    folders = [tmp_path / "sp" / kernel / name for name in ("e2c-seed0", "ms-e2c-5-seed0")]
+    for folder in folders:
+        metrics = json.loads((folder / "metrics.json").read_text())
+        assert metrics["machine"]["blas"]["kernel"] == kernel
+        assert metrics["machine"]["blas"]["threads"] == 1
+        assert [table[n]["runs"][kernel][0]["affine_r2"] for n in table if
+                folder.name.startswith(runs._slug(n) + "-")] == [metrics["affine_r2"]]
+    record = json.loads((tmp_path / "sp" / "run.json").read_text())
+    logs = [(f / "train.log").read_text() for f in folders]
+    assert run(capsys, *args)[0] == 0
+    assert [(f / "train.log").read_text() for f in folders] == logs
+    assert json.loads((tmp_path / "sp" / "run.json").read_text()) == record
+    metrics = json.loads((folders[0] / "metrics.json").read_text())
+    metrics["machine"]["blas"]["kernel"] = "Other"
+    (folders[0] / "metrics.json").write_text(json.dumps(metrics))
+    status, out, err = run(capsys, *args)
+    assert (status, err) == (0, "")
+    assert (f"{Path('sp') / kernel / 'e2c-seed0'}: its record was made under the Other kernel: "
+            "trained again") in out.splitlines()
+    assert json.loads((folders[0] / "metrics.json").read_text())["machine"]["blas"]["kernel"] == kernel
+    assert (folders[1] / "train.log").read_text() == logs[1]
+    status, out, err = run(capsys, "spread", "--seeds", "1", "--steps", "3", "--kernels",
+                           "NoSuchKernel", "--data-dir", "cache", "--out", "sp2")
+    assert status == 1 and err.startswith("mse2c: error: --kernels NoSuchKernel: ")

@@ -248,7 +248,7 @@ def test_protocol_tasks_and_the_oracle_score():
 def test_bad_control_settings_raise_value_error_naming_the_field():
     with pytest.raises(ValueError, match="horizon: expected a positive int"):
         control.ControlSettings(horizon=0)
-    with pytest.raises(ValueError, match="Q: expected a positive finite float"):
+    with pytest.raises(ValueError, match="Q: expected a positive finite number"):
         control.ControlSettings(Q=-1.0)
     with pytest.raises(ValueError, match="random_plans: expected a non-negative int"):
         control.ControlSettings(random_plans=-1)

@@ -91,11 +91,11 @@ BAD_CALLS = [
      r"^params: expected the keys of init_params\(cfg\)"),
     ("params_wrong_shape", lambda a: replace(a, "params", replace(
         a["params"], "enc.0.W", a["params"]["enc.0.W"][:, :4])),
-     r"^params\['enc\.0\.W'\]: expected an array of shape \(16, 5\) and dtype float64, "
+     r"^params\['enc\.0\.W'\]: expected an array of shape \(16, 5\) and dtype float64 \(cfg\.dtype\), "
      r"got \(\(16, 4\), dtype\('float64'\)\)$"),
     ("params_wrong_dtype", lambda a: replace(a, "params", replace(
         a["params"], "enc.0.W", a["params"]["enc.0.W"].astype(np.float32))),
-     r"^params\['enc\.0\.W'\]: expected .* dtype float64, got \(\(16, 5\), "
+     r"^params\['enc\.0\.W'\]: expected .* dtype float64 \(cfg\.dtype\), got \(\(16, 5\), "
      r"dtype\('float32'\)\)$"),
     ("params_not_an_array", lambda a: replace(a, "params", replace(
         a["params"], "dec.0.b", a["params"]["dec.0.b"].tolist())),
@@ -145,7 +145,7 @@ def test_gradient_checker_rejects_bad_arguments():
     f = lambda p: float(np.sum(p["a"] ** 2))  # noqa: E731
     with pytest.raises(ValueError, match=r"grads\['a'\]: expected float64 .* same shape"):
         mse2c.check_gradients(f, params, {"a": np.ones(1)})
-    with pytest.raises(ValueError, match=r"^h: expected a positive finite float, got 0$"):
+    with pytest.raises(ValueError, match=r"^h: expected a positive finite number, got 0$"):
         mse2c.check_gradients(f, params, {"a": np.zeros(3)}, h=0)
     with pytest.raises(ValueError, match=r"^keys: expected a list of names"):
         mse2c.check_gradients(f, params, {"a": np.zeros(3)}, keys="a")
@@ -190,7 +190,7 @@ BAD_CONFIGS = [
     ("K_bool", dict(K=True), r"^K: expected a positive int"),
     ("decode_chunk_zero", dict(decode_chunk=0), r"^decode_chunk: expected a positive int or None, got 0$"),
     ("sigma_w_negative", dict(sigma_w=-0.1), r"^sigma_w: expected a positive finite"),
-    ("sigma_w_int", dict(sigma_w=1), r"^sigma_w: expected a positive finite float, got 1$"),
+    ("sigma_w_bool", dict(sigma_w=True), r"^sigma_w: expected a positive finite number, got True$"),
     ("encoder_hidden_int", dict(encoder_hidden=5), r"^encoder_hidden: expected a tuple"),
     ("transition_hidden_empty", dict(transition_hidden=()),
      r"^transition_hidden: expected at least one width"),
@@ -284,3 +284,20 @@ def test_float32_config_gives_float32_forward_outputs(transition):
     assert {"mu", "logvar", "z", "mu_hat", "Sigma_hat", "z_hat", "logits"} <= set(arrays)
     for name, value in arrays.items():
         assert value.dtype == np.float32, name
+
+
+def test_an_integer_is_a_number_where_a_float_is_expected():
+    """Config(lambda_stability=1), TrainSettings(lr=1), adam_step(..., lr=1): taken as the
+    float, exactly as 1.0 (a Python float, so float32 stays float32)."""
+    cfg = mse2c.Config(lambda_stability=1, sigma_w=1, B_init=0)
+    assert (cfg.lambda_stability, cfg.sigma_w, cfg.B_init) == (1.0, 1.0, 0.0)
+    assert all(type(v) is float for v in (cfg.lambda_stability, cfg.sigma_w, cfg.B_init))
+    assert mse2c.Config(lambda_stability=1) == mse2c.Config(lambda_stability=1.0)
+    assert type(mse2c.TrainSettings(lr=1).lr) is float
+    params = {"w": np.ones(3, np.float32)}
+    by_int, by_float = dict(params), {"w": params["w"].copy()}
+    state_int, state_float = mse2c.adam_init(by_int), mse2c.adam_init(by_float)
+    mse2c.adam_step(by_int, {"w": np.ones(3, np.float32)}, state_int, lr=1)
+    mse2c.adam_step(by_float, {"w": np.ones(3, np.float32)}, state_float, lr=1.0)
+    np.testing.assert_array_equal(by_int["w"], by_float["w"])
+    assert by_int["w"].dtype == np.float32

@@ -620,7 +620,7 @@ def test_every_loss_keeps_float32():
         assert all(g.dtype == np.float32 for g in grads), name
 
 
-@pytest.mark.parametrize("eps", [0.0, -1e-3, 1])
-def test_stability_rejects_a_non_positive_or_non_float_eps(eps):
-    with pytest.raises(ValueError, match=r"^eps: expected a positive finite float"):
+@pytest.mark.parametrize("eps", [0.0, -1e-3, True, "1e-3", math.inf])
+def test_stability_rejects_a_non_positive_or_non_number_eps(eps):
+    with pytest.raises(ValueError, match=r"^eps: expected a positive finite number"):
         mse2c.stability_loss(np.zeros((1, 2, 2)), "gershgorin", eps)

@@ -71,7 +71,7 @@ def test_adam_trains_the_model_on_a_fixed_batch():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(lr=0.0), r"^lr: expected a positive finite float"),
+    (dict(lr=0.0), r"^lr: expected a positive finite number"),
     (dict(beta1=1.0), r"^beta1: expected a float in \[0, 1\), got 1\.0$"),
     (dict(beta2=-0.1), r"^beta2:"),
     (dict(eps=float("nan")), r"^eps:"),

@@ -512,12 +512,17 @@ def test_a_failed_write_leaves_neither_a_cache_nor_a_temporary_file(tmp_path, mo
     assert cache_files(tmp_path) == []
 
 
-def test_the_default_cache_dir_is_data_in_the_current_directory(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+def test_the_default_cache_dir_is_data_beside_planar_wherever_the_caller_runs(tmp_path, monkeypatch):
+    """planar.DATA_DIR (data/ beside planar.py), read when called: a notebook in another
+    folder reads the same cache."""
+    assert planar.DATA_DIR == Path(planar.__file__).resolve().parent / "data"
+    monkeypatch.setattr(planar, "DATA_DIR", tmp_path / "beside")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
     planar.load_dataset(8, 2, 0)
-    (path,) = cache_files(tmp_path / "data")
+    (path,) = cache_files(tmp_path / "beside")
     assert path.name.startswith("planar_n8_K2_seed0_") and path.suffix == ".npz"
-    assert os.listdir(tmp_path) == ["data"]
+    assert os.listdir(tmp_path / "elsewhere") == []
 
 
 def test_a_cached_dataset_comes_back_in_the_requested_dtype(tmp_path):

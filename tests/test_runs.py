@@ -7,6 +7,7 @@ import json
 import math
 import os
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -223,10 +224,51 @@ def test_the_machines_speed_is_the_best_of_timed_loss_and_grads_calls_of_ms_e2c_
     assert calls == [(5, "mlp", "locally_linear", (128, 6, 1600), np.float32, (128, 5, 2))] * 4
 
 
-def test_machine_record_holds_the_cores_and_a_measured_speed(monkeypatch):
+def test_machine_record_holds_the_cores_a_measured_speed_and_what_the_numbers_depend_on(monkeypatch):
     monkeypatch.setattr(runs, "speed_ms", lambda: 21.54)
+    monkeypatch.setattr(runs, "machine", lambda: {"numpy": "1.0", "blas": {"kernel": "K"}, "cpu": "C"})
     assert runs._machine() == {"cores": os.cpu_count(),
-                               "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE}}
+                               "speed": {"loss_and_grads_ms": 21.5, "of": bench.SPEED_PROBE},
+                               "numpy": "1.0", "blas": {"kernel": "K"}, "cpu": "C"}
+
+
+def test_the_machine_is_read_as_the_process_runs_it():
+    """numpy's version, the BLAS library, its kernel and its threads as threadpoolctl reads
+    them in a process with one BLAS thread, the CPU's model."""
+    import threadpoolctl
+    code = "import json, numpy, lab.bench; print(json.dumps(lab.bench.machine()))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(runs.__file__).parent.parent,
+                          env=dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
+                                   MKL_NUM_THREADS="1"))
+    read = json.loads(done.stdout)
+    blas, = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"][:1]
+    assert read["numpy"] == np.__version__
+    assert read["blas"] == {"library": blas["internal_api"], "version": blas["version"],
+                            "kernel": blas.get("architecture"), "threads": 1}
+    assert isinstance(read["cpu"], str)
+
+
+def spread_metrics(state, r2, unfolded=1.0):
+    return {"state_loss": {"mean": state, "std": 1.0}, "next_state_loss": {"mean": state + 0.5},
+            "unfolded": unfolded, "affine_r2": r2}
+
+
+def test_the_spread_gives_each_run_and_the_band_of_each_measure_over_seeds_and_kernels():
+    records = {"E2C": {"A": [spread_metrics(11.0, 0.98), spread_metrics(12.0, 0.99)],
+                       "B": [spread_metrics(13.0, 0.94), spread_metrics(10.5, 0.985, 0.9)]},
+               "ms-E2C(5)": {"A": [spread_metrics(9.0, 0.99)], "B": [spread_metrics(9.25, 0.991)]}}
+    table = runs._spread_table(records)
+    e2c = table["E2C"]
+    assert e2c["band"] == {"state_loss": [10.5, 13.0], "next_state_loss": [11.0, 13.5],
+                           "unfolded": [0.9, 1.0], "affine_r2": [0.94, 0.99]}
+    assert (e2c["right_maps"], e2c["of"]) == (2, 4)          # R² 0.94 and unfolded 0.9 are not
+    assert e2c["runs"]["B"][1] == {"state_loss": 10.5, "next_state_loss": 11.0, "unfolded": 0.9,
+                                   "affine_r2": 0.985}
+    assert table["ms-E2C(5)"]["band"]["state_loss"] == [9.0, 9.25]
+    lines = runs._markdown_spread(table).splitlines()
+    assert lines[2] == "| E2C | 0 | 11.00 / 11.50 | 1.000 | 0.980 | 13.00 / 13.50 | 1.000 | 0.940 |"
+    assert "| E2C | 10.50 to 13.00 | 11.00 to 13.50 | 0.900 to 1.000 | 0.940 to 0.990 | 2 of 4 |" in lines
 
 
 # --- the worker pool ----------------------------------------------------------------

@@ -416,12 +416,12 @@ def test_clipping_bounds_the_applied_gradient_norm(monkeypatch):
 
 @pytest.mark.parametrize("kwargs, message", [
     (dict(batch=0), "batch: expected a positive int"),
-    (dict(lr=0.0), "lr: expected a positive finite float"),
+    (dict(lr=0.0), "lr: expected a positive finite number"),
     (dict(lr=float("nan")), "lr: expected a positive"),
     (dict(schedule="linear"), "schedule: expected one of"),
     (dict(warmup=-1), "warmup: expected a non-negative int"),
     (dict(freeze_transition=1.5), "freeze_transition: expected a non-negative int"),
-    (dict(lr_final=0.0), "lr_final: expected a positive finite float"),
+    (dict(lr_final=0.0), "lr_final: expected a positive finite number"),
     (dict(weight_decay=-1e-3), "weight_decay: expected a non-negative"),
     (dict(clip_norm=-1.0), "clip_norm: expected a non-negative"),
 ])

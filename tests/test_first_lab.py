@@ -1,0 +1,196 @@
+"""The edges a first lab meets: what a teacher building one from the documents runs into
+when a call is made as the documents suggest, and what it must say when it is wrong."""
+
+import re
+import warnings
+
+import numpy as np
+import pytest
+
+import mse2c
+import planar
+from helpers import generic_problem, small_config
+from lab import figures
+from test_training import _settings, small_f32, toy_data
+
+
+def test_check_gradients_takes_loss_as_it_is():
+    """`mse2c.loss` gives (total, terms): the checker takes it whole, as docs/api.md shows."""
+    cfg = small_config()
+    params, x, u, noise = generic_problem(cfg, N=2)
+    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
+    errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise), params, grads,
+                                   keys=["trans.A.W", "dec.1.b"])
+    assert max(errors.values()) < 1e-6
+
+
+def test_a_float32_model_in_the_checker_names_the_config_that_fixes_it():
+    cfg = small_config(dtype="float32")
+    params, x, u, noise = generic_problem(cfg, N=2)
+    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
+    with pytest.raises(ValueError, match=r"expected float64 parameters \(Config\(dtype='float64'\)\)"):
+        mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise), params, grads)
+    cast = {k: v.astype(np.float64) for k, v in params.items()}        # the parameters alone
+    with pytest.raises(ValueError, match=r"dtype float32 \(cfg\.dtype\), got"):
+        mse2c.loss(cast, cfg, x, u, noise)
+
+
+def test_evaluate_refuses_a_whole_data_set():
+    """Given the Dataset, not a split, it would score one of them silently."""
+    cfg = small_f32()
+    data = toy_data()
+    whole = planar.Dataset(train=data, test=data)
+    params = mse2c.init_params(cfg, np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"^data: expected one split, such as data\.test, got a "
+                                         r"whole data set \(Dataset\)"):
+        mse2c.evaluate(params, cfg, whole)
+    assert mse2c.evaluate(params, cfg, whole.test)["state_loss"]["mean"] > 0     # a split
+
+
+def test_a_run_shorter_than_the_freeze_says_that_it_does_not_train_the_transition(capsys):
+    cfg = small_f32()
+    state = mse2c.train(cfg, toy_data(), 3, np.random.default_rng(0),
+                        mse2c.TrainSettings(batch=4, freeze_transition=5))
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == ("the transition holds its start for all 3 steps (the first 5 are frozen, "
+                     "TrainSettings.freeze_transition): this run does not train it")
+    start = mse2c.init_params(cfg, np.random.default_rng(0))
+    assert all(np.array_equal(state.params[k], start[k]) for k in start if k.startswith("trans."))
+    mse2c.train(cfg, toy_data(), 6, np.random.default_rng(0),
+                mse2c.TrainSettings(batch=4, freeze_transition=5))
+    assert "does not train it" not in capsys.readouterr().out
+
+
+def test_the_last_progress_line_leaves_the_evaluation_out_of_its_rate(capsys, monkeypatch):
+    """A clock that moves 1 ms a call, and an evaluation that takes 1000 s: the examples per
+    second of the last line are those of the steps alone."""
+    clock = [0.0]
+
+    def tick():
+        clock[0] += 0.001
+        return clock[0]
+
+    quick = mse2c._quick_eval
+
+    def slow_eval(*args, **kwargs):
+        clock[0] += 1000.0
+        return quick(*args, **kwargs)
+
+    monkeypatch.setattr(mse2c.time, "perf_counter", tick)
+    monkeypatch.setattr(mse2c, "_quick_eval", slow_eval)
+    data = toy_data()
+    mse2c.train(small_f32(), data, 4, np.random.default_rng(0), _settings(batch=4, eval_every=4),
+                eval_data=data)
+    last = capsys.readouterr().out.splitlines()[-1]
+    rate = float(re.search(r"\|\s+(\d+) ex/s", last).group(1))
+    assert rate > 100, last                           # with the evaluation in: 4 * 4 / 1000 s
+
+
+def test_a_file_that_is_not_an_archive_is_refused_without_a_word_of_pickles(tmp_path):
+    path = tmp_path / "checkpoint.npz"
+    path.write_text("not a checkpoint")
+    with pytest.raises(mse2c.CheckpointError) as error:
+        mse2c.load(path)
+    assert str(error.value) == (f"{path}: not a readable mse2c checkpoint (ValueError: it is "
+                                "not a .npz archive)")
+    assert "pickle" not in str(error.value)
+
+
+def test_the_predicted_frames_of_a_model_that_ran_away_are_counted_not_warned_about():
+    cfg = small_f32()
+    params = mse2c.init_params(cfg, np.random.default_rng(0))
+    params = {k: (v * 1e30 if k.startswith("trans.") else v).astype(np.float32) for k, v in params.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        record = figures.predicted_frames(params, cfg, toy_data(), horizon=4)
+    assert record["not_finite"] >= 1 and record["shape"] == [5, cfg.x_dim]
+    frames = figures._frames(record)
+    assert np.all(frames[-record["not_finite"]:] == 0.0)
+    fine = figures.predicted_frames(mse2c.init_params(cfg, np.random.default_rng(0)), cfg,
+                                    toy_data(), horizon=4)
+    assert fine["not_finite"] == 0
+
+
+
+
+# --- checking gradients as docs/teaching.md does it -------------------------------------
+
+TEACHING = dict(K=2, x_dim=4, encoder_hidden=(3,), decoder_hidden=(3,), transition_hidden=(3,),
+                dtype="float64")
+THRESHOLD = 1e-6                    # docs/teaching.md: correct gradients give about 1e-9
+
+
+def teaching_problem(**overrides):
+    """docs/teaching.md's small model, its parameters jittered off ReLU's kink, and a batch."""
+    cfg = mse2c.Config(**{**TEACHING, **overrides})
+    rng = np.random.default_rng(0)
+    params = {k: v + 0.3 * rng.standard_normal(v.shape) for k, v in mse2c.init_params(cfg, rng).items()}
+    x = rng.random((2, cfg.K + 1, cfg.x_dim))
+    u = rng.uniform(-1, 1, (2, cfg.K, cfg.u_dim))
+    return params, cfg, x, u, mse2c.sample_noise(cfg, 2, rng)
+
+
+def worst_by_term(params, cfg, x, u, noise):
+    return {term: max(errors.values()) for term, errors in
+            mse2c.check_gradients_by_term(params, cfg, x, u, noise).items()}
+
+
+def scaled(f, which, factor):
+    """f with its returned gradient number `which` (of the tuple after the value) scaled."""
+    def wrong(*args, **kwargs):
+        value, grads = f(*args, **kwargs)
+        grads = list(grads) if isinstance(grads, tuple) else grads
+        if isinstance(grads, list):
+            grads[which] = factor * grads[which]
+            return value, tuple(grads)
+        return value, factor * grads
+    return wrong
+
+
+BUGS = {   # one line wrong each, in a function a student may write: (name, replacement, term)
+    "the prior KL's d logvar, times 1.1": (
+        "kl_gaussian_diag", lambda f: scaled(f, 1, 1.1), "kl_prior"),
+    "the stability subgradient's sign": (
+        "stability_loss", lambda f: scaled(f, 0, -1.0), "stability"),
+    "the consistency KL's d Sigma, halved": (
+        "kl_gaussian_full_diag", lambda f: scaled(f, 1, 0.5), "consistency"),
+    "Bernoulli's d logits, 1 % too large": (
+        "bernoulli_nll", lambda f: scaled(f, 0, 1.01), "reconstruction"),
+    "ReLU's backward without its mask": (
+        "relu_backward", lambda f: (lambda dy, cache: dy), "reconstruction"),
+    "the rollout's backward dropping d Sigma": (
+        "linear_rollout_backward", lambda f: (lambda dmu, dSigma, dz, cache: f(dmu, 0 * dSigma, dz, cache)),
+        "consistency"),
+}
+
+
+def test_the_check_by_term_passes_correct_gradients_well_under_its_threshold():
+    worst = worst_by_term(*teaching_problem())
+    assert set(worst) == set(mse2c.LOSS_TERMS)
+    assert max(worst.values()) < THRESHOLD / 20, worst
+
+
+@pytest.mark.parametrize("bug", BUGS)
+def test_the_check_by_term_catches_each_one_line_bug(bug, monkeypatch):
+    """Each bug, patched into the module as a student's replacement would be, makes the
+    term it lives in fail the documented check."""
+    name, wrong, term = BUGS[bug]
+    monkeypatch.setattr(mse2c, name, wrong(getattr(mse2c, name)))
+    worst = worst_by_term(*teaching_problem())
+    assert worst[term] > THRESHOLD, (bug, worst)
+
+
+def test_the_worked_lab_of_docs_teaching_md_runs_as_written(tmp_path, monkeypatch, capsys):
+    """Its code block, run as it stands (the data set's cache in a folder of the test's)."""
+    import functools
+    from pathlib import Path
+    text = (Path(__file__).resolve().parent.parent / "docs" / "teaching.md").read_text()
+    lab = text.split("## A worked lab", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    monkeypatch.setattr(planar, "load_dataset",
+                        functools.partial(planar.load_dataset, cache_dir=tmp_path))
+    right = mse2c.relu_backward
+    exec(compile(lab, "docs/teaching.md", "exec"), {"__name__": "lab"})
+    assert mse2c.relu_backward is right                       # put back as the lab says
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in out[:3]] == ["K = 1", "K = 3", "ReLU without its mask"]
+    assert out[3].startswith("state loss ") and len(out) == 4

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -95,13 +96,22 @@ def _cpu_model():
     return platform.processor()
 
 
+def _numpy_blas(libraries):
+    """Of threadpoolctl's libraries, the BLAS that NumPy calls: the one in NumPy's folder
+    (SciPy, once imported, brings a BLAS of its own), else the first. {} if none."""
+    blas = [i for i in libraries if i.get("user_api") == "blas"]
+    home = str(Path(np.__file__).resolve().parent)
+    return next((i for i in blas if str(Path(i.get("filepath", "")).resolve()).startswith(home)),
+                blas[0] if blas else {})
+
+
 def machine():
     """What a run's float32 numbers depend on besides the code and its settings: numpy's
     version, the BLAS library numpy calls, its version, the kernel it runs (OpenBLAS picks
     it by CPU, or takes OPENBLAS_CORETYPE) and its threads, read by threadpoolctl; and the
     CPU's model. Two runs that differ on another machine differ here too, or not."""
     import threadpoolctl
-    blas = next((i for i in threadpoolctl.threadpool_info() if i.get("user_api") == "blas"), {})
+    blas = _numpy_blas(threadpoolctl.threadpool_info())
     return {"numpy": np.__version__,
             "blas": {"library": blas.get("internal_api"), "version": blas.get("version"),
                      "kernel": blas.get("architecture"), "threads": blas.get("num_threads")},

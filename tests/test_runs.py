@@ -242,7 +242,9 @@ def test_the_machine_is_read_as_the_process_runs_it():
                           env=dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
                                    MKL_NUM_THREADS="1"))
     read = json.loads(done.stdout)
-    blas, = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"][:1]
+    blas = bench._numpy_blas(threadpoolctl.threadpool_info())          # NumPy's, not SciPy's
+    assert "numpy" in blas["filepath"] or len([i for i in threadpoolctl.threadpool_info()
+                                               if i["user_api"] == "blas"]) == 1
     assert read["numpy"] == np.__version__
     assert read["blas"] == {"library": blas["internal_api"], "version": blas["version"],
                             "kernel": blas.get("architecture"), "threads": 1}

@@ -437,7 +437,7 @@ def _compare(rows, plan, jobs, tasks=None, stream=None):
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in plan.folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
-    _run_parallel(runs, jobs, stream)
+    _run_parallel(runs, jobs, stream)             # runs may carry their env (command_spread)
     records = {name: [_record(f, tasks, plan.training[f]) for f in plan.folders[name]]
                for name, _ in rows}
     incomplete = [str(f) for name, _ in rows for f, r in zip(plan.folders[name], records[name])
@@ -943,25 +943,20 @@ def command_spread(args, argv):
                               flush=True)
                         _remove_record(f)
         plans = {k: _plan(MAIN_ROWS, seeds, args.steps, out / k, args) for k in args.kernels}
-        runs = [(f"{name} ({k})", folder, command, {"OPENBLAS_CORETYPE": k})
-                for k, plan in plans.items() for name, folder, command in plan.runs]
-        horizon = {f: o.get("K", Config.K) for plan in plans.values()
-                   for name, o in MAIN_ROWS for f in plan.folders[name]}
-        runs.sort(key=lambda run: -horizon[run[1]])
-        summary = Plan(runs, {}, {}, any(p.trains for p in plans.values()),
-                       any(p.resumes for p in plans.values()))
-        try:
-            _run_parallel(runs, args.jobs)
-            records = {name: {k: [_record(f, None, plan.training[f]) for f in plan.folders[name]]
-                              for k, plan in plans.items()} for name, _ in MAIN_ROWS}
-            missing = [str(f) for k, plan in plans.items() for name, _ in MAIN_ROWS
-                       for f, r in zip(plan.folders[name], records[name][k]) if r is None]
-            if missing:
-                raise RuntimeError(f"a model's record is incomplete after its training: {missing[0]}")
-            table = _spread_table({name: {k: [r["metrics"] for r in rs] for k, rs in kernels.items()}
-                                   for name, kernels in records.items()})
+        merged = Plan([(f"{name} ({k})", folder, command, {"OPENBLAS_CORETYPE": k})
+                       for k, plan in plans.items() for name, folder, command in plan.runs],
+                      {f: t for plan in plans.values() for f, t in plan.training.items()},
+                      {name: [f for plan in plans.values() for f in plan.folders[name]]
+                       for name, _ in MAIN_ROWS},
+                      any(p.trains for p in plans.values()), any(p.resumes for p in plans.values()))
+        try:                                     # each name's records: kernel by kernel
+            records = _compare(MAIN_ROWS, merged, args.jobs)[1]
+            n = len(seeds)
+            table = _spread_table({name: {k: [r["metrics"] for r in rs[i * n:(i + 1) * n]]
+                                          for i, k in enumerate(plans)}
+                                   for name, rs in records.items()})
         finally:
-            record = _run_record(out, argv, started, summary, machine_now, seeds=seeds,
+            record = _run_record(out, argv, started, merged, machine_now, seeds=seeds,
                                  steps=args.steps, jobs=args.jobs, train_args=[],
                                  kernels=list(args.kernels), data_n=args.data_n)
         _report(out, "spread", "The main job over seeds and BLAS kernels",

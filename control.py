@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import planar
-from mse2c import (Config, _as_float, _as_positive_int, _matvec, _outer, encode, init_params,
+from mse2c import (Config, _as_float, _as_int, _matvec, _outer, encode, init_params,
                    latent_map, nonlinear_step_backward, nonlinear_step_forward,
                    transition_backward, transition_forward)
 
@@ -56,7 +56,7 @@ class ControlSettings:
 
     def __post_init__(self):
         for name in ("horizon", "iterations", "steps"):
-            object.__setattr__(self, name, _as_positive_int(name, getattr(self, name)))
+            object.__setattr__(self, name, _as_int(name, getattr(self, name)))
         if isinstance(self.random_plans, bool) or not isinstance(self.random_plans, int) \
                 or self.random_plans < 0:
             raise ValueError(f"random_plans: expected a non-negative int, got {self.random_plans!r}")
@@ -309,7 +309,7 @@ def anywhere_tasks(n, rng, min_moves=MIN_MOVES):
     and drawn again until the oracle needs at least `min_moves` moves from one to the other
     (`planar.move_distances`, the moves of `planar.shortest_path`). -> starts (n, 2),
     goals (n, 2), int positions (x, y); the first k tasks of any n agree."""
-    min_moves = _as_positive_int("min_moves", min_moves)
+    min_moves = _as_int("min_moves", min_moves)
     valid = planar.valid_positions()
     starts, goals, draws = [], [], 0
     while len(starts) < n:
@@ -455,7 +455,7 @@ def control_report(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roa
     `keep` episodes with their paths; "tasks"}."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol: expected one of {sorted(PROTOCOLS)}, got {protocol!r}")
-    n_tasks = TASKS[protocol] if n_tasks is None else _as_positive_int("n_tasks", n_tasks)
+    n_tasks = TASKS[protocol] if n_tasks is None else _as_int("n_tasks", n_tasks)
     if settings is None:
         settings = ControlSettings() if roadmap is None else ROADMAP_SETTINGS
     starts, goals = PROTOCOLS[protocol](n_tasks, np.random.default_rng(seed))

@@ -15,10 +15,13 @@ autodiff. Read it top to bottom with the paper open:
     8. Evaluation                  the paper's metrics, j-step losses, the latent map
     9. Argument checks             what every public function checks of its input
 
-What this file leaves out: BatchNorm (the public PyTorch code has it; plain ReLU MLPs train
-without it and keep every gradient easy to check) and GPU support. Beside it: `planar.py`,
-the Planar world and its data; `control.py`, planning in the learned latent space; `lab/`,
-the command line and the multi-model runs (`python mse2c.py` hands over to it).
+Left out: BatchNorm (the public code has it; plain ReLU MLPs train without it and keep every
+gradient easy to check) and GPU support. Beside it: `planar.py`, the Planar world and its data;
+`control.py`, planning in the latent space; `lab/`, the command line (`python mse2c.py`).
+
+Names: the code's x, u are the paper's images s and actions a; `mu_hat`, `Sigma_hat`,
+`z_hat` hold the paper's mu^j, Sigma^j, z^_{t+j} for j = 1..K. "eps" is three things: the
+standard-normal draw of (1) (noise["eps"]), the margin of (8) (`gersh_eps`) and Adam's guard.
 
 Symbols, used in every shape comment:
 
@@ -27,7 +30,8 @@ Symbols, used in every shape comment:
     M  images in one network call (N * (K + 1) for the encoder)
     C  channels, H x W  a feature map, k  kernel size; maps are stored (C, H, W, M)
 
-The equations the backward passes undo, numbered as in the tutorial notebook:
+The equations the backward passes undo, numbered here and in the tutorial notebook (the
+paper numbers none); (5) is the Bernoulli term, `bernoulli_nll`, NLL below (many codes' BCE):
 
     (1)  z_t = mu + exp(logvar / 2) * eps                      reparameterisation
     (2)  mu^j = A mu^{j-1} + B a_{t+j-1} + o,    mu^0 = mu      mean rollout
@@ -43,9 +47,8 @@ The equations the backward passes undo, numbered as in the tutorial notebook:
 `A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K; (2) and
 (3) carry the encoder's Gaussian through that linear map: the exact law of (4), were `A, B, o`
 constants (the global transition). With K = 1 and stability="none" the loss is E2C's, exactly.
-The decoder scores s_t at z_t and s_{t+j} at z^_{t+j}, as the paper's bound has it; with
-decoder_input="mean" it scores s_{t+j} at the mean of Q^j instead (mu^j of (2) for a linear
-transition), as the author's public code does: a noise-free image of each prediction.
+The decoder scores s_t at z_t and s_{t+j} at z^_{t+j}, as the paper's bound has it, or with
+decoder_input="mean" at Q^j's mean (mu^j of (2) if linear), as the public code does.
 """
 
 from __future__ import annotations
@@ -99,8 +102,7 @@ class Config:
     encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
     decoder_input: str = "sample"           # what the K predictions decode: "sample", z^_{t+j}
-                                            # of (4), the paper's; "mean", Q^j's mean, the
-                                            # public code's (mu^j of (2) for a linear model)
+                                            # of (4), the paper's; "mean", Q^j's, the public code's
     stability: str = "discrete"             # "discrete" (radius < 1), "gershgorin" (8), "none"
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
@@ -115,7 +117,7 @@ class Config:
     B_init: float = 0.15                    # latent move per unit action at the start
     sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
     lambda_consistency: float | None = None  # lambda_1; None: 8, or 40 at K = 1 (E2C's code:
-                                            # 0.25), resolved once: replace(cfg, K=1) keeps it
+                                            # 0.25), resolved anew by replace(cfg, K=...)
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"
@@ -197,14 +199,15 @@ def _span(i, stride, padding, n_windows, n):
 def _col2im(cols, stride, padding, H, W, start):
     """The adjoint of `_im2col` of the zero-padded map: add every window back where it came
     from, dropping what falls on the padding. cols (k, k, C, h, w, M), offsets first,
-    overwritten; start: a bias (C,) or 0 -> out (C, H, W, M), the unpadded map.
-    Offset i puts window r on pixel r s + i - p = s (r + di) + phase_i, (di, phase_i) =
-    divmod(i - p, s): an offset's windows all land in one phase of the map, di windows on
-    (dj across). Stored phase by phase, each offset is one add of two contiguous runs,
-    (di w + dj) M numbers apart, several times faster than many short strided rows. Only
-    windows on the padding would wrap; they are zeroed first."""
-    k, _, C, h, w, M = cols.shape
-    s = stride
+    overwritten; start: a bias (C,) or 0 -> out (C, H, W, M), the unpadded map. Plainly:
+
+        out = start; for i, j < k, r < h, c < w: out[:, r s + i - p, c s + j - p] +=
+        cols[i, j, :, r, c] where that pixel is inside the map (a test holds the two equal).
+
+    Faster: offset i puts window r on pixel r s + i - p = s (r + di) + phase_i, (di, phase_i)
+    = divmod(i - p, s): one phase per offset. Stored phase by phase, an offset is one add of two
+    contiguous runs, (di w + dj) M apart; windows on the padding (they would wrap) are zeroed."""
+    (k, _, C, h, w, M), s = cols.shape, stride
     row_windows = [_span(i, s, padding, h, H) for i in range(k)]   # those inside
     column_windows = [_span(j, s, padding, w, W) for j in range(k)]
     for i, windows in enumerate(row_windows):                  # the rest: zeroed
@@ -294,9 +297,13 @@ def conv_transpose2d_backward(dy, cache):
 # =============================================================================
 
 def bernoulli_nll(logits, x):
-    """(5) summed over the last axis: logits, x (..., D) -> nll (...), dlogits (..., D), finite
-    for any finite logit (softplus(l) = max(l, 0) + log1p(exp(-|l|)), sigmoid through tanh).
-    Temporaries are updated in place: this is the largest elementwise cost of a step."""
+    """(5) summed over the last axis: logits, x (..., D) -> nll (...), dlogits (..., D). Plainly
+
+        nll = sum(np.logaddexp(0, l) - x l),    dlogits = sigmoid(l) - x,
+
+    written below with softplus(l) = max(l, 0) + log1p(exp(-|l|)) and sigmoid(l) = (1 +
+    tanh(l / 2)) / 2, finite for any finite l, updating temporaries in place: this is the
+    largest elementwise cost of a step (the tests hold it to the plain form)."""
     abs_logits = np.abs(logits)
     # sum max(l, 0) = (sum l + sum |l|) / 2: no array for max(l, 0).
     nll = 0.5 * (np.sum(logits, axis=-1) + np.sum(abs_logits, axis=-1)) \
@@ -489,7 +496,7 @@ def sample_noise(cfg, n, rng):
     eps (n, Z) reparameterises z_t (1); w (n, K, Z) drives the sampled rollout (4)."""
     _check_config(cfg)
     _check_rng(rng)
-    n = _as_positive_int("n", n)
+    n = _as_int("n", n)
     return {"eps": rng.standard_normal((n, cfg.z_dim)).astype(cfg.dtype),
             "w": rng.standard_normal((n, cfg.K, cfg.z_dim)).astype(cfg.dtype)}
 
@@ -585,10 +592,7 @@ def decoder_backward(dlogits, cache, cfg, grads):
 def _add_gradients(grads, more):
     """grads += more, key by key, for a network used several times (chunks, K steps)."""
     for name, g in more.items():
-        if name in grads:
-            grads[name] += g
-        else:
-            grads[name] = g
+        grads[name] = grads[name] + g if name in grads else g
 
 
 def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
@@ -623,9 +627,8 @@ def transition_forward(params, cfg, z):
         A, B, o = (np.repeat(params[f"trans.{name}"][None], N, axis=0) for name in "ABo")
         return A, B, o, None
     h, trunk = mlp_forward(params, "trans", z, len(cfg.transition_hidden), relu_last=True)
-    heads = {}
-    for head in (("A",) if cfg.A_form == "full" else ("v", "r")) + ("B", "o"):
-        heads[head] = linear_forward(h, params[f"trans.{head}.W"], params[f"trans.{head}.b"])
+    heads = {head: linear_forward(h, params[f"trans.{head}.W"], params[f"trans.{head}.b"])
+             for head in (("A",) if cfg.A_form == "full" else ("v", "r")) + ("B", "o")}
     B, o = heads["B"][0].reshape(N, Z, U), heads["o"][0]
     if cfg.A_form == "full":
         A = heads["A"][0].reshape(N, Z, Z)
@@ -813,7 +816,7 @@ def forward(params, cfg, x, u, noise):
 def default_weights(cfg):
     """The weight of each loss term in the total: 1 for the bound's terms, lambda_1, lambda_2."""
     return {"reconstruction": 1.0, "prediction": 1.0, "kl_prior": 1.0,
-            "consistency": cfg.lambda_consistency, "stability": cfg.lambda_stability}
+            "consistency": float(cfg.lambda_consistency), "stability": cfg.lambda_stability}
 
 
 def _stability_matrices(cfg):
@@ -828,20 +831,20 @@ def _weights(cfg, weights):
     return {**default_weights(cfg), **_check_weights(weights)}
 
 
-def _loss_terms(cfg, out, bce, weight):
+def _loss_terms(cfg, out, nll, weight):
     """Every term per sample, with the gradient of each per-sample value but the Bernoulli
     ones (`decoder_nll` backpropagates those itself), and the batch means as Python floats.
-    bce (N, K+1): the Bernoulli term (5) of s_t, then of s_{t+1..t+K}."""
+    nll (N, K+1): the Bernoulli term (5) of s_t, then of s_{t+1..t+K}."""
     mu, logvar = out["mu"], out["logvar"]
     kl_prior, dkl_prior = kl_gaussian_diag(
         mu[:, 0], logvar[:, 0], np.zeros_like(mu[:, 0]), np.zeros_like(logvar[:, 0]))
     kl_cons, dkl_cons = kl_gaussian_full_diag(
         out["mu_hat"], out["Sigma_hat"], mu[:, 1:], logvar[:, 1:])   # (N, K)
-    stab, dstab = np.zeros(bce.shape[0], dtype=bce.dtype), {}
+    stab, dstab = np.zeros(nll.shape[0], dtype=nll.dtype), {}
     for name in _stability_matrices(cfg):
         loss_X, dstab[name] = stability_loss(out[name], cfg.stability, cfg.gersh_eps)
         stab = stab + loss_X
-    per_sample = {"reconstruction": bce[:, 0], "prediction": bce[:, 1:].sum(axis=1),
+    per_sample = {"reconstruction": nll[:, 0], "prediction": nll[:, 1:].sum(axis=1),
                   "kl_prior": kl_prior, "consistency": kl_cons.sum(axis=1), "stability": stab}
     terms = {name: float(np.mean(v)) for name, v in per_sample.items()}
     terms["upper"] = terms["reconstruction"] + terms["prediction"] + terms["kl_prior"]
@@ -853,16 +856,16 @@ def loss(params, cfg, x, u, noise, weights=None):
     """The loss alone, without the backward pass: -> (total, terms), as `loss_and_grads`."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     out = _forward(params, cfg, x, u, noise)[0]
-    bce, _ = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim))
-    terms, _ = _loss_terms(cfg, out, bce.reshape(x.shape[:2]), _weights(cfg, weights))
+    nll, _ = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim))
+    terms, _ = _loss_terms(cfg, out, nll.reshape(x.shape[:2]), _weights(cfg, weights))
     return terms["total"], terms
 
 
 def loss_and_grads(params, cfg, x, u, noise, weights=None):
     """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and its
     gradient for every parameter:
-    L_upper = BCE(s_t | z_t) + sum_j BCE(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I)),
-    and with decoder_input="mean" BCE(s_{t+j} | mean of Q^j) in place of BCE(s_{t+j} | z^_{t+j}):
+    L_upper = NLL(s_t | z_t) + sum_j NLL(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I)),
+    NLL (5) at the decoder's logits; decoder_input="mean" scores s_{t+j} at Q^j's mean:
     mu^j of (2) for a linear transition, f(z^_{t+j-1}, a_{t+j-1}) for the nonlinear one;
     L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})), gradients into both sides;
     L_stability = Gersh(A_t) + Gersh(B_t) ("discrete": the spectral-radius form), A_t's
@@ -882,15 +885,17 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
     """`loss_and_grads` on checked inputs (`train` checks its data once, not every step)."""
     out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise)
     N, K, Z = x.shape[0], cfg.K, cfg.z_dim
-
-    # --- backward: the batch mean and the weights enter here, once ------------------
-    scale = {name: weight[name] / N for name in LOSS_TERMS}
+    scale = {name: weight[name] / N for name in LOSS_TERMS}   # batch mean and weights, once
     grads = {}
-    dbce = np.empty((N, K + 1), dtype=x.dtype)       # d loss / d (each image's term (5))
-    dbce[:, 0], dbce[:, 1:] = scale["reconstruction"], scale["prediction"]
-    bce, dz_all = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim),
-                              dbce.ravel(), grads)
-    terms, (dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, bce.reshape(N, K + 1), weight)
+    # --- the decoder, forward and backward together: `decoder_nll` runs each chunk of
+    # images forward and straight back, while its activations are still in cache ----------
+    dnll = np.empty((N, K + 1), dtype=x.dtype)       # d loss / d (each image's term (5))
+    dnll[:, 0], dnll[:, 1:] = scale["reconstruction"], scale["prediction"]
+    nll, dz_all = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim),
+                              dnll.ravel(), grads)
+    terms, (dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, nll.reshape(N, K + 1), weight)
+
+    # --- backward through the KLs, the rollout, the transition and the encoder --------
     dz_all = dz_all.reshape(N, K + 1, Z)                               # z_t, then z^_{t+1..t+K}
     dmu_prior, dlogvar_prior = (scale["kl_prior"] * g for g in dkl_prior[:2])           # (6)
     dmu_hat, dSigma_hat, dmu_next, dlogvar_next = (scale["consistency"] * g for g in dkl_cons)  # (7)
@@ -941,7 +946,6 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     def value():                                 # f may give (total, terms), as loss does
         out = f(params)
         return out[0] if isinstance(out, tuple) else out
-
     errors = {}
     for key in keys:
         p, analytic = params[key], np.asarray(grads[key], dtype=np.float64)
@@ -996,8 +1000,7 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
     params: a dict of arrays; grads: gradients for some or all of them; state from
     `adam_init(params)`. A parameter missing from grads keeps its value, moments and step
     count t, as in PyTorch for a .grad of None: one held still (`freeze_transition`) is
-    released at t = 1, so its first steps are of size lr, not several times it.
-    Hyper-parameters are Python floats, so float32 parameters stay float32."""
+    released at t = 1, so its first steps are of size lr, not several times it."""
     lr, eps = _as_float("lr", lr), _as_float("eps", eps)
     beta1, beta2 = _as_float("beta1", beta1, zero_ok=True), _as_float("beta2", beta2, zero_ok=True)
     for name, beta in (("beta1", beta1), ("beta2", beta2)):
@@ -1011,31 +1014,21 @@ def adam_step(params, grads, state, lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8):
                          f"parameter, got t = {state.get('t')!r:.60}")
     for name, g in grads.items():
         m, v = state["m"][name], state["v"][name]
-        state["t"][name] += 1
-        t = state["t"][name]
+        t = state["t"][name] = state["t"][name] + 1
         m_scale, v_scale = 1.0 - beta1 ** t, 1.0 - beta2 ** t
-        work = (1.0 - beta1) * g                    # scratch arrays, reused: the operations
-        m *= beta1                                  # written above, in their order
-        m += work
-        np.multiply(g, 1.0 - beta2, out=work)
-        work *= g
+        m *= beta1
+        m += (1.0 - beta1) * g
         v *= beta2
-        v += work
-        step = work if work.dtype == v.dtype else np.empty_like(v)
-        np.divide(v, v_scale, out=step)
-        np.sqrt(step, out=step)
-        step += eps
-        np.divide(m, step, out=step)
-        step *= lr / m_scale
-        params[name] -= step
+        v += (1.0 - beta2) * g * g
+        params[name] -= m / (np.sqrt(v / v_scale) + eps) * (lr / m_scale)
 
 
 # =============================================================================
 # 7. Training
 # =============================================================================
 #
-# One visible loop: draw a batch, loss_and_grads, check, (weight decay, clip), adam_step,
-# log. Everything a run needs to go on is one TrainState, which a checkpoint holds whole.
+# One loop: draw a batch, loss_and_grads, check, (weight decay, clip), adam_step, log; all a
+# run needs to go on is one TrainState, which a checkpoint holds whole.
 
 SCHEDULES = ("constant", "cosine", "step")
 
@@ -1123,9 +1116,10 @@ def _first_non_finite(terms, grads, grad_norm, dtype):
     for name in LOSS_TERMS + ("total",):
         if not math.isfinite(terms[name]):
             return f"the {name} term is {terms[name]}"
-    for name, g in grads.items() if not math.isfinite(grad_norm) else ():  # else all finite
-        if not np.all(np.isfinite(g)):
-            return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
+    if not math.isfinite(grad_norm):                 # then some gradient is not finite
+        for name, g in grads.items():
+            if not np.all(np.isfinite(g)):
+                return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
     if not grad_norm < math.sqrt(np.finfo(dtype).max):
         return f"the gradient norm {grad_norm:.3g} overflows {np.dtype(dtype).name} when squared"
     return None
@@ -1143,12 +1137,11 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     data: a planar.Dataset (its train split) or a split with x (N, T+1, D), u (N, T, U),
     T >= K; rng: a numpy.random.Generator for a fresh run (it draws the parameters, every
     batch and every noise sample); state: a TrainState to resume instead (from `load`);
-    settings: default TrainSettings(); eval_data: a split (x, u) on which state and next
-    state loss are measured every settings.eval_every steps; verbose: a progress line every
-    5 seconds; callback(state, terms): called after every step; checkpoint: a path, written
-    every `checkpoint_every` steps and at the end; info: a dict saved in the checkpoint,
-    its "seconds" kept at the training time so far, earlier runs' included, at every save
-    (a stopped run loses only the time since its last checkpoint).
+    settings: default TrainSettings(); eval_data: a split on which state and next state
+    loss are measured every settings.eval_every steps; verbose: progress every 5 seconds;
+    callback(state, terms): after every step; checkpoint: a path, written every
+    `checkpoint_every` steps and at the end; info: a dict saved in it, its "seconds" the
+    training time so far, earlier runs' included.
 
     A step whose loss or gradient is not finite (or would overflow Adam's second moment), or
     whose covariance (3) is not positive definite, is not applied: the run stops, its params
@@ -1162,9 +1155,8 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     first_step, started = state.step, time.perf_counter()
     last_line, since_line, evaluating = started, [], 0.0
     if verbose and state.step < steps <= settings.freeze_transition:
-        print(f"the transition holds its start for all {steps} steps (the first "
-              f"{settings.freeze_transition} are frozen, TrainSettings.freeze_transition): "
-              "this run does not train it", flush=True)
+        print(f"the transition holds its start for all {steps} steps (TrainSettings.freeze_"
+              f"transition = {settings.freeze_transition}): this run does not train it", flush=True)
     earlier = 0.0 if info is None else info.get("seconds", 0.0)
 
     def save_checkpoint():
@@ -1301,9 +1293,8 @@ def load(path):
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
         if meta.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"written by an older mse2c (checkpoint version "
-                             f"{meta.get('version')!r}; this one reads version "
-                             f"{CHECKPOINT_VERSION}): delete it to train the model again")
+            raise ValueError(f"checkpoint version {meta.get('version')!r}, this mse2c reads "
+                             f"{CHECKPOINT_VERSION}: delete it to train the model again")
         cfg, settings = Config(**meta["config"]), TrainSettings(**meta["settings"])
         groups = {}
         for name, value in arrays.items():
@@ -1320,10 +1311,16 @@ def load(path):
         curves = {k: v.tolist() for k, v in groups.get("curve", {}).items()}
         if any(len(v) != meta["step"] for v in curves.values()):
             raise ValueError(f"its curves do not have one value per step ({meta['step']})")
+        counts, step = meta["adam_t"], int(meta["step"])    # Adam's: an int in [0, step] each
+        if not (isinstance(counts, dict) and set(counts) == set(specs)):
+            raise ValueError("its adam_t: expected a step count for each parameter of the model")
+        for name, t in counts.items():
+            if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= step:
+                raise ValueError(f"its adam_t[{name!r}]: expected an int in [0, {step}], got {t!r}")
         rng = np.random.Generator(getattr(np.random, meta["rng"]["bit_generator"])())
         rng.bit_generator.state = meta["rng"]
-        state = TrainState(params=groups["param"], rng=rng, step=int(meta["step"]),
-                           adam={"t": _step_counts(meta["adam_t"], specs, int(meta["step"])),
+        state = TrainState(params=groups["param"], rng=rng, step=step,
+                           adam={"t": counts,
                                  "m": groups["adam_m"], "v": groups["adam_v"]}, curves=curves,
                            evals={k: v.tolist() for k, v in groups.get("eval", {}).items()},
                            diverged=meta["diverged"])
@@ -1340,12 +1337,9 @@ def load(path):
 # 8. Evaluation
 # =============================================================================
 #
-# Every metric encodes a frame to its mean, mu_phi(s_t), and follows the transition's
-# mean: no sample is drawn, so a metric is a deterministic function of the parameters.
-# Beside them, the paper's two metrics as the author's public code would measure them
-# (its forward pass on the test split): the state loss decodes a sample z_t, the next
-# state loss the mean one-step prediction from mu_phi(s_t) with A_t, B_t, o_t at that
-# sample. Its draws come from a fixed seed, so these too are functions of the parameters.
+# Every metric encodes a frame to its mean, mu_phi(s_t), and follows the transition's mean:
+# a deterministic function of the parameters. Beside them, the paper's two metrics as the
+# public code measures them, from a sample z_t drawn from a fixed seed (`evaluate`).
 
 PUBLIC_EVAL_SEED = 0
 
@@ -1363,27 +1357,15 @@ def predict_means(params, cfg, z, u, hold=True):
     same for global and nonlinear). A runaway overflows quietly; `_nll` scores it inf."""
     means = []
     with np.errstate(invalid="ignore", over="ignore"):
-        if cfg.transition != "nonlinear":
-            A, B, o, _ = transition_forward(params, cfg, z)
         for j in range(u.shape[1]):
             if cfg.transition == "nonlinear":
                 z, _ = nonlinear_step_forward(params, cfg, z, u[:, j])
             else:
-                if not hold and j > 0:
+                if j == 0 or not hold:                  # at z_t, or at each predicted mean
                     A, B, o, _ = transition_forward(params, cfg, z)
                 z = _matvec(A, z) + _matvec(B, u[:, j]) + o                  # (2)
             means.append(z)
     return np.stack(means, axis=1)
-
-
-def _public_one_step(params, cfg, mu, z, u):
-    """The public code's one-step prediction: from the mean mu (M, Z), with the transition
-    at the sample z (M, Z), under u (M, U) -> (M, Z); nonlinear: f(z, a), Q^1's mean."""
-    with np.errstate(invalid="ignore", over="ignore"):
-        if cfg.transition == "nonlinear":
-            return nonlinear_step_forward(params, cfg, z, u)[0]
-        A, B, o, _ = transition_forward(params, cfg, z)
-        return _matvec(A, mu) + _matvec(B, u) + o                              # (2), j = 1
 
 
 def _nll(params, cfg, z, x):
@@ -1399,12 +1381,10 @@ def _mean_std(values, axis=None):
     is inf (a runaway rollout). -> {"mean", "std"}: floats, or lists along the other axis."""
     values = np.asarray(values, dtype=np.float64)
     finite = np.all(np.isfinite(values), axis=axis)
-    safe = np.where(np.isfinite(values), values, 0.0)
-    with np.errstate(over="ignore", invalid="ignore"):     # huge losses: std -> inf
-        mean = np.where(finite, safe.mean(axis=axis), np.inf)
-        std = np.where(finite, np.nan_to_num(safe.std(axis=axis), nan=np.inf, posinf=np.inf),
-                       np.inf)
-    return {"mean": mean.tolist(), "std": std.tolist()}
+    with np.errstate(over="ignore", invalid="ignore"):     # inf samples, huge losses: inf
+        mean, std = values.mean(axis=axis), values.std(axis=axis)
+    return {"mean": np.where(finite, mean, np.inf).tolist(),
+            "std": np.where(finite & ~np.isnan(std), std, np.inf).tolist()}
 
 
 def evaluate(params, cfg, data, horizon=10):
@@ -1414,10 +1394,9 @@ def evaluate(params, cfg, data, horizon=10):
     next state loss: -log P(s_{t+1} | mu^1), one step of the transition's mean from
     mu_phi(s_t) under a_t, every t < T; j-step loss, j = 1..min(horizon, T): from s_0,
     j steps of the mean, held ("held", the paper's rollout) or re-evaluated ("reevaluated").
-    The same two metrics as the public code measures them ("..._public"): the state loss
-    at z_t = mu_phi(s_t) + sigma_phi(s_t) eps (1), the next state loss at A_t mu_phi(s_t)
-    + B_t a_t + o_t with A_t, B_t, o_t at that z_t; eps standard normal from
-    PUBLIC_EVAL_SEED, one per frame (in cfg.dtype).
+    As the public code measures them ("..._public"): the state loss at z_t = mu_phi(s_t) +
+    sigma_phi(s_t) eps (1), eps from PUBLIC_EVAL_SEED, the next state loss at A_t mu_phi(s_t)
+    + B_t a_t + o_t with A_t, B_t, o_t at that z_t.
     -> {"state_loss": {"mean", "std"}, "next_state_loss": {...}, "state_loss_public": {...},
     "next_state_loss_public": {...}, "jstep_held": {"mean": [J], "std": [J]},
     "jstep_reevaluated": {...}}, mean and std over test samples."""
@@ -1432,11 +1411,16 @@ def evaluate(params, cfg, data, horizon=10):
     one_step = predict_means(params, cfg, mu_t, u_t[:, None])[:, 0]
     eps = np.random.default_rng(PUBLIC_EVAL_SEED).standard_normal(mu_t.shape, dtype=mu_t.dtype)
     z_t = mu_t + np.exp(0.5 * logvar[:, :T].reshape(-1, Z)) * eps                 # (1)
+    with np.errstate(invalid="ignore", over="ignore"):    # the public code's one step: from
+        if cfg.transition == "nonlinear":                 # mu_t, A_t, B_t, o_t at z_t;
+            public_step = nonlinear_step_forward(params, cfg, z_t, u_t)[0]   # Q^1's mean
+        else:
+            A, B, o, _ = transition_forward(params, cfg, z_t)
+            public_step = _matvec(A, mu_t) + _matvec(B, u_t) + o                 # (2), j = 1
     result = {"state_loss": _mean_std(_nll(params, cfg, mu_t, s_t)),
               "next_state_loss": _mean_std(_nll(params, cfg, one_step, s_next)),
               "state_loss_public": _mean_std(_nll(params, cfg, z_t, s_t)),
-              "next_state_loss_public": _mean_std(_nll(
-                  params, cfg, _public_one_step(params, cfg, mu_t, z_t, u_t), s_next))}
+              "next_state_loss_public": _mean_std(_nll(params, cfg, public_step, s_next))}
     J = min(horizon, T)
     for hold, name in ((True, "jstep_held"), (False, "jstep_reevaluated")):
         means = predict_means(params, cfg, mu[:, 0], u[:, :J], hold=hold)
@@ -1477,10 +1461,10 @@ def _check_config_fields(cfg):
         if value not in allowed:
             raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
     for name in ("K", "z_dim", "u_dim", "x_dim"):
-        object.__setattr__(cfg, name, _as_positive_int(name, getattr(cfg, name)))
+        object.__setattr__(cfg, name, _as_int(name, getattr(cfg, name)))
     if cfg.decode_chunk is not None:                   # None: see decoder_nll
         object.__setattr__(cfg, "decode_chunk",
-                           _as_positive_int("decode_chunk", cfg.decode_chunk, " or None"))
+                           _as_int("decode_chunk", cfg.decode_chunk, 1, " or None"))
     for name in ("encoder_hidden", "decoder_hidden", "transition_hidden",
                  "conv_channels", "deconv_channels"):
         value = getattr(cfg, name)
@@ -1489,12 +1473,13 @@ def _check_config_fields(cfg):
                 for v in value)):
             raise ValueError(f"{name}: expected a tuple of positive ints, got {value!r}")
         object.__setattr__(cfg, name, tuple(int(v) for v in value))
-    if cfg.lambda_consistency is None:
-        object.__setattr__(cfg, "lambda_consistency",
-                           LAMBDA_CONSISTENCY_K1 if cfg.K == 1 else LAMBDA_CONSISTENCY)
+    if cfg.lambda_consistency is None or type(cfg.lambda_consistency) is _Resolved:
+        object.__setattr__(cfg, "lambda_consistency", _Resolved(  # again after a replace(K=)
+            LAMBDA_CONSISTENCY_K1 if cfg.K == 1 else LAMBDA_CONSISTENCY))
     for name, zero_ok in (("sigma_w", False), ("gersh_eps", False), ("B_init", True),
                           ("lambda_consistency", True), ("lambda_stability", True)):
-        object.__setattr__(cfg, name, _as_float(name, getattr(cfg, name), zero_ok))
+        if type(value := getattr(cfg, name)) is not _Resolved:
+            object.__setattr__(cfg, name, _as_float(name, value, zero_ok))
     for name, needed in (("transition_hidden", cfg.transition != "global"),
                          ("conv_channels", cfg.encoder == "conv"),
                          ("deconv_channels", cfg.decoder == "deconv")):
@@ -1511,25 +1496,26 @@ def _check_config_fields(cfg):
         _map_side(cfg.x_dim, len(cfg.deconv_channels), "decoder='deconv'")
 
 
+class _Resolved(float):
+    """A default Config resolved from None: `dataclasses.replace` resolves it anew."""
+
+
 def _check_settings_fields(settings):
     """TrainSettings' fields, each checked and cast."""
     if settings.schedule not in SCHEDULES:
         raise ValueError(f"schedule: expected one of {SCHEDULES}, got {settings.schedule!r}")
-    object.__setattr__(settings, "batch", _as_positive_int("batch", settings.batch))
-    for name in ("warmup", "freeze_transition", "eval_every"):
-        value = getattr(settings, name)
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-            raise ValueError(f"{name}: expected a non-negative int, got {value!r}")
-        object.__setattr__(settings, name, int(value))
+    for name, least in (("batch", 1), ("warmup", 0), ("freeze_transition", 0), ("eval_every", 0)):
+        object.__setattr__(settings, name, _as_int(name, getattr(settings, name), least))
     for name, zero_ok in (("lr", False), ("lr_final", False), ("weight_decay", True),
                           ("clip_norm", True)):         # lr_final > 0: Adam needs lr > 0
         object.__setattr__(settings, name, _as_float(name, getattr(settings, name), zero_ok))
 
 
-def _as_positive_int(name, value, or_else=""):
-    """value as a Python int >= 1, or a ValueError naming the field."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name}: expected a positive int{or_else}, got {value!r}")
+def _as_int(name, value, least=1, or_else=""):
+    """value as a Python int >= least (1: positive, 0: non-negative), or a ValueError."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+        raise ValueError(f"{name}: expected a {('non-negative', 'positive')[least]} int"
+                         f"{or_else}, got {value!r}")
     return int(value)
 
 
@@ -1603,9 +1589,8 @@ def _check_inputs(params, cfg, x, u, noise):
         if not np.all(np.isfinite(p)):
             raise ValueError(f"params[{name!r}]: expected finite values, got "
                              f"{np.sum(~np.isfinite(p))} non-finite entries")
-    K = cfg.K
-    x = _as_finite("x", x, ("N", K + 1, cfg.x_dim), dtype, "pixel values", bounds=(0, 1))
-    N = x.shape[0]
+    x = _as_finite("x", x, ("N", cfg.K + 1, cfg.x_dim), dtype, "pixel values", bounds=(0, 1))
+    N, K = x.shape[0], cfg.K
     u = _as_finite("u", u, (N, K, cfg.u_dim), dtype)
     if not isinstance(noise, dict) or set(noise) != {"eps", "w"}:
         got = sorted(noise) if isinstance(noise, dict) else type(noise).__name__
@@ -1623,12 +1608,8 @@ def _check_weights(weights):
         raise ValueError(f"weights: expected a dict of term -> float, got {type(weights).__name__}")
     if unknown := set(weights) - set(LOSS_TERMS):
         raise ValueError(f"weights: expected keys among {LOSS_TERMS}, got {sorted(unknown)}")
-    for name, value in weights.items():
-        if not (isinstance(value, (int, float, np.integer, np.floating))
-                and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"weights[{name!r}]: expected a non-negative finite float, "
-                             f"got {value!r}")
-    return {name: float(value) for name, value in weights.items()}
+    return {name: _as_float(f"weights[{name!r}]", value, zero_ok=True)
+            for name, value in weights.items()}
 
 
 def _check_train_args(cfg, steps, rng, settings, state, checkpoint, checkpoint_every):
@@ -1636,7 +1617,7 @@ def _check_train_args(cfg, steps, rng, settings, state, checkpoint, checkpoint_e
     _check_config(cfg)
     if not isinstance(settings, TrainSettings):
         raise ValueError(f"settings: expected a mse2c.TrainSettings, got {type(settings).__name__}")
-    steps = _as_positive_int("steps", steps)
+    steps = _as_int("steps", steps)
     if state is None:
         _check_rng(rng)
     elif rng is not None or not isinstance(state, TrainState):
@@ -1645,7 +1626,7 @@ def _check_train_args(cfg, steps, rng, settings, state, checkpoint, checkpoint_e
                          f"rng={type(rng).__name__}")
     if checkpoint is not None:
         _check_checkpointable(rng if state is None else state.rng)
-    return steps, _as_positive_int("checkpoint_every", checkpoint_every)
+    return steps, _as_int("checkpoint_every", checkpoint_every)
 
 
 def _check_train_data(params, cfg, data):
@@ -1667,19 +1648,6 @@ def _check_checkpointable(rng):
         raise ValueError(f"rng: a checkpointed run needs a PCG64 generator "
                          f"(numpy.random.default_rng), got {type(rng.bit_generator).__name__}")
 
-
-def _step_counts(counts, specs, step):
-    """Adam's step counts from a checkpoint's JSON: an int in [0, step] per parameter."""
-    if not isinstance(counts, dict) or set(counts) != set(specs):
-        raise ValueError("its adam_t: expected a step count for each parameter of the model, "
-                         f"got {type(counts).__name__} "
-                         + (f"with keys missing {sorted(set(specs) - set(counts))[:3]} and "
-                            f"extra {sorted(set(counts) - set(specs))[:3]}"
-                            if isinstance(counts, dict) else ""))
-    for name, t in counts.items():
-        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= step:
-            raise ValueError(f"its adam_t[{name!r}]: expected an int in [0, {step}], got {t!r}")
-    return dict(counts)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The edges a first lab meets: what a teacher building one from the documents runs into
 when a call is made as the documents suggest, and what it must say when it is wrong."""
 
+import json
 import re
 import warnings
 
@@ -52,8 +53,8 @@ def test_a_run_shorter_than_the_freeze_says_that_it_does_not_train_the_transitio
     state = mse2c.train(cfg, toy_data(), 3, np.random.default_rng(0),
                         mse2c.TrainSettings(batch=4, freeze_transition=5))
     first = capsys.readouterr().out.splitlines()[0]
-    assert first == ("the transition holds its start for all 3 steps (the first 5 are frozen, "
-                     "TrainSettings.freeze_transition): this run does not train it")
+    assert first == ("the transition holds its start for all 3 steps (TrainSettings."
+                     "freeze_transition = 5): this run does not train it")
     start = mse2c.init_params(cfg, np.random.default_rng(0))
     assert all(np.array_equal(state.params[k], start[k]) for k in start if k.startswith("trans."))
     mse2c.train(cfg, toy_data(), 6, np.random.default_rng(0),
@@ -194,3 +195,16 @@ def test_the_worked_lab_of_docs_teaching_md_runs_as_written(tmp_path, monkeypatc
     out = capsys.readouterr().out.splitlines()
     assert [line.split(":")[0] for line in out[:3]] == ["K = 1", "K = 3", "ReLU without its mask"]
     assert out[3].startswith("state loss ") and len(out) == 4
+
+
+def test_replace_resolves_the_default_consistency_weight_for_the_new_K_and_keeps_a_given_one():
+    from dataclasses import asdict, replace
+    e2c, ms3 = mse2c.Config(K=1), mse2c.Config(K=3)
+    assert replace(ms3, K=1).lambda_consistency == e2c.lambda_consistency == 40.0
+    assert replace(e2c, K=5).lambda_consistency == mse2c.Config(K=5).lambda_consistency == 8.0
+    assert replace(mse2c.Config(K=3, lambda_consistency=8.0), K=1).lambda_consistency == 8.0
+    assert replace(ms3, K=1) == e2c
+    # the resolved default compares and stores as the plain number: records keep matching
+    assert ms3 == mse2c.Config(K=3, lambda_consistency=8.0)
+    assert json.loads(json.dumps(asdict(e2c)))["lambda_consistency"] == 40.0
+    assert type(mse2c.default_weights(e2c)["consistency"]) is float

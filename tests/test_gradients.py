@@ -192,6 +192,25 @@ def test_input_gradient_is_the_adjoint_of_the_forward_pass_on_every_small_geomet
     assert checked > 1000
 
 
+def test_col2im_is_its_docstrings_plain_loop_on_every_small_geometry():
+    """`_col2im`'s phase-by-phase adds equal the plain loop its docstring gives, to round-off."""
+    rng = np.random.default_rng(9)
+    checked = 0
+    for H, W, k, s, p in SMALL_GEOMETRIES:
+        h, w = (H + 2 * p - k) // s + 1, (W + 2 * p - k) // s + 1
+        if min(h, w) < 1:
+            continue
+        cols, start = rng.standard_normal((k, k, 2, h, w, 3)), rng.standard_normal(2)
+        plain = np.broadcast_to(start[:, None, None, None], (2, H, W, 3)).copy()
+        for i, j, r, c in itertools.product(range(k), range(k), range(h), range(w)):
+            if 0 <= r * s + i - p < H and 0 <= c * s + j - p < W:
+                plain[:, r * s + i - p, c * s + j - p] += cols[i, j, :, r, c]
+        fast = mse2c._col2im(cols.copy(), s, p, H, W, start)
+        np.testing.assert_allclose(fast, plain, rtol=0, atol=1e-12, err_msg=str((H, W, k, s, p)))
+        checked += 1
+    assert checked > 1000
+
+
 @settings(max_examples=60, deadline=None)
 @given(layer=st.sampled_from(sorted(CONVOLUTIONS)), H=st.integers(1, 6), W=st.integers(1, 6),
        k=st.integers(1, 7), stride=st.integers(1, 3), padding=st.integers(0, 4),

@@ -122,7 +122,7 @@ def test_bad_model_input_raises_value_error_naming_it(entry, name, breaks, messa
 
 @pytest.mark.parametrize("weights, message", [
     ([("prediction", 0.0)], r"^weights: expected a dict of term -> float, got list$"),
-    ({"prediction": "0"}, r"^weights\['prediction'\]: expected a non-negative finite float"),
+    ({"prediction": "0"}, r"^weights\['prediction'\]: expected a non-negative finite number"),
     ({"consistency": math.nan}, r"^weights\['consistency'\]: expected a non-negative finite"),
     ({"stability": -1.0}, r"^weights\['stability'\]: expected a non-negative finite"),
 ], ids=["list", "string", "nan", "negative"])

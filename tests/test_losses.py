@@ -566,6 +566,16 @@ def test_bernoulli_equals_naive_formula_for_moderate_logits(case):
     np.testing.assert_allclose(dlogits, p - x, rtol=0, atol=1e-12)
 
 
+@settings(max_examples=60, deadline=None)
+@given(logits_and_targets(700.0))
+def test_bernoulli_in_place_equals_its_docstrings_plain_form(case):
+    logits, x = case
+    nll, dlogits = mse2c.bernoulli_nll(logits, x)
+    plain = np.sum(np.logaddexp(0, logits) - x * logits, axis=-1)
+    np.testing.assert_allclose(nll, plain, rtol=1e-12, atol=1e-12 * np.sum(np.abs(logits)))
+    np.testing.assert_allclose(dlogits, special.expit(logits) - x, rtol=0, atol=1e-15)
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 @settings(max_examples=60, deadline=None)
 @given(case=logits_and_targets(1e4))

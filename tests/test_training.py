@@ -483,8 +483,8 @@ def test_windows_are_k_plus_1_consecutive_frames_of_one_trajectory():
 
 def test_a_checkpoint_of_an_older_version_says_so_and_what_to_do(checkpoint_file):
     _meta_set(checkpoint_file, version=1)
-    with pytest.raises(mse2c.CheckpointError, match=r"written by an older mse2c \(checkpoint "
-                       r"version 1; this one reads version 2\): delete it to train the model"):
+    with pytest.raises(mse2c.CheckpointError, match=r"checkpoint version 1, this mse2c reads "
+                       r"2: delete it to train the model"):
         mse2c.load(checkpoint_file)
 
 

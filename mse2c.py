@@ -15,9 +15,8 @@ autodiff. Read it top to bottom with the paper open:
     8. Evaluation                  the paper's metrics, j-step losses, the latent map
     9. Argument checks             what every public function checks of its input
 
-Left out: BatchNorm (the public code has it; plain ReLU MLPs train without it and keep every
-gradient easy to check) and GPU support. Beside it: `planar.py`, the Planar world and its data;
-`control.py`, planning in the latent space; `lab/`, the command line (`python mse2c.py`).
+Left out: BatchNorm (the public code's; plain ReLU MLPs train without it) and GPUs. Beside it:
+`planar.py`, the world and its data; `control.py`, planning; `lab/`, the command line.
 
 Names: the code's x, u are the paper's images s and actions a; `mu_hat`, `Sigma_hat`,
 `z_hat` hold the paper's mu^j, Sigma^j, z^_{t+j} for j = 1..K. "eps" is three things: the
@@ -397,9 +396,8 @@ def stability_loss(X, kind, eps):
 def _dense_sizes(cfg):
     """Layer widths of every dense stack, input first."""
     Z, U, D = cfg.z_dim, cfg.u_dim, cfg.x_dim
-    enc_in = D
-    if cfg.encoder == "conv":
-        enc_in = cfg.conv_channels[-1] * _map_side(D, len(cfg.conv_channels)) ** 2
+    enc_in = (D if cfg.encoder == "mlp" else
+              cfg.conv_channels[-1] * _map_side(D, len(cfg.conv_channels)) ** 2)
     sizes = {"enc": (enc_in,) + cfg.encoder_hidden + (2 * Z,)}
     if cfg.decoder == "mlp":
         sizes["dec"] = (Z,) + cfg.decoder_hidden + (D,)
@@ -482,8 +480,7 @@ def _init_means(cfg):
 def init_params(cfg, rng):
     """A fresh parameter dict, name -> array of cfg.dtype, drawn from rng (a Generator):
     Gaussian weights (He before ReLUs), zero biases but the transition's (`_init_means`)."""
-    _check_config(cfg)
-    _check_rng(rng)
+    _check_types(cfg=cfg, rng=rng)
     params = {name: rng.standard_normal(shape) * std
               for name, (shape, std) in param_specs(cfg).items()}
     for name, mean in _init_means(cfg).items():
@@ -494,8 +491,7 @@ def init_params(cfg, rng):
 def sample_noise(cfg, n, rng):
     """The standard-normal draws of one step, kept so a gradient check can hold them fixed.
     eps (n, Z) reparameterises z_t (1); w (n, K, Z) drives the sampled rollout (4)."""
-    _check_config(cfg)
-    _check_rng(rng)
+    _check_types(cfg=cfg, rng=rng)
     n = _as_int("n", n)
     return {"eps": rng.standard_normal((n, cfg.z_dim)).astype(cfg.dtype),
             "w": rng.standard_normal((n, cfg.K, cfg.z_dim)).astype(cfg.dtype)}
@@ -597,10 +593,9 @@ def _add_gradients(grads, more):
 
 def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
     """The Bernoulli term (5) of every image and, given `grads`, its backward pass through
-    the decoder, cfg.decode_chunk images at a time so that a chunk's activations are still
-    in cache for its backward (None: 64 for deconv, fastest at N = 128, K = 5; all for mlp).
-    z (M, Z), x (M, D); dnll (M,), needed with grads: d loss / d (each image's term)
-    -> nll (M,), dz (M, Z) or None; adds the decoder's gradients into grads."""
+    the decoder, cfg.decode_chunk images at a time, each chunk's activations still in cache
+    for its backward (None: 64 for deconv, fastest at N = 128, K = 5; all for mlp). z (M, Z),
+    x (M, D); dnll (M,) with grads: d loss / d (each image's term) -> nll (M,), dz or None."""
     chunk = cfg.decode_chunk or (64 if cfg.decoder == "deconv" else z.shape[0])
     nll = np.empty(z.shape[0], dtype=z.dtype)
     dz = None if grads is None else np.empty_like(z)
@@ -968,9 +963,9 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
 
 
 def check_gradients_by_term(params, cfg, x, u, noise, h=1e-5, keys=None):
-    """`check_gradients` of each loss term alone (weights: that term 1, the others 0), so
-    that a wrong gradient of a small term is not hidden by a large one. Arguments as
-    `loss_and_grads`, then h and keys as `check_gradients`. -> {term: {key: error}}."""
+    """`check_gradients` of each loss term alone (weights: that term 1, the others 0): a small
+    term's wrong gradient is not hidden by a large one. Arguments as `loss_and_grads`, then h
+    and keys as `check_gradients`. -> {term: {key: error}}."""
     errors = {}
     for term in LOSS_TERMS:
         alone = {name: float(name == term) for name in LOSS_TERMS}
@@ -1040,14 +1035,13 @@ class TrainSettings:
 
     batch: int = 128                    # windows of K + 1 frames per step
     lr: float = 1e-3                    # Adam's learning rate at its peak
-    schedule: str = "cosine"            # "constant"; "cosine" decay to lr_final; "step": lr
-                                        # halved after each third of the run (PCC's)
+    schedule: str = "cosine"            # "constant"; "cosine" to lr_final; "step" halves each 3rd
     lr_final: float = 1e-5              # where "cosine" ends
     warmup: int = 0                     # steps of linear warm-up from 0 to lr
     weight_decay: float = 0.0           # L2 added to the gradient, as PyTorch's Adam (1e-3)
     clip_norm: float = 0.0              # clip the global gradient norm to this; 0: off
-    freeze_transition: int = 2000       # steps the transition holds its start, z' = z +
-                                        # B_init a, while the encoder and decoder fit it
+    freeze_transition: int = 2000       # steps the transition holds z' = z + B_init a
+    consistency_boost: float = 1.0      # lambda_1 x this in the freeze (consistency_factor)
     eval_every: int = 1000              # steps between test-set evaluations (0: none)
 
     def __post_init__(self):
@@ -1062,23 +1056,30 @@ def reference_settings():
 
 def learning_rate(settings, steps, step):
     """The learning rate of step `step` (1-based) of a run of `steps` steps."""
-    lr = settings.lr
-    if settings.warmup and step <= settings.warmup:
-        return lr * step / settings.warmup
+    lr, warmup = settings.lr, settings.warmup
+    if warmup and step <= warmup:
+        return lr * step / warmup
     if settings.schedule == "cosine":
-        done = (step - settings.warmup) / max(1, steps - settings.warmup)
+        done = (step - warmup) / max(1, steps - warmup)
         return settings.lr_final + 0.5 * (lr - settings.lr_final) * (1 + math.cos(math.pi * done))
     if settings.schedule == "step":
         return lr * 0.5 ** min(2, 3 * (step - 1) // steps)
     return lr
 
 
+def consistency_factor(settings, step):
+    """lambda_1's factor at step `step` (1-based): consistency_boost up to the freeze's end,
+    then linearly down to 1 over as many steps again (1 throughout at the default boost)."""
+    boost, freeze = settings.consistency_boost, settings.freeze_transition
+    return boost + (1.0 - boost) * min(1.0, max(0, step - freeze) / max(1, freeze))
+
+
 @dataclass
 class TrainState:
     """Everything a run needs to go on, bit for bit: params, adam (`adam_init`); rng, which
-    drew the parameters and draws every batch and noise sample; step, steps done; curves:
-    name -> one float per step (each term, "lr", "grad_norm"); evals: name -> one float per
-    evaluation ("step", "state_loss", "next_state_loss"); diverged: None, or why it stopped."""
+    draws the parameters, every batch and noise sample; step, steps done; curves: a float per
+    step of each term, "lr", "grad_norm"; evals: a float per evaluation of "step",
+    "state_loss", "next_state_loss"; diverged: None, or why it stopped."""
 
     params: dict
     adam: dict
@@ -1116,10 +1117,9 @@ def _first_non_finite(terms, grads, grad_norm, dtype):
     for name in LOSS_TERMS + ("total",):
         if not math.isfinite(terms[name]):
             return f"the {name} term is {terms[name]}"
-    if not math.isfinite(grad_norm):                 # then some gradient is not finite
-        for name, g in grads.items():
-            if not np.all(np.isfinite(g)):
-                return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
+    for name, g in grads.items():                    # a finite norm: all are finite
+        if not math.isfinite(grad_norm) and not np.all(np.isfinite(g)):
+            return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
     if not grad_norm < math.sqrt(np.finfo(dtype).max):
         return f"the gradient norm {grad_norm:.3g} overflows {np.dtype(dtype).name} when squared"
     return None
@@ -1143,9 +1143,9 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     `checkpoint_every` steps and at the end; info: a dict saved in it, its "seconds" the
     training time so far, earlier runs' included.
 
-    A step whose loss or gradient is not finite (or would overflow Adam's second moment), or
-    whose covariance (3) is not positive definite, is not applied: the run stops, its params
-    those the step started from, `state.diverged` naming the step and term. -> the TrainState."""
+    A step whose loss or gradient is not finite (or overflows Adam's second moment), or whose
+    covariance (3) is not positive definite, is not applied: the run stops, its params those
+    before it, `state.diverged` naming the step and term. -> the TrainState."""
     settings = TrainSettings() if settings is None else settings
     steps, checkpoint_every = _check_train_args(cfg, steps, rng, settings, state,
                                                 checkpoint, checkpoint_every)
@@ -1167,6 +1167,7 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
     while state.step < steps and state.diverged is None:
         step = state.step + 1
         lr = learning_rate(settings, steps, step)
+        weight["consistency"] = cfg.lambda_consistency * consistency_factor(settings, step)
         xb, ub = draw_batch(x, u, cfg.K, settings.batch, run_rng)
         noise = sample_noise(cfg, settings.batch, run_rng)
         try:
@@ -1484,9 +1485,9 @@ def _check_config_fields(cfg):
                          ("conv_channels", cfg.encoder == "conv"),
                          ("deconv_channels", cfg.decoder == "deconv")):
         if needed and not getattr(cfg, name):
-            raise ValueError(f"{name}: expected at least one width for "
-                             f"transition={cfg.transition!r}, encoder={cfg.encoder!r}, "
-                             f"decoder={cfg.decoder!r}, got ()")
+            raise ValueError(f"{name}: expected at least one width for transition="
+                             f"{cfg.transition!r}, encoder={cfg.encoder!r}, decoder="
+                             f"{cfg.decoder!r}, got ()")
     if cfg.A_form != "full" and cfg.transition != "locally_linear":
         raise ValueError(f"A_form: {cfg.A_form!r} applies to transition='locally_linear' "
                          f"only, got transition={cfg.transition!r}")
@@ -1501,13 +1502,13 @@ class _Resolved(float):
 
 
 def _check_settings_fields(settings):
-    """TrainSettings' fields, each checked and cast."""
+    """TrainSettings' fields, each checked and cast (lr_final > 0 too: Adam needs lr > 0)."""
     if settings.schedule not in SCHEDULES:
         raise ValueError(f"schedule: expected one of {SCHEDULES}, got {settings.schedule!r}")
     for name, least in (("batch", 1), ("warmup", 0), ("freeze_transition", 0), ("eval_every", 0)):
         object.__setattr__(settings, name, _as_int(name, getattr(settings, name), least))
     for name, zero_ok in (("lr", False), ("lr_final", False), ("weight_decay", True),
-                          ("clip_norm", True)):         # lr_final > 0: Adam needs lr > 0
+                          ("clip_norm", True), ("consistency_boost", False)):
         object.__setattr__(settings, name, _as_float(name, getattr(settings, name), zero_ok))
 
 
@@ -1530,14 +1531,14 @@ def _as_float(name, value, zero_ok=False):
     return float(value)
 
 
-def _check_config(cfg):
-    if not isinstance(cfg, Config):
-        raise ValueError(f"cfg: expected a mse2c.Config, got {type(cfg).__name__}")
-
-
-def _check_rng(rng):
-    if not isinstance(rng, np.random.Generator):
-        raise ValueError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+def _check_types(**given):
+    """Each argument of its kind (cfg a Config, rng a Generator, settings a TrainSettings)."""
+    kinds = {"cfg": (Config, "a mse2c.Config"),
+             "settings": (TrainSettings, "a mse2c.TrainSettings"),
+             "rng": (np.random.Generator, "a numpy.random.Generator")}
+    for name, value in given.items():
+        if not isinstance(value, kinds[name][0]):
+            raise ValueError(f"{name}: expected {kinds[name][1]}, got {type(value).__name__}")
 
 
 def _as_finite(name, value, shape, dtype, what="values", bounds=None):
@@ -1573,7 +1574,7 @@ def _as_finite(name, value, shape, dtype, what="values", bounds=None):
 
 def _check_inputs(params, cfg, x, u, noise):
     """Validate everything a forward pass takes; returns x, u, noise cast to cfg.dtype."""
-    _check_config(cfg)
+    _check_types(cfg=cfg)
     dtype = np.dtype(cfg.dtype)
     specs = param_specs(cfg)
     if not isinstance(params, dict) or set(params) != set(specs):
@@ -1614,12 +1615,10 @@ def _check_weights(weights):
 
 def _check_train_args(cfg, steps, rng, settings, state, checkpoint, checkpoint_every):
     """What `train` is given, but the data: -> steps and checkpoint_every as ints."""
-    _check_config(cfg)
-    if not isinstance(settings, TrainSettings):
-        raise ValueError(f"settings: expected a mse2c.TrainSettings, got {type(settings).__name__}")
+    _check_types(cfg=cfg, settings=settings)
     steps = _as_int("steps", steps)
     if state is None:
-        _check_rng(rng)
+        _check_types(rng=rng)
     elif rng is not None or not isinstance(state, TrainState):
         raise ValueError("state: expected a TrainState to resume (with rng=None: the state "
                          f"carries its generator), got state={type(state).__name__}, "

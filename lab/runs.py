@@ -175,6 +175,19 @@ class Training:
             "steps": self.steps, "seed": self.seed,
             "data": {"n": self.data_n, "T": planar.DATA_T, "seed": self.data_seed}}))
 
+    @staticmethod
+    def of_record(stored):
+        """The Training a metrics.json's "training" names, read through today's Config and
+        TrainSettings (a field added since takes its default); None if it names none."""
+        try:
+            if stored["data"]["T"] != planar.DATA_T:
+                return None
+            return Training(Config(**stored["config"]), TrainSettings(**stored["settings"]),
+                            stored["steps"], stored["seed"], stored["data"]["n"],
+                            stored["data"]["seed"])
+        except (KeyError, TypeError, ValueError):
+            return None
+
 
 def training_of(options):
     """The Training of `python mse2c.py train` with these options: a dict of its argparse
@@ -462,7 +475,7 @@ def _record(folder, tasks=None, training=None):
     model = record["metrics"].get("model")
     if model is None or record["figures"].get("model") != model:
         return None
-    if training is not None and record["metrics"].get("training") != training.record():
+    if training is not None and Training.of_record(record["metrics"].get("training")) != training:
         return None
     if tasks is None:
         return {**record, "analysis": None}
@@ -820,8 +833,11 @@ def command_table1(args, argv):
 
 # The main job's rows: each model's step sees 128 windows' images at most (E2C 128 of 2
 # frames, ms-E2C(5) 64 of 6), and E2C, the cheaper step, is done within ms-E2C(5)'s time.
+# ms-E2C(5) weighs its consistency MAIN_BOOST times through the freeze, back to lambda_1
+# by twice its length: without it two seeds of ten fold their maps (docs/training.md).
+MAIN_BOOST = 4.0
 MAIN_ROWS = (("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH)),
-             ("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH)))
+             ("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH, consistency_boost=MAIN_BOOST)))
 
 
 def command_main(args, argv):

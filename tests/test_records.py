@@ -177,6 +177,6 @@ def test_each_committed_models_command_makes_its_record_again():
         words = shlex.split((folder / "command.txt").read_text())
         args = parser.parse_args(words[3:])
         metrics = json.loads((folder / "metrics.json").read_text())
-        assert runs.training_of(vars(args)).record() == metrics["training"], folder
+        assert runs.training_of(vars(args)) == runs.Training.of_record(metrics["training"]), folder
         assert Path(args.out) == folder.relative_to(ROOT), folder
         assert args.analysis == (folder / "analysis.json").exists(), folder

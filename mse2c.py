@@ -1069,9 +1069,9 @@ def learning_rate(settings, steps, step):
 
 def consistency_factor(settings, step):
     """lambda_1's factor at step `step` (1-based): consistency_boost up to the freeze's end,
-    then linearly down to 1 over as many steps again (1 throughout at the default boost)."""
+    then linearly down to 1 over a quarter of its length (1 throughout at the default boost)."""
     boost, freeze = settings.consistency_boost, settings.freeze_transition
-    return boost + (1.0 - boost) * min(1.0, max(0, step - freeze) / max(1, freeze))
+    return boost + (1.0 - boost) * min(1.0, max(0, step - freeze) / max(1, freeze // 4))
 
 
 @dataclass

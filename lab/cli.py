@@ -248,8 +248,8 @@ def _build_parser():
                    help="first steps in which the transition keeps its starting point "
                    f"(default {defaults.freeze_transition}; 0: off)")
     o.add_argument("--consistency-boost", type=float, default=defaults.consistency_boost,
-                   help="lambda_1 times this through the freeze, back to lambda_1 over as many "
-                   f"steps again (default {defaults.consistency_boost}: off)")
+                   help="lambda_1 times this through the freeze, back to lambda_1 over a "
+                   f"quarter of its length (default {defaults.consistency_boost}: off)")
     o.add_argument("--reference", action="store_true",
                    help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
     t.add_argument("--data-seed", type=int, default=planar.DATA_SEED, help="seed of the data set")

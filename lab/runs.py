@@ -248,7 +248,7 @@ def _lines_since(path, start):
         return f.read().decode(errors="replace").splitlines()
 
 
-def _run_parallel(runs, jobs, stream=None, every=30.0):
+def run_parallel(runs, jobs, stream=None, every=30.0):
     """Run the process `command` for each (name, folder, command) in runs, or (name,
     folder, command, env) with variables to set for it (OPENBLAS_CORETYPE, say), `jobs` at
     a time, sharing the cores' BLAS threads, each writing to <folder>/train.log (appended
@@ -450,7 +450,7 @@ def _compare(rows, plan, jobs, tasks=None, stream=None):
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in plan.folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
-    _run_parallel(runs, jobs, stream)             # runs may carry their env (command_spread)
+    run_parallel(runs, jobs, stream)             # runs may carry their env (command_spread)
     records = {name: [_record(f, tasks, plan.training[f]) for f in plan.folders[name]]
                for name, _ in rows}
     incomplete = [str(f) for name, _ in rows for f, r in zip(plan.folders[name], records[name])
@@ -834,7 +834,7 @@ def command_table1(args, argv):
 # The main job's rows: each model's step sees 128 windows' images at most (E2C 128 of 2
 # frames, ms-E2C(5) 64 of 6), and E2C, the cheaper step, is done within ms-E2C(5)'s time.
 # ms-E2C(5) weighs its consistency MAIN_BOOST times through the freeze, back to lambda_1
-# by twice its length: without it two seeds of ten fold their maps (docs/training.md).
+# 500 steps later: without it two seeds of ten fold their maps (docs/training.md).
 MAIN_BOOST = 4.0
 MAIN_ROWS = (("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH)),
              ("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH, consistency_boost=MAIN_BOOST)))

@@ -538,8 +538,8 @@ def test_the_training_time_survives_a_stop(tmp_path, monkeypatch):
 
 def test_the_consistency_boost_holds_through_the_freeze_then_falls_back_to_one():
     boosted = mse2c.TrainSettings(freeze_transition=2000, consistency_boost=4.0)
-    factors = {step: mse2c.consistency_factor(boosted, step) for step in (1, 2000, 3000, 4000, 9000)}
-    assert factors == {1: 4.0, 2000: 4.0, 3000: 2.5, 4000: 1.0, 9000: 1.0}
+    factors = {step: mse2c.consistency_factor(boosted, step) for step in (1, 2000, 2250, 2500, 9000)}
+    assert factors == {1: 4.0, 2000: 4.0, 2250: 2.5, 2500: 1.0, 9000: 1.0}
     plain = mse2c.TrainSettings()
     assert all(mse2c.consistency_factor(plain, step) == 1.0 for step in range(1, 5000, 7))
     with pytest.raises(ValueError, match=r"^consistency_boost: expected a positive finite number"):
@@ -548,11 +548,11 @@ def test_the_consistency_boost_holds_through_the_freeze_then_falls_back_to_one()
 
 def test_a_boosted_run_weighs_the_consistency_term_by_the_factor_of_each_step():
     cfg = small_f32(stability="none")
-    settings = _settings(batch=8, eval_every=0, freeze_transition=2, consistency_boost=3.0)
+    settings = _settings(batch=8, eval_every=0, freeze_transition=4, consistency_boost=3.0)
     state = run(cfg, 6, settings=settings)
     curves = {k: np.asarray(v) for k, v in state.curves.items()}
     unboosted = curves["reconstruction"] + curves["prediction"] + curves["kl_prior"]
     factor = np.array([mse2c.consistency_factor(settings, s) for s in range(1, 7)])
-    assert list(factor) == [3.0, 3.0, 2.0, 1.0, 1.0, 1.0]
+    assert list(factor) == [3.0, 3.0, 3.0, 3.0, 1.0, 1.0]
     np.testing.assert_allclose(curves["total"], unboosted + cfg.lambda_consistency * factor
                                * curves["consistency"], rtol=1e-12)

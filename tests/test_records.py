@@ -180,3 +180,35 @@ def test_each_committed_models_command_makes_its_record_again():
         assert runs.training_of(vars(args)) == runs.Training.of_record(metrics["training"]), folder
         assert Path(args.out) == folder.relative_to(ROOT), folder
         assert args.analysis == (folder / "analysis.json").exists(), folder
+
+
+def test_the_spreads_band_is_made_from_its_committed_records_and_the_readme_gives_it():
+    """results/spread/spread.json: each number's band is the min and max over the per-seed,
+    per-kernel records it names, a map counted right when both measures exceed 0.95; the
+    README's band table gives those bands and counts."""
+    spread = json.loads((ROOT / "results" / "spread" / "spread.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    band = r"(\d+\.\d+) to (\d+\.\d+)"
+    rows = {row[0]: row[1:] for row in re.findall(
+        rf"^\| ([^|]+?) \| {band} \| {band} \| {band} \| (\d+) of (\d+) \|", readme, re.M)}
+    assert list(rows) == list(spread) == ["E2C", "ms-E2C(5)"]
+    for name, entry in spread.items():
+        records = [json.loads(path.read_text()) for kernel in entry["runs"]
+                   for path in sorted((ROOT / "results" / "spread" / kernel).glob(
+                       f"{runs._slug(name)}-seed*/metrics.json"))]
+        assert len(records) == entry["of"] == 20
+        for key in ("state_loss", "next_state_loss"):
+            values = [r[key]["mean"] for r in records]
+            assert entry["band"][key] == [min(values), max(values)], (name, key)
+        for key in ("unfolded", "affine_r2"):
+            values = [r[key] for r in records]
+            assert entry["band"][key] == [min(values), max(values)], (name, key)
+        assert entry["right_maps"] == sum(r["unfolded"] > 0.95 and r["affine_r2"] > 0.95
+                                          for r in records)
+        assert {r["machine"]["blas"]["kernel"] for r in records} == set(entry["runs"])
+        assert all(r["machine"]["blas"]["threads"] == 1 for r in records)
+        printed = rows[name]
+        assert printed[:6] == tuple(f"{entry['band'][key][i]:.{digits}f}" for key, digits in
+                                    (("state_loss", 2), ("next_state_loss", 2), ("affine_r2", 3))
+                                    for i in (0, 1)), name
+        assert printed[6:] == (str(entry["right_maps"]), str(entry["of"])), name

@@ -289,7 +289,7 @@ def test_progress_lines_show_each_running_models_last_line_of_this_run(tmp_path)
     worker = python("import time\nfor i in range(1, 4):\n"
                     "    print(f'step {i}/3 of this run', flush=True); time.sleep(0.6)")
     stream = io.StringIO()
-    runs._run_parallel([("model", tmp_path, worker)], jobs=1, stream=stream, every=0.1)
+    runs.run_parallel([("model", tmp_path, worker)], jobs=1, stream=stream, every=0.1)
     lines = stream.getvalue().splitlines()
     parsed = [PROGRESS.match(line) for line in lines]
     assert all(parsed), lines
@@ -312,7 +312,7 @@ def test_a_failed_worker_stops_the_others_and_is_named_in_one_line(tmp_path):
     bad = python("import sys, time; time.sleep(0.5); print('step 1/9', flush=True); "
                  "print('mse2c: error: it broke', flush=True); sys.exit(3)")
     with pytest.raises(RuntimeError) as error:
-        runs._run_parallel([("slow one", tmp_path / "slow", slow),
+        runs.run_parallel([("slow one", tmp_path / "slow", slow),
                             ("bad one", tmp_path / "bad", bad)], jobs=2, stream=io.StringIO())
     assert str(error.value) == (f"training bad one failed (exit status 3): mse2c: error: it "
                                 f"broke; its log: {tmp_path / 'bad' / 'train.log'}")
@@ -456,7 +456,7 @@ def test_a_checkpoint_that_does_not_name_its_training_is_trained_again_and_said(
 def test_compare_runs_the_largest_horizon_first_and_refuses_a_worker_that_left_no_record(
         tmp_path, monkeypatch):
     seen = []
-    monkeypatch.setattr(runs, "_run_parallel", lambda todo, jobs, stream: seen.extend(todo))
+    monkeypatch.setattr(runs, "run_parallel", lambda todo, jobs, stream: seen.extend(todo))
     rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(7)", dict(K=7)))
     args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[], train_options={})
     made = runs._plan(rows, [0], 5, tmp_path, args)

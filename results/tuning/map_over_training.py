@@ -2,7 +2,9 @@
 settings, one seed and batch, the map's two measures (planar.map_quality) and three loss
 terms of the step every 500 steps. What tells a weak seed from a strong one early.
 
-    OPENBLAS_NUM_THREADS=1 OPENBLAS_CORETYPE=Haswell python results/tuning/map_over_training.py SEED BATCH STEPS [K]
+    OPENBLAS_NUM_THREADS=1 OPENBLAS_CORETYPE=Haswell python results/tuning/map_over_training.py SEED BATCH STEPS [K [BOOST]]
+
+(BOOST: TrainSettings.consistency_boost, 1 by default; the main job's ms-E2C(5) has 4)
 
 prints one line per 500 steps: seed, batch, step, unfolded, affine R², then the step's
 reconstruction, prior KL and consistency terms."""
@@ -21,6 +23,7 @@ from lab import runs  # noqa: E402
 
 seed, batch, steps = (int(word) for word in sys.argv[1:4])
 K = int(sys.argv[4]) if len(sys.argv) > 4 else 1
+boost = float(sys.argv[5]) if len(sys.argv) > 5 else 1.0
 cfg = mse2c.Config(K=K, stability="none" if K == 1 else "discrete")
 data = runs.load_planar()
 
@@ -34,6 +37,6 @@ def every_500(state, terms):
 
 
 started = time.perf_counter()
-mse2c.train(cfg, data, steps, np.random.default_rng(seed), mse2c.TrainSettings(batch=batch),
+mse2c.train(cfg, data, steps, np.random.default_rng(seed), mse2c.TrainSettings(batch=batch, consistency_boost=boost),
             verbose=False, callback=every_500)
 print(f"done in {time.perf_counter() - started:.0f} s", flush=True)

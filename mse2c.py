@@ -1117,9 +1117,10 @@ def _first_non_finite(terms, grads, grad_norm, dtype):
     for name in LOSS_TERMS + ("total",):
         if not math.isfinite(terms[name]):
             return f"the {name} term is {terms[name]}"
-    for name, g in grads.items():                    # a finite norm: all are finite
-        if not math.isfinite(grad_norm) and not np.all(np.isfinite(g)):
-            return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
+    if not math.isfinite(grad_norm):                 # then some gradient is not finite
+        for name, g in grads.items():
+            if not np.all(np.isfinite(g)):
+                return f"the gradient of {name} has {np.sum(~np.isfinite(g))} non-finite entries"
     if not grad_norm < math.sqrt(np.finfo(dtype).max):
         return f"the gradient norm {grad_norm:.3g} overflows {np.dtype(dtype).name} when squared"
     return None

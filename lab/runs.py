@@ -831,8 +831,8 @@ def command_table1(args, argv):
         _report(out, "table1", "Table 1, reproduced", sections, table, record)
 
 
-# The main job's rows: each model's step sees 128 windows' images at most (E2C 128 of 2
-# frames, ms-E2C(5) 64 of 6), and E2C, the cheaper step, is done within ms-E2C(5)'s time.
+# The main job's rows: E2C's step sees no more images than ms-E2C(5)'s (128 windows of 2
+# frames against 64 of 6), and E2C, the cheaper step, is done within ms-E2C(5)'s time.
 # ms-E2C(5) weighs its consistency MAIN_BOOST times through the freeze, back to lambda_1
 # 500 steps later: without it two seeds of ten fold their maps (docs/training.md).
 MAIN_BOOST = 4.0

@@ -6,7 +6,7 @@ Control (E2C). Every layer has a hand-written forward and backward pass; there i
 autodiff. Read it top to bottom with the paper open:
 
     1. Config                      the model's options, all in one dataclass
-    2. Primitives                  linear, ReLU, 2-D convolution, 2-D transposed convolution
+    2. Primitives                  linear, ReLU, BatchNorm, 2-D convolution and its transpose
     3. Losses                      Bernoulli NLL, Gaussian KLs, Gershgorin stability
     4. The model                   parameters, networks, the K-step rollout, loss_and_grads
     5. Gradient check              centred differences in float64, term by term
@@ -15,8 +15,9 @@ autodiff. Read it top to bottom with the paper open:
     8. Evaluation                  the paper's metrics, j-step losses, the latent map
     9. Argument checks             what every public function checks of its input
 
-Left out: BatchNorm (the public code's; plain ReLU MLPs train without it) and GPUs. Beside it:
-`planar.py`, the world and its data; `control.py`, planning; `lab/`, the command line.
+Left out: GPUs. BatchNorm, the public code's, is an option (norm="batch"); plain ReLU MLPs
+train without it. Beside it: `planar.py`, the world and its data; `control.py`, planning;
+`lab/`, the command line.
 
 Names: the code's x, u are the paper's images s and actions a; `mu_hat`, `Sigma_hat`,
 `z_hat` hold the paper's mu^j, Sigma^j, z^_{t+j} for j = 1..K. "eps" is three things: the
@@ -47,7 +48,9 @@ paper numbers none); (5) is the Bernoulli term, `bernoulli_nll`, NLL below (many
 (3) carry the encoder's Gaussian through that linear map: the exact law of (4), were `A, B, o`
 constants (the global transition). With K = 1 and stability="none" the loss is E2C's, exactly.
 The decoder scores s_t at z_t and s_{t+j} at z^_{t+j}, as the paper's bound has it, or with
-decoder_input="mean" at Q^j's mean (mu^j of (2) if linear), as the public code does.
+decoder_input="mean" at Q^j's mean (mu^j of (2) if linear), as the public code does, or with
+decoder_input="marginal" at a draw mu^j + L_j w_j of Q^j itself (L_j L_j^T = Sigma^j), the
+other reading of (4): given z_t, (4)'s law is Q^j only where A, B, o are constants.
 """
 
 from __future__ import annotations
@@ -76,10 +79,12 @@ TRANSITIONS = ("locally_linear", "global", "nonlinear")
 A_FORMS = ("full", "rank1")
 ENCODERS = ("mlp", "conv")
 DECODERS = ("mlp", "deconv")
-DECODER_INPUTS = ("sample", "mean")
+DECODER_INPUTS = ("sample", "mean", "marginal")
 STABILITIES = ("gershgorin", "discrete", "none")
 DTYPES = ("float32", "float64")
 TRANSITION_INITS = ("identity", "small")
+NORMS = ("none", "batch")
+WEIGHT_INITS = ("he", "orthogonal")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
 # lambda_1 by default: 8 per rollout step for K > 1; 40 (ms-E2C(5)'s K lambda_1) at K = 1,
 # where one consistency term must hold the map's pieces against the prior KL's pull. Global
@@ -101,7 +106,8 @@ class Config:
     encoder: str = "mlp"                    # "mlp", or "conv" (stride-2 convolutions, then the MLP)
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
     decoder_input: str = "sample"           # what the K predictions decode: "sample", z^_{t+j}
-                                            # of (4), the paper's; "mean", Q^j's, the public code's
+                                            # of (4), the paper's; "mean", Q^j's, the public code's;
+                                            # "marginal", a draw of Q^j: (4)'s other reading
     stability: str = "discrete"             # "discrete" (radius < 1), "gershgorin" (8), "none"
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
@@ -109,6 +115,10 @@ class Config:
     encoder_hidden: tuple = (150, 150, 150)
     decoder_hidden: tuple = (200, 200)      # mlp decoder only
     transition_hidden: tuple = (100, 100)   # trunk of locally_linear, body of nonlinear
+    norm: str = "none"                      # "batch": a BatchNorm before every hidden ReLU, the
+                                            # public code's (dense networks, linear transitions)
+    weight_init: str = "he"                 # "orthogonal": dense weights orthogonal, biases
+                                            # uniform in +-1/sqrt(fan_in), the public code's
     conv_channels: tuple = (16, 32, 32)     # conv encoder: channels after each stride-2 conv
     deconv_channels: tuple = (32, 16, 8)    # deconv: input channels of each transposed conv
     transition_init: str = "identity"       # "identity": start at z' = z + B_init a (nonlinear:
@@ -167,6 +177,36 @@ def relu_forward(x):
 def relu_backward(dy, cache):
     """dy, the mask x > 0 (any shape) -> dx; the subgradient at 0 is 0."""
     return dy * cache
+
+
+BN_EPS, BN_MOMENTUM = 1e-5, 0.1             # PyTorch's BatchNorm1d defaults
+
+
+def batchnorm_forward(x, gamma, beta, running=None):
+    """y = gamma x^ + beta, x^ = (x - m) / sqrt(v + BN_EPS), per feature: x (M, F), gamma,
+    beta (F,). Training (running=None): m, v the batch's mean and (biased) variance;
+    evaluation: running = (mean, var), the running statistics. -> y, cache; cache[3] holds
+    (m, v M / (M - 1)) in training, for `update_running_statistics`."""
+    if running is None:
+        m, v = x.mean(axis=0), x.var(axis=0)
+        unbiased = v * (x.shape[0] / max(1, x.shape[0] - 1))
+    else:
+        (m, v), unbiased = running, None
+    inv_std = 1.0 / np.sqrt(v + BN_EPS)
+    x_hat = (x - m) * inv_std
+    return gamma * x_hat + beta, (x_hat, inv_std, gamma, None if running else (m, unbiased))
+
+
+def batchnorm_backward(dy, cache):
+    """dy (M, F) -> dx (M, F), dgamma (F,), dbeta (F,). In training m and v depend on every
+    row, which adds the two mean terms; in evaluation the map is affine."""
+    x_hat, inv_std, gamma, batch = cache
+    dx_hat = dy * gamma                                              # undoes gamma x^
+    if batch is None:
+        dx = dx_hat * inv_std                                        # fixed m, v
+    else:                                                            # undoes x^ of m, v
+        dx = inv_std * (dx_hat - dx_hat.mean(axis=0) - x_hat * (dx_hat * x_hat).mean(axis=0))
+    return dx, (dy * x_hat).sum(axis=0), dy.sum(axis=0)
 
 
 # Feature maps are stored batch last, (C, H, W, M), as cuda-convnet did: a convolution is
@@ -338,13 +378,7 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
     and the gradients (dm1 (N, Z), dS1 (N, Z, Z), dm0, dlogvar0). log det S1 comes from a
     Cholesky factor; an S1 that is not finite or not positive definite raises DivergenceError."""
     Z = m1.shape[-1]
-    try:
-        if not np.all(np.isfinite(S1)):
-            raise np.linalg.LinAlgError
-        L = np.linalg.cholesky(S1)                               # S1 = L L^T
-    except np.linalg.LinAlgError:
-        raise DivergenceError("consistency: a rollout covariance Sigma_hat is not positive "
-                              "definite (A_t or the encoder's variance has run away)") from None
+    L = cholesky(S1, "consistency")                              # S1 = L L^T
     logdet1 = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     inv_var0 = np.exp(-logvar0)
     diff = m1 - m0
@@ -359,6 +393,30 @@ def kl_gaussian_full_diag(m1, S1, m0, logvar0):
     dm1 = diff * inv_var0                                        # the Mahalanobis term
     dlogvar0 = 0.5 * (1.0 - (S1_diag + diff * diff) * inv_var0)  # the V0^-1 terms + log det V0
     return kl, (dm1, dS1, -dm1, dlogvar0)
+
+
+def cholesky(S, term):
+    """Lower L with S = L L^T, S (..., Z, Z) a rollout covariance (3) of the loss term `term`;
+    one that is not finite or not positive definite raises DivergenceError."""
+    try:
+        if not np.all(np.isfinite(S)):
+            raise np.linalg.LinAlgError
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise DivergenceError(f"{term}: a rollout covariance Sigma_hat is not positive "
+                              "definite (A_t or the encoder's variance has run away)") from None
+
+
+def cholesky_backward(L, dL):
+    """dS from dL through S = L L^T (Murray 2016, "Differentiation of the Cholesky
+    decomposition"): P = the lower triangle of L^T dL, its diagonal halved; dS = L^-T P L^-1,
+    symmetrised (S is symmetric, so only dS's symmetric part counts). dL's upper triangle,
+    where L holds zeros, is ignored."""
+    P = np.tril(np.swapaxes(L, -1, -2) @ np.tril(dL))
+    P = P - 0.5 * P * np.eye(L.shape[-1], dtype=L.dtype)
+    L_inv = np.linalg.inv(L)
+    dS = np.swapaxes(L_inv, -1, -2) @ P @ L_inv
+    return 0.5 * (dS + np.swapaxes(dS, -1, -2))
 
 
 def stability_loss(X, kind, eps):
@@ -428,6 +486,9 @@ def param_specs(cfg):
                 std = 0.1 / math.sqrt(sizes[i])     # g small: f starts near z + B_init a
             specs[f"{net}.{i}.W"] = ((sizes[i], sizes[i + 1]), std)
             specs[f"{net}.{i}.b"] = ((sizes[i + 1],), 0.0)
+            if relu_after and cfg.norm == "batch":   # gamma, beta; the running mean, variance
+                for part in ("bn_gamma", "bn_beta", "bn_mean", "bn_var"):
+                    specs[f"{net}.{i}.{part}"] = ((sizes[i + 1],), 0.0)
     k = CONV_KERNEL
     if cfg.encoder == "conv":
         channels = (1,) + cfg.conv_channels
@@ -461,17 +522,19 @@ def param_specs(cfg):
 
 
 def _init_means(cfg):
-    """name -> the value a parameter starts around, where it is not 0.
-    transition_init="identity": z' = z + B_init a (A_t's bias at I, B_t's at B_init I; the
-    global A and B exactly there); "small": A, B, o near 0, as E2C's heads. A = I + v r^T
-    starts near I either way; nonlinear gets there by its skip (`nonlinear_step_forward`)."""
+    """name -> the value a parameter starts around, where it is not 0: a BatchNorm's gamma
+    and running variance 1; transition_init="identity": z' = z + B_init a (A_t's bias at I,
+    B_t's at B_init I; the global A and B exactly there); "small": A, B, o near 0, as E2C's
+    heads. A = I + v r^T starts near I either way; nonlinear gets there by its skip
+    (`nonlinear_step_forward`)."""
     Z, U = cfg.z_dim, cfg.u_dim
+    ones = {name: 1.0 for name in param_specs(cfg) if name.endswith((".bn_gamma", ".bn_var"))}
     if cfg.transition_init == "small" or cfg.transition == "nonlinear":
-        return {}
+        return ones
     A, B = np.eye(Z), cfg.B_init * np.eye(Z, U)
     if cfg.transition == "global":
-        return {"trans.A": A, "trans.B": B}
-    means = {"trans.B.b": B.ravel()}
+        return {"trans.A": A, "trans.B": B, **ones}
+    means = {"trans.B.b": B.ravel(), **ones}
     if cfg.A_form == "full":
         means["trans.A.b"] = A.ravel()
     return means
@@ -479,13 +542,37 @@ def _init_means(cfg):
 
 def init_params(cfg, rng):
     """A fresh parameter dict, name -> array of cfg.dtype, drawn from rng (a Generator):
-    Gaussian weights (He before ReLUs), zero biases but the transition's (`_init_means`)."""
+    Gaussian weights (He before ReLUs), zero biases but the transition's (`_init_means`);
+    weight_init="orthogonal": each dense W orthogonal (`_orthogonal`), each of its biases
+    uniform in +-1/sqrt(fan_in), PyTorch's nn.Linear default (the means added on top)."""
     _check_types(cfg=cfg, rng=rng)
-    params = {name: rng.standard_normal(shape) * std
-              for name, (shape, std) in param_specs(cfg).items()}
+    params = {}
+    for name, (shape, std) in param_specs(cfg).items():
+        if cfg.weight_init == "orthogonal" and name.endswith(".W"):
+            params[name] = _orthogonal(rng.standard_normal(shape))
+        elif cfg.weight_init == "orthogonal" and name.endswith(".b"):
+            fan_in = params[name[:-1] + "W"].shape[0]
+            params[name] = rng.uniform(-1.0, 1.0, shape) / math.sqrt(fan_in)
+        else:
+            params[name] = rng.standard_normal(shape) * std
     for name, mean in _init_means(cfg).items():
         params[name] = params[name] + mean
     return {name: p.astype(cfg.dtype) for name, p in params.items()}
+
+
+def _orthogonal(a):
+    """The orthogonal factor Q of a Gaussian matrix a (I, O) (Q's columns orthonormal, or
+    its rows when I < O), signs fixed by R's diagonal so that Q is uniform (Haar), as
+    torch.nn.init.orthogonal_ (gain 1)."""
+    wide = a.shape[0] < a.shape[1]
+    q, r = np.linalg.qr(a.T if wide else a)
+    q = q * np.sign(np.diagonal(r))
+    return q.T if wide else q
+
+
+def is_buffer(name):
+    """Whether params[name] is a BatchNorm's running statistic: kept, not trained."""
+    return name.endswith((".bn_mean", ".bn_var"))
 
 
 def sample_noise(cfg, n, rng):
@@ -499,29 +586,55 @@ def sample_noise(cfg, n, rng):
 
 # --- networks -----------------------------------------------------------------
 
-def mlp_forward(params, net, h, n_layers, relu_last=False):
-    """Dense layers "<net>.0" .. "<net>.<n_layers-1>", ReLUs between: h (M, I) -> (M, O)."""
+def mlp_forward(params, net, h, n_layers, relu_last=False, stats=None):
+    """Dense layers "<net>.0" .. "<net>.<n_layers-1>", ReLUs between: h (M, I) -> (M, O).
+    norm="batch" (params hold "<net>.<i>.bn_gamma") puts a BatchNorm before each ReLU: the
+    batch's statistics in a training pass (stats, a dict, gets each layer's mean and
+    unbiased variance), the running ones else (stats None: evaluation)."""
     caches = []
     for i in range(n_layers):
-        h, linear = linear_forward(h, params[f"{net}.{i}.W"], params[f"{net}.{i}.b"])
-        h, relu = relu_forward(h) if i < n_layers - 1 or relu_last else (h, None)
-        caches.append((linear, relu))
+        layer = f"{net}.{i}"
+        h, linear = linear_forward(h, params[layer + ".W"], params[layer + ".b"])
+        norm = relu = None
+        if i < n_layers - 1 or relu_last:
+            if layer + ".bn_gamma" in params:
+                running = None if stats is not None else (params[layer + ".bn_mean"],
+                                                          params[layer + ".bn_var"])
+                h, norm = batchnorm_forward(h, params[layer + ".bn_gamma"],
+                                            params[layer + ".bn_beta"], running)
+                if stats is not None:
+                    stats[layer] = norm[3]
+            h, relu = relu_forward(h)
+        caches.append((linear, norm, relu))
     return h, caches
 
 
 def mlp_backward(dh, caches, net, grads, need_dx=True):
-    """dh (M, O) -> dh (M, I), or None if not needed; writes "<net>.<i>.W/b" into grads."""
+    """dh (M, O) -> dh (M, I), or None if not needed; writes "<net>.<i>.W/b" (and the
+    BatchNorm's "bn_gamma", "bn_beta") into grads."""
     for i in reversed(range(len(caches))):
-        linear, relu = caches[i]
+        linear, norm, relu = caches[i]
         if relu is not None:
             dh = relu_backward(dh, relu)                             # undoes the ReLU
+        if norm is not None:                                         # undoes the BatchNorm
+            dh, grads[f"{net}.{i}.bn_gamma"], grads[f"{net}.{i}.bn_beta"] = \
+                batchnorm_backward(dh, norm)
         dh, grads[f"{net}.{i}.W"], grads[f"{net}.{i}.b"] = linear_backward(
             dh, linear, need_dx=need_dx or i > 0)
     return dh
 
 
-def encoder_forward(params, cfg, x):
-    """Q_phi: x (M, D) -> mu (M, Z), logvar (M, Z)."""
+def update_running_statistics(params, stats):
+    """After a training step, in place: each BatchNorm's running mean and variance move a
+    BN_MOMENTUM of the way to the step's (stats from `mlp_forward`), as PyTorch's."""
+    for layer, (mean, var) in stats.items():
+        for name, value in ((".bn_mean", mean), (".bn_var", var)):
+            params[layer + name] *= 1.0 - BN_MOMENTUM
+            params[layer + name] += BN_MOMENTUM * value
+
+
+def encoder_forward(params, cfg, x, stats=None):
+    """Q_phi: x (M, D) -> mu (M, Z), logvar (M, Z). stats: as `mlp_forward` (training)."""
     M, Z = x.shape[0], cfg.z_dim
     h, conv_caches = x, []
     if cfg.encoder == "conv":
@@ -533,7 +646,7 @@ def encoder_forward(params, cfg, x):
             h, relu = relu_forward(h)
             conv_caches.append((conv, relu))
         h = h.reshape(-1, M).T                                        # (M, C H W)
-    out, mlp_caches = mlp_forward(params, "enc", h, len(cfg.encoder_hidden) + 1)
+    out, mlp_caches = mlp_forward(params, "enc", h, len(cfg.encoder_hidden) + 1, stats=stats)
     return out[:, :Z], out[:, Z:], (mlp_caches, conv_caches)
 
 
@@ -550,10 +663,10 @@ def encoder_backward(dmu, dlogvar, cache, cfg, grads):
                 relu_backward(dh, relu), conv, need_dx=i > 0)
 
 
-def decoder_forward(params, cfg, z):
-    """P_theta: z (M, Z) -> Bernoulli logits (M, D)."""
+def decoder_forward(params, cfg, z, stats=None):
+    """P_theta: z (M, Z) -> Bernoulli logits (M, D). stats: as `mlp_forward` (training)."""
     if cfg.decoder == "mlp":
-        logits, caches = mlp_forward(params, "dec", z, len(cfg.decoder_hidden) + 1)
+        logits, caches = mlp_forward(params, "dec", z, len(cfg.decoder_hidden) + 1, stats=stats)
         return logits, (caches, [])
     M, n = z.shape[0], len(cfg.deconv_channels)
     side = _map_side(cfg.x_dim, n)
@@ -591,17 +704,18 @@ def _add_gradients(grads, more):
         grads[name] = grads[name] + g if name in grads else g
 
 
-def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
+def decoder_nll(params, cfg, z, x, dnll=None, grads=None, stats=None):
     """The Bernoulli term (5) of every image and, given `grads`, its backward pass through
     the decoder, cfg.decode_chunk images at a time, each chunk's activations still in cache
     for its backward (None: 64 for deconv, fastest at N = 128, K = 5; all for mlp). z (M, Z),
-    x (M, D); dnll (M,) with grads: d loss / d (each image's term) -> nll (M,), dz or None."""
+    x (M, D); dnll (M,) with grads: d loss / d (each image's term); stats: as `mlp_forward`
+    (training; a BatchNorm model decodes in one chunk) -> nll (M,), dz or None."""
     chunk = cfg.decode_chunk or (64 if cfg.decoder == "deconv" else z.shape[0])
     nll = np.empty(z.shape[0], dtype=z.dtype)
     dz = None if grads is None else np.empty_like(z)
     for start in range(0, z.shape[0], chunk):
         rows = slice(start, start + chunk)
-        logits, cache = decoder_forward(params, cfg, z[rows])
+        logits, cache = decoder_forward(params, cfg, z[rows], stats)
         nll[rows], dlogits = bernoulli_nll(logits, x[rows])
         if grads is None:
             continue
@@ -612,16 +726,18 @@ def decoder_nll(params, cfg, z, x, dnll=None, grads=None):
     return nll, dz
 
 
-def transition_forward(params, cfg, z):
+def transition_forward(params, cfg, z, stats=None):
     """Q_psi's matrices at z_t: z (N, Z) -> A (N, Z, Z), B (N, Z, U), o (N, Z).
     locally_linear: an MLP trunk on z_t and linear heads (E2C's); global: free parameters,
-    the same for every sample (Global E2C). nonlinear has none (`nonlinear_rollout_forward`)."""
+    the same for every sample (Global E2C). nonlinear has none (`nonlinear_rollout_forward`).
+    stats: as `mlp_forward` (training)."""
     N, Z, U = z.shape[0], cfg.z_dim, cfg.u_dim
     if cfg.transition == "global":
         # Copies, not views: an optimiser updating params in place must not change them.
         A, B, o = (np.repeat(params[f"trans.{name}"][None], N, axis=0) for name in "ABo")
         return A, B, o, None
-    h, trunk = mlp_forward(params, "trans", z, len(cfg.transition_hidden), relu_last=True)
+    h, trunk = mlp_forward(params, "trans", z, len(cfg.transition_hidden), relu_last=True,
+                           stats=stats)
     heads = {head: linear_forward(h, params[f"trans.{head}.W"], params[f"trans.{head}.b"])
              for head in (("A",) if cfg.A_form == "full" else ("v", "r")) + ("B", "o")}
     B, o = heads["B"][0].reshape(N, Z, U), heads["o"][0]
@@ -664,8 +780,8 @@ def _matvec(A, x):
 
 
 def _outer(x, y):
-    """Batched x y^T: (N, P), (N, Q) -> (N, P, Q)."""
-    return x[:, :, None] * y[:, None, :]
+    """Batched x y^T: (..., P), (..., Q) -> (..., P, Q)."""
+    return x[..., :, None] * y[..., None, :]
 
 
 def linear_rollout_forward(A, B, o, mu, var, z, u, w, sigma_w):
@@ -766,10 +882,11 @@ def nonlinear_rollout_backward(dmu_hat, dz_hat, caches, cfg, grads):
 
 # --- forward and loss ---------------------------------------------------------
 
-def _forward(params, cfg, x, u, noise):
-    """Everything but the decoder, on checked inputs, keeping what backward needs."""
+def _forward(params, cfg, x, u, noise, stats):
+    """Everything but the decoder, on checked inputs, keeping what backward needs; a
+    training pass (stats: as `mlp_forward`)."""
     N, K, Z, D = x.shape[0], cfg.K, cfg.z_dim, cfg.x_dim
-    mu, logvar, enc_cache = encoder_forward(params, cfg, x.reshape(N * (K + 1), D))
+    mu, logvar, enc_cache = encoder_forward(params, cfg, x.reshape(N * (K + 1), D), stats)
     mu, logvar = mu.reshape(N, K + 1, Z), logvar.reshape(N, K + 1, Z)
     std = np.exp(0.5 * logvar[:, 0])
     z = mu[:, 0] + std * noise["eps"]                                        # (1)
@@ -778,17 +895,21 @@ def _forward(params, cfg, x, u, noise):
         mu_hat, Sigma_hat, z_hat, roll_cache = nonlinear_rollout_forward(
             params, cfg, z, u, noise["w"])
     else:
-        A, B, o, trans_cache = transition_forward(params, cfg, z)
+        A, B, o, trans_cache = transition_forward(params, cfg, z, stats)
         mu_hat, Sigma_hat, z_hat, roll_cache = linear_rollout_forward(
             A, B, o, mu[:, 0], std * std, z, u, noise["w"], cfg.sigma_w)
     out = {"mu": mu, "logvar": logvar, "z": z, "A": A, "B": B, "o": o,
            "mu_hat": mu_hat, "Sigma_hat": Sigma_hat, "z_hat": z_hat}
+    if cfg.decoder_input == "marginal":      # z^_{t+j} = mu^j + L_j w_j, L_j L_j^T = Sigma^j
+        out["L_hat"] = cholesky(Sigma_hat, "prediction")
+        out["z_hat"] = mu_hat + np.einsum("nkpq,nkq->nkp", out["L_hat"], noise["w"])
     return out, (enc_cache, trans_cache, roll_cache, std)
 
 
 def _decoded_latents(cfg, out):
     """The latents the decoder scores, z_t then the K predictions: the samples z^_{t+1..t+K}
-    of (4), or with decoder_input="mean" the means of Q^1..Q^K. -> (N (K+1), Z)."""
+    of (4) (decoder_input="sample"; "marginal": drawn from Q^j), or the means of Q^1..Q^K
+    ("mean"). -> (N (K+1), Z)."""
     predictions = out["mu_hat"] if cfg.decoder_input == "mean" else out["z_hat"]
     z_all = np.concatenate([out["z"][:, None], predictions], axis=1)      # (N, K+1, Z)
     return z_all.reshape(-1, z_all.shape[2])
@@ -799,11 +920,13 @@ def forward(params, cfg, x, u, noise):
     `sample_noise` -> dict: "mu", "logvar" (N, K+1, Z) the encoder on every frame; "z" (N, Z)
     the sample z_t; "A" (N, Z, Z), "B" (N, Z, U), "o" (N, Z) the transition at z_t (None for
     nonlinear); "mu_hat" (N, K, Z) and "Sigma_hat" (N, K, Z, Z) the laws Q^j of (2), (3);
-    "z_hat" (N, K, Z) the samples (4); "logits" (N, K+1, D) the decoder at z_t, then at
-    z^_{t+1..t+K} (decoder_input="mean": at mu_hat)."""
+    "z_hat" (N, K, Z) the samples (4) (decoder_input="marginal": mu^j + L_j w_j, drawn from
+    Q^j, with "L_hat" (N, K, Z, Z) the Cholesky factors of Sigma_hat); "logits" (N, K+1, D)
+    the decoder at z_t, then at z^_{t+1..t+K} (decoder_input="mean": at mu_hat)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    out = _forward(params, cfg, x, u, noise)[0]
-    logits, _ = decoder_forward(params, cfg, _decoded_latents(cfg, out))
+    stats = {}                                   # a training pass: BatchNorm's batch statistics
+    out = _forward(params, cfg, x, u, noise, stats)[0]
+    logits, _ = decoder_forward(params, cfg, _decoded_latents(cfg, out), stats)
     out["logits"] = logits.reshape(x.shape)
     return out
 
@@ -850,8 +973,10 @@ def _loss_terms(cfg, out, nll, weight):
 def loss(params, cfg, x, u, noise, weights=None):
     """The loss alone, without the backward pass: -> (total, terms), as `loss_and_grads`."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    out = _forward(params, cfg, x, u, noise)[0]
-    nll, _ = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim))
+    stats = {}
+    out = _forward(params, cfg, x, u, noise, stats)[0]
+    nll, _ = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim),
+                         stats=stats)
     terms, _ = _loss_terms(cfg, out, nll.reshape(x.shape[:2]), _weights(cfg, weights))
     return terms["total"], terms
 
@@ -869,16 +994,19 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
     params from `init_params`; x (N, K+1, D) images in [0, 1]; u (N, K, U) actions; noise
     from `sample_noise` (held fixed: the loss is a deterministic function); weights:
     overrides of `default_weights(cfg)`, e.g. {"prediction": 0.0} to check a term alone.
-    -> loss (float), grads (params' keys and shapes), terms (floats: "reconstruction",
-    "prediction", "kl_prior", "upper", "consistency", "stability", unweighted, and "total",
-    the weighted sum)."""
+    A training pass: a BatchNorm (norm="batch") normalises by the batch's statistics.
+    -> loss (float), grads (params' keys and shapes, but the running statistics: `is_buffer`),
+    terms (floats: "reconstruction", "prediction", "kl_prior", "upper", "consistency",
+    "stability", unweighted, and "total", the weighted sum)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     return _loss_and_grads(params, cfg, x, u, noise, _weights(cfg, weights))
 
 
-def _loss_and_grads(params, cfg, x, u, noise, weight):
-    """`loss_and_grads` on checked inputs (`train` checks its data once, not every step)."""
-    out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise)
+def _loss_and_grads(params, cfg, x, u, noise, weight, stats=None):
+    """`loss_and_grads` on checked inputs (`train` checks its data once, not every step);
+    stats: a dict for the BatchNorms' batch statistics (`mlp_forward`), which `train` reads."""
+    stats = {} if stats is None else stats
+    out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise, stats)
     N, K, Z = x.shape[0], cfg.K, cfg.z_dim
     scale = {name: weight[name] / N for name in LOSS_TERMS}   # batch mean and weights, once
     grads = {}
@@ -887,7 +1015,7 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
     dnll = np.empty((N, K + 1), dtype=x.dtype)       # d loss / d (each image's term (5))
     dnll[:, 0], dnll[:, 1:] = scale["reconstruction"], scale["prediction"]
     nll, dz_all = decoder_nll(params, cfg, _decoded_latents(cfg, out), x.reshape(-1, cfg.x_dim),
-                              dnll.ravel(), grads)
+                              dnll.ravel(), grads, stats)
     terms, (dkl_prior, dkl_cons, dstab) = _loss_terms(cfg, out, nll.reshape(N, K + 1), weight)
 
     # --- backward through the KLs, the rollout, the transition and the encoder --------
@@ -897,6 +1025,9 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
 
     dz_hat = dz_all[:, 1:]                                             # the K predictions
     if cfg.decoder_input == "mean":                  # they decode Q^j's means, not (4)
+        dmu_hat, dz_hat = dmu_hat + dz_hat, np.zeros_like(dz_hat)
+    elif cfg.decoder_input == "marginal":            # mu^j + L_j w_j, not (4)
+        dSigma_hat = dSigma_hat + cholesky_backward(out["L_hat"], _outer(dz_hat, noise["w"]))
         dmu_hat, dz_hat = dmu_hat + dz_hat, np.zeros_like(dz_hat)
     if cfg.transition == "nonlinear":
         dz_rollout = nonlinear_rollout_backward(dmu_hat, dz_hat, roll_cache, cfg, grads)
@@ -918,7 +1049,8 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
     dlogvar = np.concatenate([dlogvar_t[:, None], dlogvar_next], axis=1)   # (N, K+1, Z)
     encoder_backward(dmu.reshape(N * (K + 1), Z), dlogvar.reshape(N * (K + 1), Z),
                      enc_cache, cfg, grads)
-    return terms["total"], {name: grads[name].reshape(params[name].shape) for name in params}, terms
+    return terms["total"], {name: grads[name].reshape(params[name].shape)
+                            for name in params if not is_buffer(name)}, terms
 
 
 # =============================================================================
@@ -929,12 +1061,13 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     """Compare analytic gradients with centred differences, entry by entry, in float64.
     f: params -> the loss, a float or (total, terms) as `loss` gives it; params: float64
     arrays (a model of Config(dtype="float64")), perturbed in place and restored; grads:
-    the analytic gradients, same keys and shapes; h > 0, the step; keys: default all.
+    the analytic gradients, same keys and shapes; h > 0, the step; keys: default all but
+    the BatchNorms' running statistics (`is_buffer`).
     -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
     Each entry's error is scaled by its tensor's largest gradient, not by itself: an entry
     near zero has a relative error of order round-off / h whatever the code."""
     h = _as_float("h", h)
-    keys = list(params) if keys is None else keys
+    keys = [k for k in params if not is_buffer(k)] if keys is None else keys
     if isinstance(keys, str) or not set(keys) <= set(params) & set(grads):
         raise ValueError(f"keys: expected a list of names present in params and grads, "
                          f"got {keys!r}")
@@ -1078,8 +1211,9 @@ def consistency_factor(settings, step):
 class TrainState:
     """Everything a run needs to go on, bit for bit: params, adam (`adam_init`); rng, which
     draws the parameters, every batch and noise sample; step, steps done; curves: a float per
-    step of each term, "lr", "grad_norm"; evals: a float per evaluation of "step",
-    "state_loss", "next_state_loss"; diverged: None, or why it stopped."""
+    step of each term, "lr", "grad_norm"; evals: a float per evaluation of "step", of
+    EVAL_NAMES and, on Planar at Z = 2, "unfolded", "affine_r2"; diverged: None, or why it
+    stopped."""
 
     params: dict
     adam: dict
@@ -1171,9 +1305,10 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
         weight["consistency"] = cfg.lambda_consistency * consistency_factor(settings, step)
         xb, ub = draw_batch(x, u, cfg.K, settings.batch, run_rng)
         noise = sample_noise(cfg, settings.batch, run_rng)
+        stats = {}                                   # the BatchNorms' batch statistics
         try:
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                _, grads, terms = _loss_and_grads(params, cfg, xb, ub, noise, weight)
+                _, grads, terms = _loss_and_grads(params, cfg, xb, ub, noise, weight, stats)
                 if step <= settings.freeze_transition:   # the transition keeps its start:
                     grads = {name: g for name, g in grads.items()       # Adam leaves it be
                              if not name.startswith("trans.")}
@@ -1194,6 +1329,7 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
             for g in grads.values():
                 g *= settings.clip_norm / grad_norm
         adam_step(params, grads, adam, lr=lr)
+        update_running_statistics(params, stats)
         state.step = step
         for name, value in list(terms.items()) + [("lr", lr), ("grad_norm", grad_norm)]:
             state.curves.setdefault(name, []).append(value)
@@ -1344,6 +1480,7 @@ def load(path):
 # public code measures them, from a sample z_t drawn from a fixed seed (`evaluate`).
 
 PUBLIC_EVAL_SEED = 0
+EVAL_NAMES = ("state_loss", "next_state_loss", "state_loss_public", "next_state_loss_public")
 
 
 def encode(params, cfg, x, chunk=2048):
@@ -1433,10 +1570,12 @@ def evaluate(params, cfg, data, horizon=10):
 
 
 def _quick_eval(params, cfg, data, n=300):
-    """State and next state loss on the first n test trajectories, for the curves."""
+    """Both metrics under both protocols (`evaluate`) on the first n test trajectories and,
+    for a Planar model of Z = 2, the latent map's quality (`planar.map_quality`): the curves."""
     x, u = _windows(data)
     metrics = evaluate(params, cfg, SimpleNamespace(x=x[:n], u=u[:n]), horizon=1)
-    return {name: metrics[name]["mean"] for name in ("state_loss", "next_state_loss")}
+    quality = planar.map_quality(*latent_map(params, cfg)) if (cfg.z_dim, cfg.x_dim) == (2, planar.PIXELS) else {}
+    return {**{name: metrics[name]["mean"] for name in EVAL_NAMES}, **quality}
 
 
 def latent_map(params, cfg):
@@ -1458,7 +1597,8 @@ def _check_config_fields(cfg):
     for name, allowed in (("transition", TRANSITIONS), ("A_form", A_FORMS), ("encoder", ENCODERS),
                           ("decoder", DECODERS), ("decoder_input", DECODER_INPUTS),
                           ("stability", STABILITIES), ("dtype", DTYPES),
-                          ("transition_init", TRANSITION_INITS)):
+                          ("transition_init", TRANSITION_INITS), ("norm", NORMS),
+                          ("weight_init", WEIGHT_INITS)):
         value = getattr(cfg, name)
         if value not in allowed:
             raise ValueError(f"{name}: expected one of {allowed}, got {value!r}")
@@ -1492,6 +1632,18 @@ def _check_config_fields(cfg):
     if cfg.A_form != "full" and cfg.transition != "locally_linear":
         raise ValueError(f"A_form: {cfg.A_form!r} applies to transition='locally_linear' "
                          f"only, got transition={cfg.transition!r}")
+    for name, value, public in (("norm", cfg.norm, "batch"), ("weight_init", cfg.weight_init,
+                                                                "orthogonal")):
+        if value == public and "conv" in (cfg.encoder, cfg.decoder[2:]):
+            raise ValueError(f"{name}: {public!r} applies to the dense networks, the public "
+                             f"code's, got encoder={cfg.encoder!r}, decoder={cfg.decoder!r}")
+    if cfg.norm == "batch" and (cfg.transition == "nonlinear" or cfg.decode_chunk is not None):
+        raise ValueError("norm: 'batch' takes its statistics over one pass of each network, "
+                         f"got transition={cfg.transition!r} (nonlinear: K passes), "
+                         f"decode_chunk={cfg.decode_chunk!r} (expected None)")
+    if cfg.decoder_input == "marginal" and cfg.transition == "nonlinear":
+        raise ValueError("decoder_input: 'marginal' needs a linear transition's Sigma^j (3), "
+                         "got transition='nonlinear'")
     if cfg.encoder == "conv":
         _map_side(cfg.x_dim, len(cfg.conv_channels), "encoder='conv'")
     if cfg.decoder == "deconv":

@@ -27,14 +27,14 @@ import planar
 from control import TASKS, curvature
 from lab.bench import bench, machine
 from lab.figures import _figure_control, control_episodes
-from lab.runs import (MAIN_STEPS, PLANNER_NAMES, SPREAD_KERNELS, TABLE1_PARTS, _analysis,
+from lab.runs import (DEFAULT_PARTS, MAIN_STEPS, PLANNER_NAMES, SPREAD_KERNELS, TABLE1_PARTS, _analysis,
                       _control_analysis, _figures_record, _model_metrics, _remove_record,
                       _write_json, checkpoint_training, command_main, command_spread,
                       command_table1, differences, load_planar, locked, table1_rows,
                       training_of)
 from mse2c import (A_FORMS, DECODER_INPUTS, DECODERS, DTYPES, LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1,
-                   SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, Config,
-                   TrainSettings, latent_map, load, train)
+                   NORMS, SCHEDULES, STABILITIES, TRANSITION_INITS, TRANSITIONS, WEIGHT_INITS,
+                   Config, TrainSettings, latent_map, load, train)
 
 
 def command_train(args, argv):
@@ -181,9 +181,13 @@ def _add_data_options(p, size=False):
 
 # The options of train that table1 sets for each model itself, so that none is passed on:
 # those its rows set, and the seed, steps, folder and data set of every model.
-_ROW_OPTIONS = {"--" + key.replace("_", "-") for _, overrides in table1_rows() for key in overrides}
+def _row_options(parts=tuple(TABLE1_PARTS)):
+    """The train options the rows of these parts of Table 1 set, each for its models."""
+    return {"--" + key.replace("_", "-") for _, overrides in table1_rows(parts) for key in overrides}
+
+
 _SET_BY_TABLE1 = {"--seed", "--steps", "--out", "--resume", "--data-n", "--data-dir",
-                  "--data-seed", "--analysis", "--control-tasks", "--anywhere-tasks"} | _ROW_OPTIONS
+                  "--data-seed", "--analysis", "--control-tasks", "--anywhere-tasks"}
 
 
 EXIT_STATUS = ("Exit status: 0 done; 2 the command is wrong (an unknown command or option, a "
@@ -214,7 +218,8 @@ def _build_parser():
                    help="mlp (2-200-200-1600, the public code's) or deconv (the paper's)")
     m.add_argument("--decoder-input", choices=DECODER_INPUTS, default=model_defaults.decoder_input,
                    help="what the K predictions decode: sample, the samples z^ of (4) (the "
-                   "paper's, the default), or mean, the rollout's means (the public code's)")
+                   "paper's, the default), mean, the rollout's means (the public code's), or "
+                   "marginal, draws of Q^j itself (the other reading of (4))")
     m.add_argument("--stability", choices=STABILITIES, default=model_defaults.stability,
                    help="discrete (spectral radius < 1, the default), gershgorin (the paper's "
                    "formula: every eigenvalue in Re < 0) or none")
@@ -223,6 +228,14 @@ def _build_parser():
                         f"{LAMBDA_CONSISTENCY:g}, or {LAMBDA_CONSISTENCY_K1:g} at K = 1)")
     m.add_argument("--lambda-stability", type=float, default=model_defaults.lambda_stability,
                    help=f"lambda_2, the stability term's weight (default {model_defaults.lambda_stability})")
+    m.add_argument("--gersh-eps", type=float, default=model_defaults.gersh_eps,
+                   help=f"the margin eps of the stability term (default {model_defaults.gersh_eps})")
+    m.add_argument("--norm", choices=NORMS, default=model_defaults.norm,
+                   help="none (the default), or batch: a BatchNorm before every hidden ReLU "
+                   "(the public code's; mlp networks)")
+    m.add_argument("--weight-init", choices=WEIGHT_INITS, default=model_defaults.weight_init,
+                   help="he (the default), or orthogonal dense weights with PyTorch's default "
+                   "biases (the public code's)")
     m.add_argument("--transition-init", choices=TRANSITION_INITS, default=model_defaults.transition_init,
                    help="identity: start at z' = z + B_init a; small: A, B, o near 0 (E2C's)")
     m.add_argument("--B-init", type=float, default=model_defaults.B_init,
@@ -303,18 +316,22 @@ def _build_parser():
                        "models already trained in OUT are loaded, not retrained. Options of "
                        "train, such as --lr 3e-4, are passed on to every model's train, but for "
                        "those table1 sets itself (--seed, --resume, --data-seed and what the "
-                       "rows set: " + ", ".join(sorted(_ROW_OPTIONS)) + ").")
+                       "rows of the parts run set; of them all: " + ", ".join(sorted(_row_options()))
+                       + ").")
     r.add_argument("--seeds", type=_positive_int, default=3, help="seeds per method (default 3)")
     r.add_argument("--steps", type=_positive_int, default=9000, help="steps per model (default 9000)")
     r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
     r.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="models trained at once, one BLAS thread each (default: the cores)")
-    r.add_argument("--parts", nargs="+", choices=tuple(TABLE1_PARTS), default=list(TABLE1_PARTS),
-                   help="which parts to run (default all): table1, Table 1's six rows; ablation, "
-                   "ms-E2C(7) with the Gershgorin term and with none; mean, E2C and ms-E2C(3, "
-                   "5, 7) decoding the rollout's means; consistency, ms-E2C(3, 7) with "
-                   "lambda_1 = 40 / K; deconv, E2C and ms-E2C(5) with the deconv decoder, "
-                   "one seed")
+    r.add_argument("--parts", nargs="+", choices=tuple(TABLE1_PARTS), default=list(DEFAULT_PARTS),
+                   help="which parts to run (default the first five): table1, Table 1's six "
+                   "rows; ablation, ms-E2C(7) with the Gershgorin term and with none; mean, E2C "
+                   "and ms-E2C(3, 5, 7) decoding the rollout's means; consistency, ms-E2C(3, 7) "
+                   "with lambda_1 = 40 / K; deconv, E2C and ms-E2C(5) with the deconv decoder, "
+                   "one seed; and by name, one seed each: length, E2C and ms-E2C(5, 7), samples "
+                   "and means decoded, at five times --steps; recipe, the three with the public "
+                   "code's recipe whole at five times --steps; marginal, ms-E2C(3, 5, 7) "
+                   "decoding draws of Q^j")
     r.add_argument("--models", default=None,
                    help="folder of the models' folders (default: OUT)")
     r.add_argument("--control-tasks", type=_positive_int, default=TASKS["corner"],
@@ -360,11 +377,11 @@ def _build_parser():
     return parser
 
 
-def _passed_on(train_parser, rest):
+def _passed_on(train_parser, rest, parts=DEFAULT_PARTS):
     """The options table1 passes on to every `train` (rest, those it does not know itself),
     checked before any work as `train` parses them: exit 2 on one that train does not know
-    either, or one that table1 sets for each model itself. -> (rest, the options given:
-    their argparse names -> values, for `training_of`)."""
+    either, or one that table1 sets for each model itself (a row of `parts` among them).
+    -> (rest, the options given: their argparse names -> values, for `training_of`)."""
     dests = vars(train_parser.parse_args([]))
     unset = object()
     given, unknown = train_parser.parse_known_args(
@@ -375,7 +392,7 @@ def _passed_on(train_parser, rest):
     options = {dest: value for dest, value in vars(given).items() if value is not unset}
     for dest in options:
         option = "--" + dest.replace("_", "-")
-        if option in _SET_BY_TABLE1:
+        if option in _SET_BY_TABLE1 | _row_options(parts):
             train_parser.error(f"argument {option}: table1 sets it for each model itself; "
                                "it is not passed on to train")
     return list(rest), options
@@ -406,7 +423,7 @@ def main(argv=None):
     parser = _build_parser()
     args, rest = parser.parse_known_args(argv or ["main"])
     if args.command == "table1":                                       # e.g. --lr 3e-4
-        args.train_args, args.train_options = _passed_on(parser.commands["train"], rest)
+        args.train_args, args.train_options = _passed_on(parser.commands["train"], rest, args.parts)
     elif rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     if args.command in ("train", "table1"):

@@ -87,6 +87,31 @@ def _figure_curves(curves, path):
     return fig
 
 
+def _figure_length(evals, path):
+    """How the test metrics go as training lengthens: next state loss (solid) and state loss
+    (dashed) under this project's protocol and the public code's, and the map's affine R²,
+    at every evaluation. evals: label -> a run's evals (TrainState.evals)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    for label, e in evals.items():
+        for ax, suffix in zip(axes, ("", "_public")):
+            line, = ax.plot(e["step"], e["next_state_loss" + suffix], lw=1, label=label)
+            ax.plot(e["step"], e["state_loss" + suffix], lw=1, ls="--", color=line.get_color())
+        axes[2].plot(e["step"], e.get("affine_r2", [np.nan] * len(e["step"])), lw=1, label=label)
+    axes[0].set(title="test: state (--), next state (-)", ylabel="nats per image")
+    axes[1].set(title="the public code's protocol: state (--), next state (-)")
+    axes[2].set(title="latent map: affine R²", ylim=(0.8, 1.0))
+    for ax in axes[:2]:
+        ax.set_ylim(top=min(30.0, ax.get_ylim()[1]))
+    for ax in axes:
+        ax.set_xlabel("step")
+    axes[2].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return fig
+
+
 def _figure_jstep(table, path):
     """The j-step prediction loss, held and re-evaluated, one curve per method."""
     plt = _pyplot()

@@ -35,7 +35,8 @@ from control import (TASKS, control_report, curvature, diagnosis, exact_planar_m
                      latent_roadmap, planners)
 from lab.bench import SPEED_PROBE, machine, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
-                         _figure_predictions, control_episodes, curve_record, predicted_frames)
+                         _figure_length, _figure_predictions, control_episodes, curve_record,
+                         predicted_frames)
 from mse2c import (LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config, TrainSettings,
                    evaluate, latent_map, reference_settings)
 
@@ -74,20 +75,50 @@ CONSISTENCY_ROWS = tuple((f"ms-E2C({K}), {CONSISTENCY_INPUT}, consistency 40",
 DECONV_ROWS = (("E2C, deconv", dict(K=1, stability="none", decoder="deconv")),
                ("ms-E2C(5), deconv", dict(K=5, decoder="deconv")))
 
+# Table 1's untested causes (docs/results.md, "What is left untested"): the author's length,
+# at least five times Table 1's (the public code trains about 78 times as long), samples and
+# means decoded.
+LENGTH_ROWS = tuple((f"{name}, long", overrides) for name, overrides in TABLE1_ROWS + MEAN_ROWS
+                    if name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
+# ... the public code's recipe whole (docs/reference.md): its networks (BatchNorm, orthogonal
+# weights, A = I + v r^T with no identity start), float64, its optimiser (`--reference`),
+# lambda_1 = 0.25 on the summed terms, the means decoded, Gershgorin at eps 1e-8 for K > 1;
+# as long as the long part ...
+PUBLIC_RECIPE = dict(norm="batch", weight_init="orthogonal", A_form="rank1",
+                     transition_init="small", dtype="float64", reference=True,
+                     lambda_consistency=0.25, decoder_input="mean")
+RECIPE_ROWS = tuple((f"{name}, public recipe", {**overrides, **PUBLIC_RECIPE, **(
+    {} if overrides["K"] == 1 else dict(stability="gershgorin", gersh_eps=1e-8))})
+    for name, overrides in TABLE1_ROWS if name in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
+# ... and the other reading of (4): the K predictions drawn from Q^j itself.
+MARGINAL_ROWS = tuple((f"ms-E2C({K}), marginal", dict(K=K, decoder_input="marginal")) for K in (3, 5, 7))
+
 TABLE1_PARTS = {"table1": TABLE1_ROWS, "ablation": ABLATION_ROWS, "mean": MEAN_ROWS,
-                "consistency": CONSISTENCY_ROWS, "deconv": DECONV_ROWS}
-PART_SEEDS = {"deconv": 1}                  # at most this many seeds: a deconv model takes hours
+                "consistency": CONSISTENCY_ROWS, "deconv": DECONV_ROWS, "length": LENGTH_ROWS,
+                "recipe": RECIPE_ROWS, "marginal": MARGINAL_ROWS}
+DEFAULT_PARTS = ("table1", "ablation", "mean", "consistency", "deconv")  # the long ones by name
+PART_SEEDS = {"deconv": 1, "length": 1, "recipe": 1, "marginal": 1}   # at most this many seeds
+PART_LENGTH = {"length": 5, "recipe": 5}    # a part's steps, in table1's --steps
 
 
-def table1_rows(parts=tuple(TABLE1_PARTS)):
+def table1_rows(parts=DEFAULT_PARTS):
     """The rows `table1` trains, part by part (TABLE1_PARTS' order): -> ((name, overrides),)."""
     return tuple(row for part in TABLE1_PARTS if part in parts for row in TABLE1_PARTS[part])
 
 
+def _part_of(name):
+    """The part of Table 1 (TABLE1_PARTS) a row belongs to; None for another row."""
+    return next((p for p, rows in TABLE1_PARTS.items() if name in dict(rows)), None)
+
+
 def _row_seeds(name, seeds):
     """The seeds of a row: all of `seeds`, or the first PART_SEEDS[part] of them."""
-    part = next((p for p, rows in TABLE1_PARTS.items() if name in dict(rows)), None)
-    return seeds[:PART_SEEDS.get(part, len(seeds))]
+    return seeds[:PART_SEEDS.get(_part_of(name), len(seeds))]
+
+
+def _row_steps(name, steps):
+    """The steps of a row: `steps`, times PART_LENGTH[part] in a long part."""
+    return steps * PART_LENGTH.get(_part_of(name), 1)
 
 
 def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data"):
@@ -226,8 +257,10 @@ def differences(held, asked):
 
 
 def _option_words(options):
-    """train's options of a dict of their argparse names: {"K": 1} -> ["--K", "1"]."""
-    return [word for key, value in options.items() for word in ("--" + key.replace("_", "-"), str(value))]
+    """train's options of a dict of their argparse names: {"K": 1} -> ["--K", "1"]; a flag
+    {"reference": True} -> ["--reference"]."""
+    return [word for key, value in options.items()
+            for word in ("--" + key.replace("_", "-"),) + (() if value is True else (str(value),))]
 
 
 def _train_argv(overrides, seed, steps, out, settings_args=()):
@@ -413,9 +446,10 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
                       "--anywhere-tasks", str(tasks["anywhere"])]
     runs, training, trains, resumes = [], {}, False, False
     for name, overrides in rows:
+        row_steps = _row_steps(name, steps)
         for s, folder in zip(_row_seeds(name, seeds), folders[name]):
             asked = training[folder] = training_of(
-                {**args.train_options, **overrides, "seed": s, "steps": steps, "data_n": args.data_n})
+                {**args.train_options, **overrides, "seed": s, "steps": row_steps, "data_n": args.data_n})
             path = folder / "checkpoint.npz"
             if path.exists():
                 ckpt = mse2c.load(path)
@@ -437,7 +471,7 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
             else:
                 trains = True
             runs.append((f"{name}, seed {s}", folder,
-                         _train_command(_train_argv(overrides, s, steps, folder, passed_on))))
+                         _train_command(_train_argv(overrides, s, row_steps, folder, passed_on))))
     return Plan(runs, training, folders, trains, resumes)
 
 
@@ -671,14 +705,18 @@ def _control_sections(rows, analyses, exact, tasks):
 
 def _write_figures(out, table, records, data):
     """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png,
-    and with the records' analyses control.png: from the models' records alone."""
+    with the records' analyses control.png, and with the long part's models (PART_LENGTH)
+    length.png, their evaluations along the way: from the models' records alone."""
     firsts = {name: rs[0]["figures"] for name, rs in records.items()}
     maps = {name: (np.asarray(firsts[name]["map"]["pos"]), np.asarray(firsts[name]["map"]["mu"]),
                    {key: rs[0]["metrics"][key] for key in ("unfolded", "affine_r2")})
             for name, rs in records.items()}
     _figure_latent_maps(maps, out / "latent_maps.png")
-    _figure_curves({name: (f["curves"], f["evals"]) for name, f in firsts.items()},
-                   out / "curves.png")
+    long = {name for name in firsts if _part_of(name) == "length"}
+    _figure_curves({name: (f["curves"], f["evals"]) for name, f in firsts.items()
+                    if name not in long}, out / "curves.png")
+    if long:
+        _figure_length({name: firsts[name]["evals"] for name in sorted(long)}, out / "length.png")
     _figure_jstep(table, out / "jstep.png")
     _figure_predictions({name: f["predictions"] for name, f in firsts.items()}, data.test,
                         out / "predictions.png")
@@ -751,6 +789,9 @@ PART_TITLES = {
     "mean": "The decoder sees the rollout's means (`--decoder-input mean`, the public code's)",
     "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K), the means decoded",
     "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
+    "length": "Five times table1's --steps (45000 steps of 128 by default), samples and means decoded",
+    "recipe": "The public code's recipe whole, as long as the long part (`PUBLIC_RECIPE`)",
+    "marginal": "The other reading of (4): the predictions drawn from Q^j (`--decoder-input marginal`)",
 }
 
 

@@ -140,11 +140,14 @@ def test_table1_reads_the_options_it_passes_on_as_train_does(capsys):
     each model is asked for: parsed by train's own parser (3e-4 a float, --reference a
     flag), only those given."""
     parser = cli._build_parser()
-    args, rest = parser.parse_known_args(["table1", "--lr", "3e-4", "--reference", "--dtype",
-                                          "float64"])
-    words, options = cli._passed_on(parser.commands["train"], rest)
+    args, rest = parser.parse_known_args(["table1", "--parts", "table1", "mean", "--lr", "3e-4",
+                                          "--reference", "--dtype", "float64"])
+    words, options = cli._passed_on(parser.commands["train"], rest, args.parts)
     assert words == ["--lr", "3e-4", "--reference", "--dtype", "float64"]
     assert options == {"lr": 3e-4, "reference": True, "dtype": "float64"}
+    with pytest.raises(SystemExit):              # the recipe's rows set both themselves
+        cli._passed_on(parser.commands["train"], rest, ["table1", "recipe"])
+    assert "table1 sets it for each model itself" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("passed_on", [[], ["--lr", "3e-4", "--warmup", "16"], ["--reference"],
@@ -154,8 +157,9 @@ def test_the_training_a_run_asks_for_is_the_one_its_worker_trains(passed_on):
     passed on (what `_plan` asks a record for) is the Training that train's parser gives
     the worker's own command line (what the worker records)."""
     parser = cli._build_parser()
-    words, given = cli._passed_on(parser.commands["train"], passed_on)
-    for _, row in runs.table1_rows() + runs.MAIN_ROWS:
+    parts = [p for p in runs.TABLE1_PARTS if p != "recipe"]   # it sets --reference itself
+    words, given = cli._passed_on(parser.commands["train"], passed_on, parts)
+    for _, row in runs.table1_rows(parts) + runs.MAIN_ROWS:
         argv = runs._train_argv(row, 2, 7, "out", ["--data-n", "40"] + words)
         worker = runs.training_of(vars(parser.parse_args(argv)))
         asked = runs.training_of({**given, **row, "seed": 2, "steps": 7, "data_n": 40})

@@ -279,6 +279,42 @@ def test_conv_transpose2d_is_the_adjoint_of_conv2d(C_in, C_out, H, W, k, stride,
 TERMS = ("total",) + mse2c.LOSS_TERMS
 
 
+@settings(max_examples=30, deadline=None)
+@given(M=st.integers(3, 9), F=st.integers(1, 5), scale=st.floats(0.1, 10.0),
+       seed=st.integers(0, 2 ** 32 - 1))
+def test_batchnorm_gradients_match_differences_in_training_and_evaluation(M, F, scale, seed):
+    """Training: the batch's mean and variance depend on every row, which the backward pass
+    must carry; evaluation: fixed running statistics, an affine map. Both at step 1e-5, on
+    batches of 3 to 9 rows of any spread (2 rows normalise to +-1 whatever x: a slope of
+    round-off alone)."""
+    rng = np.random.default_rng(seed)
+    x = scale * rng.standard_normal((M, F))
+    gamma, beta = rng.uniform(0.5, 2, F), rng.standard_normal(F)
+    running = (rng.standard_normal(F), rng.uniform(0.5, 2, F))
+    for stats in (None, running):
+        errors = check_primitive(
+            lambda x, gamma, beta: mse2c.batchnorm_forward(x, gamma, beta, stats),
+            lambda d, c: mse2c.batchnorm_backward(d, c), {"x": x, "gamma": gamma, "beta": beta},
+            rng)
+        assert max(errors.values()) <= PRIMITIVE_TOL, (stats is None, errors)
+
+
+def test_batchnorm_normalises_by_the_batch_when_training_and_by_the_running_statistics_else():
+    rng = np.random.default_rng(4)
+    x = 3.0 + 2.0 * rng.standard_normal((50, 3))
+    y, cache = mse2c.batchnorm_forward(x, np.ones(3), np.zeros(3))
+    np.testing.assert_allclose(y.mean(axis=0), 0, atol=1e-12)
+    np.testing.assert_allclose(y.var(axis=0), x.var(axis=0) / (x.var(axis=0) + mse2c.BN_EPS))
+    mean, var = cache[3]                        # the running statistics' update: unbiased
+    np.testing.assert_allclose(var, x.var(axis=0, ddof=1))
+    np.testing.assert_allclose(mean, x.mean(axis=0))
+    y, cache = mse2c.batchnorm_forward(x, 2 * np.ones(3), np.ones(3), (mean, var))
+    np.testing.assert_allclose(y, 2 * (x - mean) / np.sqrt(var + mse2c.BN_EPS) + 1)
+    assert cache[3] is None
+    one = mse2c.batchnorm_forward(x[:1], 2 * np.ones(3), np.ones(3), (mean, var))[0]
+    np.testing.assert_array_equal(one, y[:1])   # a row's output is its own, whatever the batch
+
+
 def alone(term):
     return {name: float(name == term) for name in mse2c.LOSS_TERMS}
 
@@ -306,10 +342,12 @@ def numeric_slopes(cfg, seed=0):
 
 
 def analytic_gradient(cfg, term="total", seed=0):
-    """loss_and_grads' gradient of the total (default weights) or of one term alone."""
+    """loss_and_grads' gradient of the total (default weights) or of one term alone; 0 for
+    the BatchNorms' running statistics, which a training pass does not read."""
     params, x, u, noise = generic_problem(cfg, seed=seed)
-    return mse2c.loss_and_grads(params, cfg, x, u, noise,
-                                None if term == "total" else alone(term))[1]
+    grads = mse2c.loss_and_grads(params, cfg, x, u, noise,
+                                 None if term == "total" else alone(term))[1]
+    return {**{k: np.zeros_like(p) for k, p in params.items() if mse2c.is_buffer(k)}, **grads}
 
 
 def directional_errors(cfg, term="total", seed=0, grads=None):
@@ -395,6 +433,17 @@ def test_decoding_the_means_gradient_matches_directional_differences(transition,
                                     gersh_eps=0.5), term)
 
 
+@pytest.mark.parametrize("term", ["total", "prediction"])
+@pytest.mark.parametrize("transition, K", list(itertools.product(("locally_linear", "global"),
+                                                                 (1, 3))))
+def test_decoding_draws_of_q_gradient_matches_directional_differences(transition, K, term):
+    """decoder_input="marginal": z^_{t+j} = mu^j + L_j w_j, L_j the Cholesky factor of
+    Sigma^j, so the prediction term's gradient flows into the mean (2) and through
+    `cholesky_backward` into the covariance rollout (3)."""
+    assert_directional(small_config(K=K, transition=transition, decoder_input="marginal",
+                                    gersh_eps=0.5), term)
+
+
 # Entry by entry, one small model of each transition: the directional checks above see
 # a wrong gradient through a few projections; these see every entry. K = 2, so the rollout's
 # backward runs over more than one step, and every term is on (gersh_eps = 0.5 makes the
@@ -414,8 +463,9 @@ def tiny_config(**overrides):
                            "gersh_eps": 0.5, **overrides})
 
 
-@pytest.mark.parametrize("decoder_input", mse2c.DECODER_INPUTS)
-@pytest.mark.parametrize("transition", mse2c.TRANSITIONS)
+@pytest.mark.parametrize("transition, decoder_input", [
+    (t, d) for t, d in itertools.product(mse2c.TRANSITIONS, mse2c.DECODER_INPUTS)
+    if (t, d) != ("nonlinear", "marginal")])         # a Q^j to draw from needs Sigma^j (3)
 def test_every_gradient_entry_matches_differences(transition, decoder_input):
     cfg = tiny_config(transition=transition, decoder_input=decoder_input,
                       **ENTRYWISE_MODELS[transition])
@@ -426,6 +476,45 @@ def test_every_gradient_entry_matches_differences(transition, decoder_input):
     assert max(errors.values()) <= MODEL_TOL, errors
     on = [name for name in mse2c.LOSS_TERMS if terms[name] > 0]
     assert on == list(mse2c.LOSS_TERMS[:-1 if transition == "nonlinear" else None]), terms
+
+
+# The public code's networks: a BatchNorm before every hidden ReLU, orthogonal weights.
+PUBLIC_NETWORKS = [dict(norm="batch"), dict(norm="batch", weight_init="orthogonal",
+                                            A_form="rank1", transition_init="small"),
+                   dict(norm="batch", transition="global", decoder_input="mean"),
+                   dict(norm="batch", decoder_input="marginal", stability="discrete"),
+                   dict(weight_init="orthogonal", transition="nonlinear")]
+
+
+@pytest.mark.parametrize("options", PUBLIC_NETWORKS,
+                         ids=["-".join(map(str, o.values())) for o in PUBLIC_NETWORKS])
+def test_the_public_codes_networks_gradients_match_differences(options):
+    """Directionally (every term on, K = 3, the running statistics held still by a training
+    pass: their slope 0), then entry by entry. A bias just before a BatchNorm has a true
+    gradient of 0 (the batch's mean takes it out), where a relative error of two round-offs
+    means nothing: its gradient is held to 1e-10 absolute and the loss to not moving when
+    it moves; the joint directions cover it with the rest."""
+    cfg = small_config(K=3, gersh_eps=0.5, **options)
+    params = generic_problem(cfg)[0]
+    errors = {label: e for label, e in directional_errors(cfg).items()
+              if not (label.endswith(".b") and label[:-1] + "bn_gamma" in params)}
+    assert max(errors.values()) <= DIRECTIONAL_TOL, errors
+    cfg = tiny_config(**options)
+    params, x, u, noise = generic_problem(cfg, N=4)
+    _, grads, _ = mse2c.loss_and_grads(params, cfg, x, u, noise)
+    assert set(grads) == {k for k in params if not mse2c.is_buffer(k)}
+    assert ("enc.0.bn_mean" in params) == (options.get("norm") == "batch")
+    before_norm = [k for k in grads if k.endswith(".b") and k[:-1] + "bn_gamma" in params]
+    errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params, grads,
+                                   keys=[k for k in grads if k not in before_norm])
+    assert max(errors.values()) <= MODEL_TOL, errors
+    for k in before_norm:
+        assert np.max(np.abs(grads[k])) < 1e-10
+        old = params[k].copy()
+        params[k] += 0.1
+        assert mse2c.loss(params, cfg, x, u, noise)[0] == pytest.approx(
+            mse2c.loss({**params, k: old}, cfg, x, u, noise)[0], rel=1e-12)
+        params[k] = old
 
 
 def wrong_gradient(cfg, name="trans.A.W"):

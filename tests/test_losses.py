@@ -287,6 +287,36 @@ def test_kl_diag_gradients_match_centred_differences(args):
 
 
 # ---------------------------------------------------------------------------
+# Cholesky factor of a rollout covariance (decoder_input="marginal")
+# ---------------------------------------------------------------------------
+
+@settings(max_examples=40, deadline=None)
+@given(full_kl_inputs(), st.integers(0, 2**32 - 1))
+def test_cholesky_backward_matches_centred_differences(args, seed):
+    """f(S) = sum(G * chol(S)), G any weights: its slope along every symmetric direction is
+    sum(cholesky_backward(L, G) * d). G's upper triangle is set too: the factor holds zeros
+    there, so it must not count."""
+    S = args[1]
+    G = np.random.default_rng(seed).uniform(-2.0, 2.0, S.shape)
+    dS = mse2c.cholesky_backward(mse2c.cholesky(S, "test"), G)
+    assert np.array_equal(dS, np.swapaxes(dS, -1, -2))
+    assert_gradient(lambda v: float(np.sum(G * np.linalg.cholesky(v))), S, dS,
+                    symmetric_directions(S.shape))
+
+
+@settings(max_examples=20, deadline=None)
+@given(full_kl_inputs(N=1))
+def test_cholesky_factor_reproduces_its_matrix_and_refuses_a_bad_one(args):
+    S = args[1]
+    L = mse2c.cholesky(S, "prediction")
+    assert np.allclose(L @ np.swapaxes(L, -1, -2), S, rtol=1e-12, atol=1e-12)
+    assert np.all(np.triu(L[0], 1) == 0) and np.all(np.diagonal(L, axis1=-2, axis2=-1) > 0)
+    for bad in (-S, S * np.nan):
+        with pytest.raises(mse2c.DivergenceError, match="^prediction: .*not positive definite"):
+            mse2c.cholesky(bad, "prediction")
+
+
+# ---------------------------------------------------------------------------
 # Stability loss
 # ---------------------------------------------------------------------------
 

@@ -181,7 +181,10 @@ def rebuilt_terms(params, cfg, x, u, noise):
                 Sigma = A @ Sigma @ A.T + Sigma_W                      # (3)
                 sample = A @ sample + B @ a + o + cfg.sigma_w * w      # (4)
             consistency += full_kl(mean, Sigma, mu[j], np.diag(var[j]))   # (7)
-            decoded.append(mean if cfg.decoder_input == "mean" else sample)
+            if cfg.decoder_input == "marginal":                        # a draw of Q^j
+                decoded.append(mean + np.linalg.cholesky(Sigma) @ w)
+            else:
+                decoded.append(mean if cfg.decoder_input == "mean" else sample)
         logits = mse2c.decoder_forward(params, cfg, np.stack(decoded))[0]  # (K+1, D)
         terms["reconstruction"].append(logaddexp_bce(logits[0], x[n, 0]))     # (5)
         terms["prediction"].append(sum(logaddexp_bce(logits[j], x[n, j])
@@ -208,6 +211,8 @@ MULTI_STEP_CASES = [  # K, and the model's options besides the small defaults
     (3, dict(decoder_input="mean", stability="gershgorin")),    # the predictions decode means
     (3, dict(decoder_input="mean", transition="global", A_form="full")),
     (3, dict(decoder_input="mean", transition="nonlinear")),
+    (3, dict(decoder_input="marginal", stability="gershgorin")),  # they decode draws of Q^j
+    (2, dict(decoder_input="marginal", transition="global", encoder="conv", decoder="deconv")),
 ]
 
 
@@ -216,7 +221,8 @@ MULTI_STEP_CASES = [  # K, and the model's options besides the small defaults
 def test_multi_step_loss_is_the_papers_loss_written_out(K, options):
     """The K-step loss rebuilt sample by sample: the mean and covariance rollouts (2), (3)
     and the sampled one (4) as matrix products, a Bernoulli term (5) for z_t and every
-    z^_{t+j} (decoder_input="mean": every mean of Q^j), the prior KL (6) and a consistency KL (7) per step by inverse and slogdet,
+    z^_{t+j} (decoder_input="mean": every mean of Q^j; "marginal": mu^j + chol(Sigma^j) w_j),
+    the prior KL (6) and a consistency KL (7) per step by inverse and slogdet,
     the stability term (8) by loops on A_t (and B_t when square). Every term and the
     weighted total agree with the module to 1e-10."""
     cfg = small_config(K=K, lambda_consistency=0.7, lambda_stability=0.3, gersh_eps=0.2,
@@ -237,17 +243,53 @@ def test_multi_step_loss_is_the_papers_loss_written_out(K, options):
 
 def test_decoding_the_means_frees_a_linear_model_of_the_rollout_noise():
     """decoder_input="mean": with a linear transition no term depends on w, the noise of
-    (4); with the samples, the prediction term does. The nonlinear transition's Q^j starts
-    from the previous sample, so its prediction term keeps w."""
+    (4); with the samples, or draws of Q^j, the prediction term does. The nonlinear
+    transition's Q^j starts from the previous sample, so its prediction term keeps w."""
     for transition, depends in (("locally_linear", False), ("global", False), ("nonlinear", True)):
         for decoder_input in mse2c.DECODER_INPUTS:
+            if (transition, decoder_input) == ("nonlinear", "marginal"):
+                continue                             # refused: test_inputs
             cfg = small_config(K=3, transition=transition, decoder_input=decoder_input)
             params, x, u, noise = generic_problem(cfg)
             other = dict(noise, w=noise["w"] + 1.0)
             a, b = (mse2c.loss(params, cfg, x, u, n)[1] for n in (noise, other))
-            expect = depends or decoder_input == "sample"
+            expect = depends or decoder_input != "mean"
             assert (a["prediction"] != b["prediction"]) == expect, (transition, decoder_input)
             assert a["reconstruction"] == b["reconstruction"]
+
+
+def rollout_draws(cfg, n, hold_eps, seed=5):
+    """One window's forward n times over, w drawn anew each time, and eps too unless
+    hold_eps (then z_t, A_t and Q^j are those of the first draw) -> out of forward."""
+    params, x, u, _ = generic_problem(cfg, N=1)
+    noise = mse2c.sample_noise(cfg, n, np.random.default_rng(seed))
+    if hold_eps:
+        noise["eps"][:] = noise["eps"][0]
+    return mse2c.forward(params, cfg, np.repeat(x, n, axis=0), np.repeat(u, n, axis=0), noise)
+
+
+def assert_law_is_q(out, tol=6.0):
+    """The K predictions z^_{t+j} over the draws have Q^j's mean and covariance (Q^j of the
+    first draw): each mean within tol standard errors, each covariance entry within tol of
+    its standard error (the spread of the products x_p x_q over sqrt(n))."""
+    z, n = out["z_hat"], out["z_hat"].shape[0]
+    mean, Sigma = out["mu_hat"][0], out["Sigma_hat"][0]            # (K, Z), (K, Z, Z)
+    assert np.all(np.abs(z.mean(axis=0) - mean) <= tol * np.sqrt(np.diagonal(Sigma, 0, 1, 2) / n))
+    centred = z - mean
+    products = centred[:, :, :, None] * centred[:, :, None, :]       # (n, K, Z, Z)
+    assert np.all(np.abs(products.mean(axis=0) - Sigma) <= tol * products.std(axis=0) / np.sqrt(n))
+
+
+def test_draws_of_q_have_its_law():
+    """decoder_input="marginal" draws z^_{t+j} = mu^j + L_j w_j from Q^j itself, of any
+    transition (here the locally linear one, A_t at z_t). The chain (4) from z_t has Q^j's
+    law over eps and w when A, B, o are constants (the global transition); given z_t it has
+    not: its covariance lacks A Sigma_0 A^T, the encoder's part."""
+    n = 40_000
+    assert_law_is_q(rollout_draws(small_config(K=3, decoder_input="marginal"), n, hold_eps=True))
+    assert_law_is_q(rollout_draws(small_config(K=3, transition="global"), n, hold_eps=False))
+    with pytest.raises(AssertionError):
+        assert_law_is_q(rollout_draws(small_config(K=3, transition="global"), n, hold_eps=True))
 
 
 @pytest.mark.parametrize("decoder", mse2c.DECODERS)
@@ -282,6 +324,29 @@ def test_decoder_gradient_is_the_bound_gradient_alone():
     dec = [k for k in grads if k.startswith("dec")]
     assert dec and all(np.array_equal(grads[k], other[k]) for k in dec)
     assert not np.allclose(grads["enc.0.W"], other["enc.0.W"])
+
+
+def test_orthogonal_init_gives_orthogonal_weights_and_pytorchs_biases():
+    """weight_init="orthogonal": each dense W (I, O) has orthonormal columns (rows when
+    I < O), its biases lie in +-1/sqrt(I); the transition's means are added on top (A_t's
+    bias about I at the identity start); a BatchNorm starts at gamma 1, beta 0, running
+    mean 0 and variance 1; the He init's weights are not orthogonal."""
+    cfg = small_config(weight_init="orthogonal", norm="batch", encoder_hidden=(20, 3))
+    params = mse2c.init_params(cfg, np.random.default_rng(0))
+    dense = [k for k in params if k.endswith(".W")]
+    assert len(dense) == 9                       # enc 3, dec 2, the trunk 1, the heads A, B, o
+    for name in dense:
+        W = params[name]
+        gram = W.T @ W if W.shape[0] >= W.shape[1] else W @ W.T
+        np.testing.assert_allclose(gram, np.eye(len(gram)), atol=1e-12)
+        b = params[name[:-1] + "b"] - (np.eye(2).ravel() if name == "trans.A.W" else
+                                       cfg.B_init * np.eye(2).ravel() if name == "trans.B.W" else 0)
+        assert np.all(np.abs(b) <= 1 / np.sqrt(W.shape[0]))
+    for part, value in (("bn_gamma", 1), ("bn_beta", 0), ("bn_mean", 0), ("bn_var", 1)):
+        layers = [v for k, v in params.items() if k.endswith(part)]
+        assert len(layers) == 4 and all(np.all(v == value) for v in layers), part
+    W = mse2c.init_params(small_config(encoder_hidden=(20, 3)), np.random.default_rng(0))["enc.1.W"]
+    assert not np.allclose(W.T @ W, np.eye(3), atol=0.1)
 
 
 def test_global_transition_is_one_free_A_B_o_for_every_sample():

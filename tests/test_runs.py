@@ -20,7 +20,7 @@ import control
 import mse2c
 import planar
 from helpers import small_config
-from lab import bench, runs
+from lab import bench, figures, runs
 
 
 def write_metrics(folder, state, next_state, jstep, unfolded, affine_r2, diverged=None):
@@ -504,11 +504,15 @@ def test_json_files_are_written_whole_by_writers_at_once(tmp_path):
 
 
 def test_slugs_are_folder_names():
-    assert [runs._slug(name) for name, _ in runs.table1_rows()] == [
+    assert [runs._slug(name) for name, _ in runs.table1_rows(tuple(runs.TABLE1_PARTS))] == [
         "non-linear-e2c", "global-e2c", "e2c", "ms-e2c-3", "ms-e2c-5", "ms-e2c-7",
         "ms-e2c-7-gershgorin", "ms-e2c-7-none", "e2c-mean", "ms-e2c-3-mean", "ms-e2c-5-mean",
         "ms-e2c-7-mean", "ms-e2c-3-mean-consistency-40", "ms-e2c-7-mean-consistency-40",
-        "e2c-deconv", "ms-e2c-5-deconv"]
+        "e2c-deconv", "ms-e2c-5-deconv", "e2c-long", "ms-e2c-5-long", "ms-e2c-7-long",
+        "e2c-mean-long", "ms-e2c-5-mean-long", "ms-e2c-7-mean-long", "e2c-public-recipe",
+        "ms-e2c-5-public-recipe", "ms-e2c-7-public-recipe", "ms-e2c-3-marginal",
+        "ms-e2c-5-marginal", "ms-e2c-7-marginal"]
+    assert runs.table1_rows() == runs.table1_rows(runs.DEFAULT_PARTS)
     assert runs.table1_rows(["table1"]) == runs.TABLE1_ROWS
     assert runs.table1_rows(["mean", "table1"]) == runs.TABLE1_ROWS + runs.MEAN_ROWS
 
@@ -525,8 +529,31 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
         assert mse2c.Config(**overrides).lambda_consistency * K == pytest.approx(40.0)
     for name, overrides in runs.DECONV_ROWS:
         assert overrides == dict(base[name.split(",")[0]], decoder="deconv")
+    for name, overrides in runs.LENGTH_ROWS:                   # the same models, longer
+        assert overrides == dict(runs.TABLE1_ROWS + runs.MEAN_ROWS)[name.rsplit(", ", 1)[0]]
+    for name, overrides in runs.MARGINAL_ROWS:
+        assert overrides == dict(base[name.split(",")[0]], decoder_input="marginal")
     assert runs._row_seeds("E2C, deconv", [0, 1, 2]) == [0]
     assert runs._row_seeds("E2C, mean", [0, 1, 2]) == [0, 1, 2]
+    assert [runs._row_steps(name, 9000) for name in ("E2C", "E2C, mean, long", "mine")] == [
+        9000, 45000, 9000]
+
+
+def test_a_long_part_trains_its_rows_longer_and_draws_their_evaluations(tmp_path):
+    """table1's plan gives a long part's rows PART_LENGTH times the steps, in the Training
+    asked for and in the command; length.png draws every evaluation of their records."""
+    args = SimpleNamespace(data_n=8, data_dir=str(tmp_path), train_args=[], train_options={})
+    rows = (("E2C", dict(K=1)),) + runs.LENGTH_ROWS[:1]
+    plan = runs._plan(rows, [0], 7, tmp_path, args, stream=io.StringIO())
+    assert [t.steps for t in plan.training.values()] == [7, 35]
+    assert [command[command.index("--steps") + 1] for _, _, command in plan.runs] == ["7", "35"]
+    evals = {"E2C, long": {"step": [1, 2], "state_loss": [3.0, 2.0], "next_state_loss": [4.0, 3.0],
+                           "state_loss_public": [5.0, 4.0], "next_state_loss_public": [6.0, 5.0],
+                           "affine_r2": [0.9, 0.95]}}
+    fig = figures._figure_length(evals, tmp_path / "length.png")
+    drawn = [list(line.get_ydata()) for ax in fig.axes for line in ax.get_lines()]
+    assert drawn == [[4.0, 3.0], [3.0, 2.0], [6.0, 5.0], [5.0, 4.0], [0.9, 0.95]]
+    assert (tmp_path / "length.png").stat().st_size > 0
 
 
 # --- resuming, and the analysis cache ------------------------------------

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import mse2c
+import planar
 from helpers import small_config
 
 
@@ -84,11 +85,13 @@ def test_checkpoint_reloads_a_model_with_bit_identical_losses(tmp_path):
                    for k in state.params)
 
 
-def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path):
+@pytest.mark.parametrize("options", [dict(transition="global"), dict(norm="batch")])
+def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path, options):
     """A 20-step run killed at step 10 (a KeyboardInterrupt from the callback) leaves its
-    step-8 checkpoint; resumed from it, it ends with the parameters, Adam moments,
-    generator state, curves and evaluations of the uninterrupted run, to the bit."""
-    cfg = small_f32(transition="global")
+    step-8 checkpoint; resumed from it, it ends with the parameters (a BatchNorm's running
+    statistics among them), Adam moments, generator state, curves and evaluations of the
+    uninterrupted run, to the bit."""
+    cfg = small_f32(**options)
     settings = _settings(batch=8, eval_every=5, freeze_transition=9)   # spans the checkpoint
     data = toy_data()
     straight = run(cfg, 20, settings=settings, eval_data=data)
@@ -111,9 +114,59 @@ def test_a_run_stopped_mid_way_resumes_bit_for_bit_from_its_checkpoint(tmp_path)
         assert np.array_equal(resumed.adam["m"][name], straight.adam["m"][name])
         assert np.array_equal(resumed.adam["v"][name], straight.adam["v"][name])
     assert resumed.adam["t"] == straight.adam["t"]
-    assert straight.adam["t"] == {k: 11 if k.startswith("trans.") else 20 for k in straight.params}
+    assert straight.adam["t"] == {k: 0 if mse2c.is_buffer(k) else 11 if k.startswith("trans.")
+                                  else 20 for k in straight.params}
     assert resumed.rng.bit_generator.state == straight.rng.bit_generator.state
     assert resumed.curves == straight.curves and resumed.evals == straight.evals
+
+
+def test_the_evaluations_along_the_way_are_both_protocols_and_on_planar_the_map(tmp_path):
+    """Every eval_every steps and at the end: both metrics under both protocols, each what
+    `evaluate` gives on the first test trajectories; a Planar model of Z = 2 adds its map's
+    quality, `planar.map_quality` of its `latent_map`."""
+    data = toy_data()
+    cfg = small_f32()
+    state = run(cfg, 5, settings=_settings(batch=8, eval_every=2), eval_data=data)
+    assert list(state.evals) == ["step", *mse2c.EVAL_NAMES] and state.evals["step"] == [2, 4, 5]
+    expected = mse2c.evaluate(state.params, cfg, data, horizon=1)
+    assert [state.evals[name][-1] for name in mse2c.EVAL_NAMES] == [
+        expected[name]["mean"] for name in mse2c.EVAL_NAMES]
+    planar_cfg = small_f32(x_dim=planar.PIXELS, encoder_hidden=(4,), decoder_hidden=(4,))
+    params = mse2c.init_params(planar_cfg, np.random.default_rng(0))
+    quick = mse2c._quick_eval(params, planar_cfg, planar.load_dataset(4, 3, cache_dir=tmp_path).test)
+    assert {k: quick[k] for k in ("unfolded", "affine_r2")} == planar.map_quality(
+        *mse2c.latent_map(params, planar_cfg))
+
+
+def test_batchnorm_running_statistics_follow_the_batches_and_evaluation_reads_them():
+    """After each step every running mean and variance has moved BN_MOMENTUM of the way to
+    that step's batch statistics (the first layer's rebuilt from the batch, the variance
+    unbiased); Adam leaves them alone; evaluation normalises by them, so an image encodes
+    the same alone as in any batch, where a training pass depends on the batch."""
+    cfg, data = small_f32(norm="batch"), toy_data()
+    seen = []
+    state = mse2c.new_state(cfg, np.random.default_rng(0))
+    before = {k: v.copy() for k, v in state.params.items()}
+    rng = state.rng
+
+    def callback(state, terms):
+        seen.append({k: v.copy() for k, v in state.params.items()})
+
+    batch_rng = np.random.default_rng(0)
+    batch_rng.bit_generator.state = rng.bit_generator.state
+    xb, _ = mse2c.draw_batch(data.x, data.u, cfg.K, 8, batch_rng)
+    mse2c.train(cfg, data, 2, settings=_settings(batch=8, eval_every=0), state=state,
+                verbose=False, callback=callback)
+    pre = xb.reshape(-1, cfg.x_dim) @ before["enc.0.W"] + before["enc.0.b"]
+    np.testing.assert_allclose(seen[0]["enc.0.bn_mean"], 0.1 * pre.mean(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(seen[0]["enc.0.bn_var"], 0.9 + 0.1 * pre.var(axis=0, ddof=1),
+                               rtol=1e-5)
+    assert state.adam["t"]["enc.0.bn_mean"] == 0 and not np.any(state.adam["m"]["enc.0.bn_var"])
+    images = data.x[:4, 0]
+    alone = mse2c.encode(state.params, cfg, images[:1])[0]
+    np.testing.assert_allclose(mse2c.encode(state.params, cfg, images)[0][:1], alone, rtol=1e-5)
+    trained = [mse2c.encoder_forward(state.params, cfg, b, {})[0][:1] for b in (images, images[:2])]
+    assert not np.allclose(trained[0], trained[1])
 
 
 def test_checkpoint_is_written_atomically(tmp_path, monkeypatch):

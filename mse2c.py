@@ -185,16 +185,17 @@ BN_EPS, BN_MOMENTUM = 1e-5, 0.1             # PyTorch's BatchNorm1d defaults
 def batchnorm_forward(x, gamma, beta, running=None):
     """y = gamma x^ + beta, x^ = (x - m) / sqrt(v + BN_EPS), per feature: x (M, F), gamma,
     beta (F,). Training (running=None): m, v the batch's mean and (biased) variance;
-    evaluation: running = (mean, var), the running statistics. -> y, cache; cache[3] holds
-    (m, v M / (M - 1)) in training, for `update_running_statistics`."""
+    evaluation: running = (mean, var), the running statistics. -> y, cache; the cache's
+    last entry, in training, is (m, v M / (M - 1)), for `update_running_statistics`."""
+    batch = None
     if running is None:
         m, v = x.mean(axis=0), x.var(axis=0)
-        unbiased = v * (x.shape[0] / max(1, x.shape[0] - 1))
+        batch = (m, v * (x.shape[0] / max(1, x.shape[0] - 1)))      # the variance unbiased
     else:
-        (m, v), unbiased = running, None
+        m, v = running
     inv_std = 1.0 / np.sqrt(v + BN_EPS)
     x_hat = (x - m) * inv_std
-    return gamma * x_hat + beta, (x_hat, inv_std, gamma, None if running else (m, unbiased))
+    return gamma * x_hat + beta, (x_hat, inv_std, gamma, batch)
 
 
 def batchnorm_backward(dy, cache):
@@ -603,7 +604,7 @@ def mlp_forward(params, net, h, n_layers, relu_last=False, stats=None):
                 h, norm = batchnorm_forward(h, params[layer + ".bn_gamma"],
                                             params[layer + ".bn_beta"], running)
                 if stats is not None:
-                    stats[layer] = norm[3]
+                    stats[layer] = norm[-1]                     # the batch's m, v
             h, relu = relu_forward(h)
         caches.append((linear, norm, relu))
     return h, caches
@@ -922,9 +923,10 @@ def forward(params, cfg, x, u, noise):
     nonlinear); "mu_hat" (N, K, Z) and "Sigma_hat" (N, K, Z, Z) the laws Q^j of (2), (3);
     "z_hat" (N, K, Z) the samples (4) (decoder_input="marginal": mu^j + L_j w_j, drawn from
     Q^j, with "L_hat" (N, K, Z, Z) the Cholesky factors of Sigma_hat); "logits" (N, K+1, D)
-    the decoder at z_t, then at z^_{t+1..t+K} (decoder_input="mean": at mu_hat)."""
+    the decoder at z_t, then at z^_{t+1..t+K} (decoder_input="mean": at mu_hat). A training
+    pass, as `loss`: a BatchNorm (norm="batch") normalises by this batch's statistics."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
-    stats = {}                                   # a training pass: BatchNorm's batch statistics
+    stats = {}                                   # the batch statistics, dropped
     out = _forward(params, cfg, x, u, noise, stats)[0]
     logits, _ = decoder_forward(params, cfg, _decoded_latents(cfg, out), stats)
     out["logits"] = logits.reshape(x.shape)
@@ -971,7 +973,8 @@ def _loss_terms(cfg, out, nll, weight):
 
 
 def loss(params, cfg, x, u, noise, weights=None):
-    """The loss alone, without the backward pass: -> (total, terms), as `loss_and_grads`."""
+    """The loss alone, without the backward pass: -> (total, terms), as `loss_and_grads`
+    (a training pass, as theirs)."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     stats = {}
     out = _forward(params, cfg, x, u, noise, stats)[0]
@@ -1003,8 +1006,9 @@ def loss_and_grads(params, cfg, x, u, noise, weights=None):
 
 
 def _loss_and_grads(params, cfg, x, u, noise, weight, stats=None):
-    """`loss_and_grads` on checked inputs (`train` checks its data once, not every step);
-    stats: a dict for the BatchNorms' batch statistics (`mlp_forward`), which `train` reads."""
+    """`loss_and_grads` on checked inputs (`train` checks its data once, not every step): a
+    training pass, whose BatchNorms' batch statistics go into `stats` (`mlp_forward`), where
+    `train` reads them, or, when it is None, are dropped."""
     stats = {} if stats is None else stats
     out, (enc_cache, trans_cache, roll_cache, std) = _forward(params, cfg, x, u, noise, stats)
     N, K, Z = x.shape[0], cfg.K, cfg.z_dim
@@ -1063,7 +1067,9 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     arrays (a model of Config(dtype="float64")), perturbed in place and restored; grads:
     the analytic gradients, same keys and shapes; h > 0, the step; keys: default all but
     the BatchNorms' running statistics (`is_buffer`).
-    -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish.
+    -> {key: max_i |g_i - n_i| / max(max_i |g_i|, max_i |n_i|)}, 0 where both vanish: every
+    |g_i| and |n_i| within the differences' round-off, 16 float64 eps |f| / h (a bias just
+    before a BatchNorm, whose mean takes it out).
     Each entry's error is scaled by its tensor's largest gradient, not by itself: an entry
     near zero has a relative error of order round-off / h whatever the code."""
     h = _as_float("h", h)
@@ -1081,7 +1087,7 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
             raise ValueError(f"params[{key!r}], grads[{key!r}]: expected float64 parameters "
                              f"(Config(dtype='float64')) and a gradient of the same shape, got "
                              f"{p.dtype} {p.shape} and {analytic.shape}")
-        numeric = np.empty(p.shape)
+        numeric, size = np.empty(p.shape), 0.0
         for index in np.ndindex(p.shape):
             old = p[index]
             p[index] = old + h
@@ -1090,8 +1096,10 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
             down = value()
             p[index] = old
             numeric[index] = (up - down) / (2 * h)
+            size = max(size, abs(up), abs(down))
         scale = max(np.max(np.abs(analytic)), np.max(np.abs(numeric)))
-        errors[key] = 0.0 if scale == 0 else float(np.max(np.abs(analytic - numeric)) / scale)
+        errors[key] = (0.0 if scale <= 16 * np.finfo(np.float64).eps * size / h else
+                       float(np.max(np.abs(analytic - numeric)) / scale))
     return errors
 
 
@@ -1574,7 +1582,8 @@ def _quick_eval(params, cfg, data, n=300):
     for a Planar model of Z = 2, the latent map's quality (`planar.map_quality`): the curves."""
     x, u = _windows(data)
     metrics = evaluate(params, cfg, SimpleNamespace(x=x[:n], u=u[:n]), horizon=1)
-    quality = planar.map_quality(*latent_map(params, cfg)) if (cfg.z_dim, cfg.x_dim) == (2, planar.PIXELS) else {}
+    planar_2d = (cfg.z_dim, cfg.x_dim) == (2, planar.PIXELS)
+    quality = planar.map_quality(*latent_map(params, cfg)) if planar_2d else {}
     return {**{name: metrics[name]["mean"] for name in EVAL_NAMES}, **quality}
 
 
@@ -1634,9 +1643,13 @@ def _check_config_fields(cfg):
                          f"only, got transition={cfg.transition!r}")
     for name, value, public in (("norm", cfg.norm, "batch"), ("weight_init", cfg.weight_init,
                                                                 "orthogonal")):
-        if value == public and "conv" in (cfg.encoder, cfg.decoder[2:]):
+        if value == public and (cfg.encoder == "conv" or cfg.decoder == "deconv"):
             raise ValueError(f"{name}: {public!r} applies to the dense networks, the public "
                              f"code's, got encoder={cfg.encoder!r}, decoder={cfg.decoder!r}")
+    if cfg.weight_init == "orthogonal" and cfg.transition_init == "identity":
+        raise ValueError("weight_init: 'orthogonal' starts the transition where the public code "
+                         "does, with no small heads: it takes transition_init='small', got "
+                         "'identity'")
     if cfg.norm == "batch" and (cfg.transition == "nonlinear" or cfg.decode_chunk is not None):
         raise ValueError("norm: 'batch' takes its statistics over one pass of each network, "
                          f"got transition={cfg.transition!r} (nonlinear: K passes), "

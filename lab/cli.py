@@ -14,6 +14,7 @@ command is wrong (found before any work); 1 the work failed (see `main`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shlex
@@ -390,11 +391,15 @@ def _passed_on(train_parser, rest, parts=DEFAULT_PARTS):
         train_parser.error(f"unrecognized arguments: {' '.join(unknown)} (neither table1's "
                            "options nor train's)")
     options = {dest: value for dest, value in vars(given).items() if value is not unset}
+    settings = {f.name for f in dataclasses.fields(TrainSettings)}
     for dest in options:
         option = "--" + dest.replace("_", "-")
         if option in _SET_BY_TABLE1 | _row_options(parts):
             train_parser.error(f"argument {option}: table1 sets it for each model itself; "
                                "it is not passed on to train")
+        if dest in settings and "--reference" in _row_options(parts):
+            train_parser.error(f"argument {option}: the recipe's rows train with --reference, "
+                               "which sets every training setting: run that part apart")
     return list(rest), options
 
 

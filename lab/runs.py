@@ -705,14 +705,14 @@ def _control_sections(rows, analyses, exact, tasks):
 
 def _write_figures(out, table, records, data):
     """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png,
-    with the records' analyses control.png, and with the long part's models (PART_LENGTH)
+    with the records' analyses control.png, and with the long parts' models (PART_LENGTH)
     length.png, their evaluations along the way: from the models' records alone."""
     firsts = {name: rs[0]["figures"] for name, rs in records.items()}
     maps = {name: (np.asarray(firsts[name]["map"]["pos"]), np.asarray(firsts[name]["map"]["mu"]),
                    {key: rs[0]["metrics"][key] for key in ("unfolded", "affine_r2")})
             for name, rs in records.items()}
     _figure_latent_maps(maps, out / "latent_maps.png")
-    long = {name for name in firsts if _part_of(name) == "length"}
+    long = {name for name in firsts if _part_of(name) in PART_LENGTH}
     _figure_curves({name: (f["curves"], f["evals"]) for name, f in firsts.items()
                     if name not in long}, out / "curves.png")
     if long:

@@ -148,6 +148,9 @@ def test_table1_reads_the_options_it_passes_on_as_train_does(capsys):
     with pytest.raises(SystemExit):              # the recipe's rows set both themselves
         cli._passed_on(parser.commands["train"], rest, ["table1", "recipe"])
     assert "table1 sets it for each model itself" in capsys.readouterr().err
+    with pytest.raises(SystemExit):              # --reference would drop it for the recipe
+        cli._passed_on(parser.commands["train"], ["--warmup", "5"], ["recipe"])
+    assert "argument --warmup: the recipe's rows train with --reference" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("passed_on", [[], ["--lr", "3e-4", "--warmup", "16"], ["--reference"],

@@ -483,7 +483,7 @@ PUBLIC_NETWORKS = [dict(norm="batch"), dict(norm="batch", weight_init="orthogona
                                             A_form="rank1", transition_init="small"),
                    dict(norm="batch", transition="global", decoder_input="mean"),
                    dict(norm="batch", decoder_input="marginal", stability="discrete"),
-                   dict(weight_init="orthogonal", transition="nonlinear")]
+                   dict(weight_init="orthogonal", transition="nonlinear", transition_init="small")]
 
 
 @pytest.mark.parametrize("options", PUBLIC_NETWORKS,
@@ -492,8 +492,9 @@ def test_the_public_codes_networks_gradients_match_differences(options):
     """Directionally (every term on, K = 3, the running statistics held still by a training
     pass: their slope 0), then entry by entry. A bias just before a BatchNorm has a true
     gradient of 0 (the batch's mean takes it out), where a relative error of two round-offs
-    means nothing: its gradient is held to 1e-10 absolute and the loss to not moving when
-    it moves; the joint directions cover it with the rest."""
+    means nothing: `check_gradients` counts both sides within round-off as agreeing, the
+    analytic one must be below 1e-10, and the loss must not move when the bias does; the
+    joint directions cover it with the rest."""
     cfg = small_config(K=3, gersh_eps=0.5, **options)
     params = generic_problem(cfg)[0]
     errors = {label: e for label, e in directional_errors(cfg).items()
@@ -505,11 +506,10 @@ def test_the_public_codes_networks_gradients_match_differences(options):
     assert set(grads) == {k for k in params if not mse2c.is_buffer(k)}
     assert ("enc.0.bn_mean" in params) == (options.get("norm") == "batch")
     before_norm = [k for k in grads if k.endswith(".b") and k[:-1] + "bn_gamma" in params]
-    errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params, grads,
-                                   keys=[k for k in grads if k not in before_norm])
-    assert max(errors.values()) <= MODEL_TOL, errors
+    errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params, grads)
+    assert max(errors.values()) <= MODEL_TOL and set(errors) == set(grads), errors
     for k in before_norm:
-        assert np.max(np.abs(grads[k])) < 1e-10
+        assert np.max(np.abs(grads[k])) <= 1e-10
         old = params[k].copy()
         params[k] += 0.1
         assert mse2c.loss(params, cfg, x, u, noise)[0] == pytest.approx(
@@ -533,6 +533,17 @@ def test_gradient_check_detects_a_wrong_gradient():
     errors = mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise)[0], params,
                                    wrong_gradient(cfg, name), keys=[name])
     assert errors[name] > 1e-3
+
+
+def test_gradient_check_calls_round_off_agreement_and_more_an_error():
+    """A tensor whose true gradient is 0: centred differences give round-off, of order
+    eps |f| / h, which agrees with an analytic 0 (error 0); an analytic gradient above the
+    round-off is an error of 1."""
+    params = {"a": np.zeros(3), "b": np.ones(2)}
+    f = lambda p: 1e3 + float(np.sum(p["b"] ** 2)) + 0.0 * float(np.sum(p["a"]))  # noqa: E731
+    right = {"a": np.zeros(3), "b": 2 * np.ones(2)}
+    assert mse2c.check_gradients(f, params, right) == {"a": 0.0, "b": pytest.approx(0, abs=1e-9)}
+    assert mse2c.check_gradients(f, params, {**right, "a": np.full(3, 1e-5)})["a"] == 1.0
 
 
 def test_directional_check_detects_a_wrong_gradient():

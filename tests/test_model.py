@@ -327,11 +327,12 @@ def test_decoder_gradient_is_the_bound_gradient_alone():
 
 
 def test_orthogonal_init_gives_orthogonal_weights_and_pytorchs_biases():
-    """weight_init="orthogonal": each dense W (I, O) has orthonormal columns (rows when
-    I < O), its biases lie in +-1/sqrt(I); the transition's means are added on top (A_t's
-    bias about I at the identity start); a BatchNorm starts at gamma 1, beta 0, running
-    mean 0 and variance 1; the He init's weights are not orthogonal."""
-    cfg = small_config(weight_init="orthogonal", norm="batch", encoder_hidden=(20, 3))
+    """weight_init="orthogonal" (with transition_init="small", the public code's start):
+    each dense W (I, O) has orthonormal columns (rows when I < O), its biases lie in
+    +-1/sqrt(I); a BatchNorm starts at gamma 1, beta 0, running mean 0 and variance 1; the
+    He init's weights are not orthogonal."""
+    cfg = small_config(weight_init="orthogonal", transition_init="small", norm="batch",
+                       encoder_hidden=(20, 3))
     params = mse2c.init_params(cfg, np.random.default_rng(0))
     dense = [k for k in params if k.endswith(".W")]
     assert len(dense) == 9                       # enc 3, dec 2, the trunk 1, the heads A, B, o
@@ -339,9 +340,7 @@ def test_orthogonal_init_gives_orthogonal_weights_and_pytorchs_biases():
         W = params[name]
         gram = W.T @ W if W.shape[0] >= W.shape[1] else W @ W.T
         np.testing.assert_allclose(gram, np.eye(len(gram)), atol=1e-12)
-        b = params[name[:-1] + "b"] - (np.eye(2).ravel() if name == "trans.A.W" else
-                                       cfg.B_init * np.eye(2).ravel() if name == "trans.B.W" else 0)
-        assert np.all(np.abs(b) <= 1 / np.sqrt(W.shape[0]))
+        assert np.all(np.abs(params[name[:-1] + "b"]) <= 1 / np.sqrt(W.shape[0]))
     for part, value in (("bn_gamma", 1), ("bn_beta", 0), ("bn_mean", 0), ("bn_var", 1)):
         layers = [v for k, v in params.items() if k.endswith(part)]
         assert len(layers) == 4 and all(np.all(v == value) for v in layers), part

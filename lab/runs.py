@@ -75,22 +75,22 @@ CONSISTENCY_ROWS = tuple((f"ms-E2C({K}), {CONSISTENCY_INPUT}, consistency 40",
 DECONV_ROWS = (("E2C, deconv", dict(K=1, stability="none", decoder="deconv")),
                ("ms-E2C(5), deconv", dict(K=5, decoder="deconv")))
 
-# Table 1's untested causes (docs/results.md, "What is left untested"): the author's length,
-# at least five times Table 1's (the public code trains about 78 times as long), samples and
-# means decoded.
+# Table 1's untested causes (docs/results.md, "Table 1's untested causes"), one part each:
+# the author's length, five times Table 1's (the public code trains about 78 times as long),
+# samples and means decoded;
 LENGTH_ROWS = tuple((f"{name}, long", overrides) for name, overrides in TABLE1_ROWS + MEAN_ROWS
                     if name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
-# ... the public code's recipe whole (docs/reference.md): its networks (BatchNorm, orthogonal
-# weights, A = I + v r^T with no identity start), float64, its optimiser (`--reference`),
-# lambda_1 = 0.25 on the summed terms, the means decoded, Gershgorin at eps 1e-8 for K > 1;
-# as long as the long part ...
+# the public code's recipe whole (docs/reference.md), at the same length: its networks
+# (BatchNorm, orthogonal weights, A = I + v r^T from no identity start), float64, its
+# optimiser (`--reference`), lambda_1 = 0.25 on the summed terms, the means decoded,
+# Gershgorin at eps 1e-8 for K > 1;
 PUBLIC_RECIPE = dict(norm="batch", weight_init="orthogonal", A_form="rank1",
                      transition_init="small", dtype="float64", reference=True,
                      lambda_consistency=0.25, decoder_input="mean")
 RECIPE_ROWS = tuple((f"{name}, public recipe", {**overrides, **PUBLIC_RECIPE, **(
     {} if overrides["K"] == 1 else dict(stability="gershgorin", gersh_eps=1e-8))})
     for name, overrides in TABLE1_ROWS if name in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
-# ... and the other reading of (4): the K predictions drawn from Q^j itself.
+# and the other reading of (4): the K predictions drawn from Q^j itself.
 MARGINAL_ROWS = tuple((f"ms-E2C({K}), marginal", dict(K=K, decoder_input="marginal")) for K in (3, 5, 7))
 
 TABLE1_PARTS = {"table1": TABLE1_ROWS, "ablation": ABLATION_ROWS, "mean": MEAN_ROWS,
@@ -764,8 +764,10 @@ def _protocol_note(record):
     how = (f"Each model's mean over the test samples, under each OpenBLAS kernel of "
            f"{record['kernels']} with one BLAS thread a model" if "kernels" in record else
            "Mean ± std over test samples (± std across seeds, in brackets)")
+    longer = "".join(f", the {part} part's {factor} times as many" for part, factor in
+                     PART_LENGTH.items() if part in record.get("parts", ()))
     return (f"\n{how}; seeds "
-            f"{record['seeds']}, {record['steps']} steps each. Map columns: see "
+            f"{record['seeds']}, {record['steps']} steps each{longer}. Map columns: see "
             f"docs/evaluation.md, \"How the maps are judged\"; a map is right when both are "
             f"above 0.95. Made by `{record['command']}` in {record['wall_seconds'] / 60:.1f} "
             f"min on {record['cores']} cores" + ("" if record["speed"] is None else
@@ -868,7 +870,7 @@ def command_table1(args, argv):
         finally:                                 # a stopped run too: its resumption adds to it
             record = _run_record(out, argv, started, plan, machine, seeds=seeds,
                                  steps=args.steps, jobs=args.jobs, train_args=args.train_args,
-                                 data_n=args.data_n)
+                                 parts=list(args.parts), data_n=args.data_n)
         _report(out, "table1", "Table 1, reproduced", sections, table, record)
 
 

@@ -156,6 +156,41 @@ def test_table1_is_made_again_from_the_committed_records_without_training():
         (ROOT / "results" / "table1" / "seed0" / "table1.json").read_text())
 
 
+def test_the_untested_causes_table_gives_the_committed_records():
+    """docs/results.md's table of Table 1's untested causes: each row the seed-0 record of
+    its model (`table1`'s folder of that name), its steps, both protocols' losses, the map
+    and the minutes; every committed record of the causes' parts has its row, and its
+    training is the one `table1 --parts ...` asks for."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    section = text[text.index("### Table 1's untested causes"):]
+    number = r"(\d+\.\d\d)"
+    rows = re.findall(rf"^\| ([^|]+?) \| (\d+) \| {number} / {number} \| {number} / {number} \| "
+                      r"(\d\.\d{3}), (\d\.\d{3}) \| (\d+) \|$", section, re.M)
+    causes = [name for part in ("length", "recipe", "marginal") for name, _ in runs.TABLE1_PARTS[part]]
+    committed = [n for n in causes
+                 if (ROOT / "results" / "table1" / f"{runs._slug(n)}-seed0" / "metrics.json").exists()]
+    assert committed and set(committed) <= {row[0] for row in rows}
+    for name, steps, *printed, minutes in rows:
+        m = json.loads((ROOT / "results" / "table1" / f"{runs._slug(name)}-seed0" /
+                        "metrics.json").read_text())
+        assert [steps, *printed, minutes] == [str(m["steps"])] + [
+            f"{m[k]['mean']:.2f}" for k in ("state_loss", "next_state_loss", "state_loss_public",
+                                             "next_state_loss_public")] + [
+            f"{m['unfolded']:.3f}", f"{m['affine_r2']:.3f}", f"{m['seconds'] / 60:.0f}"], name
+    along = re.findall(r"^\| ([^|]+?, long) \| (\d+\.\d\d) \| (\d+\.\d\d) \| (\d+\.\d\d) \| "
+                       r"(\d+\.\d\d) \| (\d+\.\d\d) \|$", section, re.M)
+    assert {name for name, *_ in along} == {n for n in committed if n.endswith(", long")}
+    for name, *printed in along:
+        evals = json.loads((ROOT / "results" / "table1" / f"{runs._slug(name)}-seed0" /
+                            "figures.json").read_text())["evals"]
+        at = dict(zip(evals["step"], evals["next_state_loss"]))
+        assert printed == [f"{at[step]:.2f}" for step in (9000, 18000, 27000, 36000, 45000)], name
+    plan = committed_plan(runs.table1_rows(("length", "recipe", "marginal")), [0], 9000,
+                          "results/table1")
+    trained = {folder.name for _, folder, _ in plan.runs}
+    assert not trained & {f"{runs._slug(n)}-seed0" for n in committed}
+
+
 def test_the_main_jobs_table_is_made_from_its_committed_records():
     """results/main's records are of the main job's training (its rows, 7500 steps of 64,
     seed 0), and its metrics.json is their table."""

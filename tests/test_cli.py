@@ -417,10 +417,11 @@ def test_tiny_table1_writes_its_tables_figures_and_records_and_trains_only_what_
     assert "| exact model (`exact_planar_model`) |" in text
     assert "\n| E2C | 0 | " in text and "## Stability ablation" not in text
     record = json.loads((out_dir / "run.json").read_text())
-    assert set(record) == {"command", "seeds", "steps", "jobs", "train_args", "data", "cores",
-                           "speed", "numpy", "blas", "cpu", "wall_seconds"}
+    assert set(record) == {"command", "seeds", "steps", "jobs", "train_args", "parts", "data",
+                           "cores", "speed", "numpy", "blas", "cpu", "wall_seconds"}
     assert record["command"] == shlex.join(["python", "mse2c.py"] + args)
     assert (record["seeds"], record["steps"], record["jobs"]) == ([0], 3, 2)
+    assert record["parts"] == ["table1"]
     assert record["train_args"] == ["--lr", "3e-4"]
     assert record["data"] == {"n": 40, "T": planar.DATA_T, "seed": planar.DATA_SEED}
     assert record["cores"] == os.cpu_count() and record["speed"]["of"] == bench.SPEED_PROBE

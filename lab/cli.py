@@ -392,12 +392,13 @@ def _passed_on(train_parser, rest, parts=DEFAULT_PARTS):
                            "options nor train's)")
     options = {dest: value for dest, value in vars(given).items() if value is not unset}
     settings = {f.name for f in dataclasses.fields(TrainSettings)}
+    set_by_rows = _row_options(parts)
     for dest in options:
         option = "--" + dest.replace("_", "-")
-        if option in _SET_BY_TABLE1 | _row_options(parts):
+        if option in _SET_BY_TABLE1 | set_by_rows:
             train_parser.error(f"argument {option}: table1 sets it for each model itself; "
                                "it is not passed on to train")
-        if dest in settings and "--reference" in _row_options(parts):
+        if dest in settings and "--reference" in set_by_rows:
             train_parser.error(f"argument {option}: the recipe's rows train with --reference, "
                                "which sets every training setting: run that part apart")
     return list(rest), options

@@ -353,7 +353,7 @@ def _build_parser():
     w = sub.add_parser("spread", help="the main job's models over seeds and BLAS kernels",
                        description="Train the main job's two models at its settings for "
                        "seeds 0 .. SEEDS-1 under each OpenBLAS kernel of --kernels "
-                       "(OPENBLAS_CORETYPE, one BLAS thread a model), each with its record in "
+                       "(OPENBLAS_CORETYPE, --threads BLAS threads a model), each with its record in "
                        "OUT/<kernel>/, and write OUT/spread.md and spread.json: every model's "
                        "metrics and map measures, and the band (min to max) of each. "
                        "Resumable: a whole record of its training and kernel is kept.")
@@ -364,7 +364,9 @@ def _build_parser():
                    help=f"steps per model (default {MAIN_STEPS}, the main job's)")
     w.add_argument("--out", default="results/spread", help="output folder (default results/spread)")
     w.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
-                   help="models trained at once, one BLAS thread each (default: the cores)")
+                   help="models trained at once (default: the cores)")
+    w.add_argument("--threads", type=_positive_int, default=1,
+                   help="BLAS threads a model (default 1, as the main job runs them on 2 cores)")
     _add_data_options(w, size=True)
 
     b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")

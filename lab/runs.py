@@ -116,8 +116,11 @@ def _row_seeds(name, seeds):
     return seeds[:PART_SEEDS.get(_part_of(name), len(seeds))]
 
 
-def _row_steps(name, steps):
-    """The steps of a row: `steps`, times PART_LENGTH[part] in a long part."""
+def _row_steps(name, steps, lengths=None):
+    """The steps of a row: `steps`, times PART_LENGTH[part] in a long part, or times
+    lengths[name] when the run gives its rows lengths of their own (MAIN_LENGTHS)."""
+    if lengths is not None:
+        return round(steps * lengths.get(name, 1))
     return steps * PART_LENGTH.get(_part_of(name), 1)
 
 
@@ -281,16 +284,17 @@ def _lines_since(path, start):
         return f.read().decode(errors="replace").splitlines()
 
 
-def run_parallel(runs, jobs, stream=None, every=30.0):
+def run_parallel(runs, jobs, stream=None, every=30.0, threads=None):
     """Run the process `command` for each (name, folder, command) in runs, or (name,
     folder, command, env) with variables to set for it (OPENBLAS_CORETYPE, say), `jobs` at
     a time, sharing the cores' BLAS threads, each writing to <folder>/train.log (appended
     to: the log may hold earlier runs). Every `every` seconds, a line per running model:
     "[<seconds> s] <name>: <its last line of this run>", the first at the start. A run that
     fails stops them all: the others are killed, and a RuntimeError of one line names it,
-    its last line and its log. stream: where the lines go (default sys.stdout)."""
+    its last line and its log. stream: where the lines go (default sys.stdout); threads:
+    BLAS threads a run (default: the cores shared out between the jobs)."""
     stream = sys.stdout if stream is None else stream
-    threads = str(max(1, (os.cpu_count() or 1) // jobs))     # the cores, shared out
+    threads = str(threads or max(1, (os.cpu_count() or 1) // jobs))
     env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
                MKL_NUM_THREADS=threads)
     pending, running, started, last = list(runs), {}, time.perf_counter(), -math.inf
@@ -423,7 +427,8 @@ def _remove_record(folder):
         (Path(folder) / name).unlink(missing_ok=True)
 
 
-def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, stream=None):
+def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, stream=None,
+          lengths=None):
     """Decide, for every (row, seed) in its folder of `_folders`, what the run does, from
     what the folder holds against the Training asked for (`training_of` the row, the seed,
     the steps and args.train_options, the options passed on):
@@ -436,7 +441,8 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
       again otherwise (the main job trains on a fresh clone);
     - nothing of that training: trained.
     args: data_n, data_dir, train_args and train_options (passed on to every `train`);
-    tasks: the control tasks of each model's analysis (protocol -> count), None for none.
+    tasks: the control tasks of each model's analysis (protocol -> count), None for none;
+    lengths: name -> a row's steps in `steps` (`_row_steps`), None for Table 1's.
     -> Plan."""
     stream = sys.stdout if stream is None else stream
     folders = _folders(rows, seeds, out)
@@ -446,7 +452,7 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
                       "--anywhere-tasks", str(tasks["anywhere"])]
     runs, training, trains, resumes = [], {}, False, False
     for name, overrides in rows:
-        row_steps = _row_steps(name, steps)
+        row_steps = _row_steps(name, steps, lengths)
         for s, folder in zip(_row_seeds(name, seeds), folders[name]):
             asked = training[folder] = training_of(
                 {**args.train_options, **overrides, "seed": s, "steps": row_steps, "data_n": args.data_n})
@@ -475,8 +481,9 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
     return Plan(runs, training, folders, trains, resumes)
 
 
-def _compare(rows, plan, jobs, tasks=None, stream=None):
-    """Run the workers of a Plan (`_plan`), `jobs` at a time, the largest K first for the
+def _compare(rows, plan, jobs, tasks=None, stream=None, threads=None):
+    """Run the workers of a Plan (`_plan`), `jobs` at a time (`run_parallel`, with its
+    threads), the largest K first for the
     load balance, and read every model's record, which must now be whole and of the
     training asked for. -> (table of `_aggregate`, name -> [the record of each seed])."""
     runs = list(plan.runs)
@@ -484,7 +491,7 @@ def _compare(rows, plan, jobs, tasks=None, stream=None):
         horizon = {folder: overrides.get("K", Config.K)
                    for name, overrides in rows for folder in plan.folders[name]}
         runs.sort(key=lambda run: -horizon[run[1]])
-    run_parallel(runs, jobs, stream)             # runs may carry their env (command_spread)
+    run_parallel(runs, jobs, stream, threads=threads)   # runs may carry an env (command_spread)
     records = {name: [_record(f, tasks, plan.training[f]) for f in plan.folders[name]]
                for name, _ in rows}
     incomplete = [str(f) for name, _ in rows for f, r in zip(plan.folders[name], records[name])
@@ -761,11 +768,15 @@ def _run_record(out, argv, started, plan, machine, **settings):
 
 def _protocol_note(record):
     """The paragraph under a run's tables: how to read them, and how they were made."""
+    n = record.get("threads", 1)
+    threads = "one BLAS thread" if n == 1 else f"{n} BLAS threads"
     how = (f"Each model's mean over the test samples, under each OpenBLAS kernel of "
-           f"{record['kernels']} with one BLAS thread a model" if "kernels" in record else
+           f"{record['kernels']} with {threads} a model" if "kernels" in record else
            "Mean ± std over test samples (± std across seeds, in brackets)")
     longer = "".join(f", the {part} part's {factor} times as many" for part, factor in
                      PART_LENGTH.items() if part in record.get("parts", ()))
+    longer += "".join(f", {name} {factor} times as many" for name, factor in
+                      record.get("lengths", {}).items())
     return (f"\n{how}; seeds "
             f"{record['seeds']}, {record['steps']} steps each{longer}. Map columns: see "
             f"docs/evaluation.md, \"How the maps are judged\"; a map is right when both are "
@@ -874,13 +885,18 @@ def command_table1(args, argv):
         _report(out, "table1", "Table 1, reproduced", sections, table, record)
 
 
-# The main job's rows: E2C's step sees no more images than ms-E2C(5)'s (128 windows of 2
-# frames against 64 of 6), and E2C, the cheaper step, is done within ms-E2C(5)'s time.
+# The main job's rows. Both start their transition at z' = z + MAIN_B_INIT a, a move twice
+# Config.B_init's: with the default E2C folds or bends its map on some seeds and kernels
+# (docs/training.md). E2C's step sees no more images than ms-E2C(5)'s (128 windows of 2
+# frames against 64 of 6), and E2C, the cheaper step, trains MAIN_LENGTHS["E2C"] times
+# the steps: 3.07 million images against ms-E2C(5)'s 2.88, done within ms-E2C(5)'s time.
 # ms-E2C(5) weighs its consistency MAIN_BOOST times through the freeze, back to lambda_1
 # 500 steps later: without it two seeds of ten fold their maps (docs/training.md).
-MAIN_BOOST = 4.0
-MAIN_ROWS = (("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH)),
-             ("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH, consistency_boost=MAIN_BOOST)))
+MAIN_B_INIT, MAIN_BOOST = 0.3, 4.0
+MAIN_LENGTHS = {"E2C": 1.6}
+MAIN_ROWS = (("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH, B_init=MAIN_B_INIT)),
+             ("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH, consistency_boost=MAIN_BOOST,
+                                B_init=MAIN_B_INIT)))
 
 
 def command_main(args, argv):
@@ -891,18 +907,20 @@ def command_main(args, argv):
         machine = _machine()                     # before any worker runs
         data = load_planar(args.data_n, cache_dir=args.data_dir)
         jobs = min(2, os.cpu_count() or 1)
-        print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for {args.steps} steps "
-              f"each (of {2 * MAIN_BATCH} and {MAIN_BATCH} windows); progress every 30 s, "
-              f"output in {out}/", flush=True)
+        print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for "
+              f"{_row_steps('E2C', args.steps, MAIN_LENGTHS)} and {args.steps} steps (of "
+              f"{2 * MAIN_BATCH} and {MAIN_BATCH} windows); progress every 30 s, output in "
+              f"{out}/", flush=True)
         args.train_args, args.train_options = [], {}
-        plan = _plan(MAIN_ROWS, [args.seed], args.steps, out, args, records_suffice=False)
+        plan = _plan(MAIN_ROWS, [args.seed], args.steps, out, args, records_suffice=False,
+                     lengths=MAIN_LENGTHS)
         try:
             table, records = _compare(MAIN_ROWS, plan, jobs)
             _write_figures(out, table, records, data)
         finally:                                 # a stopped run too: its resumption adds to it
             record = _run_record(out, argv, started, plan, machine, seeds=[args.seed],
-                                 steps=args.steps, jobs=jobs, train_args=args.train_args,
-                                 data_n=args.data_n)
+                                 steps=args.steps, lengths=MAIN_LENGTHS, jobs=jobs,
+                                 train_args=args.train_args, data_n=args.data_n)
         _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
                 [_markdown_table(table)], table, record)
 
@@ -931,7 +949,7 @@ def _spread_table(records):
     each seed]. -> name -> {"runs": per kernel, per seed, the state and next state loss
     (means), the map's two measures; "band": per measure [min, max] over every kernel and
     seed; "right_maps": how many maps are right (both measures above 0.95); "of": how many
-    models}."""
+    models; "minutes": [min, max] of a model's training time (metrics.json's seconds)}."""
     def value(metrics, key):
         return metrics[key]["mean"] if isinstance(metrics[key], dict) else metrics[key]
 
@@ -944,7 +962,8 @@ def _spread_table(records):
             "band": {key: [min(value(m, key) for m in every), max(value(m, key) for m in every)]
                      for key in SPREAD_KEYS},
             "right_maps": sum(m["unfolded"] > 0.95 and m["affine_r2"] > 0.95 for m in every),
-            "of": len(every)}
+            "of": len(every),
+            "minutes": [min(m["seconds"] for m in every) / 60, max(m["seconds"] for m in every) / 60]}
     return table
 
 
@@ -969,15 +988,19 @@ def _markdown_spread(table):
                      f"{b['unfolded'][0]:.3f} to {b['unfolded'][1]:.3f} | "
                      f"{b['affine_r2'][0]:.3f} to {b['affine_r2'][1]:.3f} | "
                      f"{entry['right_maps']} of {entry['of']} |")
+    lines += ["", "A model trains in " + ", ".join(
+        f"{e['minutes'][0]:.1f} to {e['minutes'][1]:.1f} min ({name})" for name, e in table.items())
+        + ", beside the run's other models (metrics.json's seconds)."]
     return "\n".join(lines) + "\n"
 
 
 def command_spread(args, argv):
     """The main job's two models at its settings for seeds 0 .. args.seeds - 1 under each
-    OpenBLAS kernel of args.kernels (OPENBLAS_CORETYPE, one BLAS thread a model, as the
-    main job runs them), each in out/<kernel>/<model>-seed<s> with its record; spread.md
-    and spread.json: every model's metrics and map measures, and the band of each. A
-    model whose record is whole, of its training and its kernel, is not trained again."""
+    OpenBLAS kernel of args.kernels (OPENBLAS_CORETYPE) with args.threads BLAS threads a
+    model (1: as the main job runs them on 2 cores), each in out/<kernel>/<model>-seed<s>
+    with its record; spread.md and spread.json: every model's metrics and map measures, and
+    the band of each. A model whose record is whole, of its training, its kernel and its
+    threads, is not trained again."""
     started, out = time.perf_counter(), Path(args.out)
     with locked(out):
         for k in args.kernels:
@@ -990,18 +1013,20 @@ def command_spread(args, argv):
         load_planar(args.data_n, cache_dir=args.data_dir)    # made once, before the workers
         seeds = list(range(args.seeds))
         args.train_args, args.train_options = [], {}
-        for k in args.kernels:                   # a record made under another kernel goes
-            for folders in _folders(MAIN_ROWS, seeds, out / k).values():
+        for k in args.kernels:                   # a record made under another kernel, or
+            for folders in _folders(MAIN_ROWS, seeds, out / k).values():    # threads, goes
                 for f in folders:
                     try:
-                        made = json.loads((f / "metrics.json").read_text())["machine"]["blas"]["kernel"]
+                        blas = json.loads((f / "metrics.json").read_text())["machine"]["blas"]
+                        made = blas["kernel"], blas["threads"]
                     except (OSError, ValueError, KeyError, TypeError):
                         continue                 # no record: _plan trains it
-                    if made != k:
-                        print(f"{f}: its record was made under the {made} kernel: trained again",
-                              flush=True)
+                    if made != (k, args.threads):
+                        print(f"{f}: its record was made under the {made[0]} kernel with "
+                              f"{made[1]} BLAS threads: trained again", flush=True)
                         _remove_record(f)
-        plans = {k: _plan(MAIN_ROWS, seeds, args.steps, out / k, args) for k in args.kernels}
+        plans = {k: _plan(MAIN_ROWS, seeds, args.steps, out / k, args, lengths=MAIN_LENGTHS)
+                 for k in args.kernels}
         merged = Plan([(f"{name} ({k})", folder, command, {"OPENBLAS_CORETYPE": k})
                        for k, plan in plans.items() for name, folder, command in plan.runs],
                       {f: t for plan in plans.values() for f, t in plan.training.items()},
@@ -1009,14 +1034,15 @@ def command_spread(args, argv):
                        for name, _ in MAIN_ROWS},
                       any(p.trains for p in plans.values()), any(p.resumes for p in plans.values()))
         try:                                     # each name's records: kernel by kernel
-            records = _compare(MAIN_ROWS, merged, args.jobs)[1]
+            records = _compare(MAIN_ROWS, merged, args.jobs, threads=args.threads)[1]
             n = len(seeds)
             table = _spread_table({name: {k: [r["metrics"] for r in rs[i * n:(i + 1) * n]]
                                           for i, k in enumerate(plans)}
                                    for name, rs in records.items()})
         finally:
             record = _run_record(out, argv, started, merged, machine_now, seeds=seeds,
-                                 steps=args.steps, jobs=args.jobs, train_args=[],
-                                 kernels=list(args.kernels), data_n=args.data_n)
+                                 steps=args.steps, lengths=MAIN_LENGTHS, jobs=args.jobs,
+                                 train_args=[], kernels=list(args.kernels), threads=args.threads,
+                                 data_n=args.data_n)
         _report(out, "spread", "The main job over seeds and BLAS kernels",
                 [_markdown_spread(table)], table, record, figures=False)

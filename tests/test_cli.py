@@ -519,9 +519,11 @@ def test_the_main_job_reports_its_two_models_and_trains_what_it_is_asked(
     assert (status, err) == (0, "") and drawn == [Path("m")]
     table = runs._aggregate(runs.MAIN_ROWS, runs._folders(runs.MAIN_ROWS, [0], tmp_path / "m"))
     ckpt = mse2c.load(tmp_path / "m" / "ms-e2c-5-seed0" / "checkpoint.npz")
-    assert (ckpt.cfg.K, ckpt.settings.batch) == (5, runs.MAIN_BATCH)
+    assert (ckpt.cfg.K, ckpt.settings.batch, ckpt.steps, ckpt.cfg.B_init) == (
+        5, runs.MAIN_BATCH, 3, runs.MAIN_B_INIT)
     ckpt = mse2c.load(tmp_path / "m" / "e2c-seed0" / "checkpoint.npz")
-    assert (ckpt.cfg.K, ckpt.settings.batch) == (1, 2 * runs.MAIN_BATCH)
+    assert (ckpt.cfg.K, ckpt.settings.batch, ckpt.steps, ckpt.cfg.B_init) == (
+        1, 2 * runs.MAIN_BATCH, 5, runs.MAIN_B_INIT)         # 1.6 x 3 steps, rounded
     record = json.loads((tmp_path / "m" / "run.json").read_text())
     assert record["command"] == "python mse2c.py " + " ".join(args)
     assert (record["seeds"], record["steps"]) == ([0], 3)
@@ -538,12 +540,12 @@ def test_the_main_job_reports_its_two_models_and_trains_what_it_is_asked(
     longer = [w if w != "3" else "4" for w in args]
     status, out, err = run(capsys, *longer)
     assert (status, err) == (0, "")
-    for name in logs:
+    for name, (was, now) in zip(logs, ((5, 6), (3, 4))):   # E2C: 1.6 times as many
         folder = Path("m") / name
-        assert (f"{folder}: its checkpoint is of another training (steps 3, not 4): trained "
-                "again from the start") in out.splitlines()
-        assert mse2c.load(tmp_path / folder / "checkpoint.npz").state.step == 4
-        assert json.loads((tmp_path / folder / "metrics.json").read_text())["steps"] == 4
+        assert (f"{folder}: its checkpoint is of another training (steps {was}, not {now}): "
+                "trained again from the start") in out.splitlines()
+        assert mse2c.load(tmp_path / folder / "checkpoint.npz").state.step == now
+        assert json.loads((tmp_path / folder / "metrics.json").read_text())["steps"] == now
     for name in logs:                                    # a fresh clone: records, no checkpoints
         (tmp_path / "m" / name / "checkpoint.npz").unlink()
     status, _, err = run(capsys, *longer)
@@ -582,10 +584,17 @@ def test_the_spread_trains_each_seed_under_each_kernel_once(tmp_path, capsys, mo
     (folders[0] / "metrics.json").write_text(json.dumps(metrics))
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "")
-    assert (f"{Path('sp') / kernel / 'e2c-seed0'}: its record was made under the Other kernel: "
-            "trained again") in out.splitlines()
+    assert (f"{Path('sp') / kernel / 'e2c-seed0'}: its record was made under the Other kernel "
+            "with 1 BLAS threads: trained again") in out.splitlines()
     assert json.loads((folders[0] / "metrics.json").read_text())["machine"]["blas"]["kernel"] == kernel
     assert (folders[1] / "train.log").read_text() == logs[1]
+    status, out, err = run(capsys, *args, "--threads", "2")     # records of 1 thread: again
+    assert (status, err) == (0, "")
+    for folder in folders:
+        assert f"{Path('sp') / kernel / folder.name}: its record was made under the {kernel} " \
+               "kernel with 1 BLAS threads: trained again" in out.splitlines()
+        assert json.loads((folder / "metrics.json").read_text())["machine"]["blas"]["threads"] == 2
+    assert "with 2 BLAS threads a model" in (tmp_path / "sp" / "spread.md").read_text()
     status, out, err = run(capsys, "spread", "--seeds", "1", "--steps", "3", "--kernels",
                            "NoSuchKernel", "--data-dir", "cache", "--out", "sp2")
     assert status == 1 and err.startswith("mse2c: error: --kernels NoSuchKernel: ")

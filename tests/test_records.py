@@ -133,11 +133,13 @@ def test_the_readmes_tables_give_the_committed_numbers():
             f"{row[key]['mean']:.3f}" for key in ("unfolded", "affine_r2")], name
 
 
-def committed_plan(rows, seeds, steps, out, train_options=None, tasks=control.TASKS):
+def committed_plan(rows, seeds, steps, out, train_options=None, tasks=control.TASKS,
+                   lengths=None):
     """_plan of a documented command over the committed records (no checkpoints in a clone)."""
     args = SimpleNamespace(data_n=planar.DATA_N, data_dir="data", train_args=[],
                            train_options=train_options or {})
-    return runs._plan(rows, seeds, steps, ROOT / out, args, tasks, stream=io.StringIO())
+    return runs._plan(rows, seeds, steps, ROOT / out, args, tasks, stream=io.StringIO(),
+                      lengths=lengths)
 
 
 def test_table1_is_made_again_from_the_committed_records_without_training():
@@ -192,10 +194,10 @@ def test_the_untested_causes_table_gives_the_committed_records():
 
 
 def test_the_main_jobs_table_is_made_from_its_committed_records():
-    """results/main's records are of the main job's training (its rows, 7500 steps of 64,
-    seed 0), and its metrics.json is their table."""
-    plan = committed_plan(runs.MAIN_ROWS, [0], runs.MAIN_STEPS, "results/main",
-                          train_options={"batch": runs.MAIN_BATCH}, tasks=None)
+    """results/main's records are of the main job's training (its rows, seed 0: ms-E2C(5)
+    7500 steps, E2C 12000), and its metrics.json is their table."""
+    plan = committed_plan(runs.MAIN_ROWS, [0], runs.MAIN_STEPS, "results/main", tasks=None,
+                          lengths=runs.MAIN_LENGTHS)
     assert (plan.runs, plan.trains) == ([], False)
     table = json.loads(json.dumps(runs._aggregate(runs.MAIN_ROWS, plan.folders)))
     assert table == json.loads((ROOT / "results" / "main" / "metrics.json").read_text())
@@ -215,6 +217,26 @@ def test_each_committed_models_command_makes_its_record_again():
         assert runs.training_of(vars(args)) == runs.Training.of_record(metrics["training"]), folder
         assert Path(args.out) == folder.relative_to(ROOT), folder
         assert args.analysis == (folder / "analysis.json").exists(), folder
+
+
+def test_the_spreads_records_are_of_the_main_jobs_training_and_right_with_margin():
+    """`python mse2c.py spread` on a clone trains nothing: every committed record of
+    results/spread is whole and of the main job's training (its rows, MAIN_LENGTHS, seeds 0
+    to 9), under each kernel; and every map is right with margin (unfolded and affine R² of
+    at least 0.97), as the README says. So are the records of seed 0 at two BLAS threads
+    (`spread --seeds 1 --threads 2 --jobs 1 --out results/spread/two-threads`)."""
+    for out, seeds, threads in (("results/spread", range(10), 1),
+                                ("results/spread/two-threads", [0], 2)):
+        for kernel in runs.SPREAD_KERNELS:
+            plan = committed_plan(runs.MAIN_ROWS, list(seeds), runs.MAIN_STEPS,
+                                  f"{out}/{kernel}", tasks=None, lengths=runs.MAIN_LENGTHS)
+            assert (plan.runs, plan.trains) == ([], False), (out, kernel)
+            for folders in plan.folders.values():
+                for folder in folders:
+                    metrics = json.loads((folder / "metrics.json").read_text())
+                    assert metrics["machine"]["blas"] == {**metrics["machine"]["blas"],
+                                                          "kernel": kernel, "threads": threads}
+                    assert min(metrics["unfolded"], metrics["affine_r2"]) >= 0.97, folder
 
 
 def test_the_spreads_band_is_made_from_its_committed_records_and_the_readme_gives_it():

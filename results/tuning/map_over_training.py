@@ -2,9 +2,10 @@
 settings, one seed and batch, the map's two measures (planar.map_quality) and three loss
 terms of the step every 500 steps. What tells a weak seed from a strong one early.
 
-    OPENBLAS_NUM_THREADS=1 OPENBLAS_CORETYPE=Haswell python results/tuning/map_over_training.py SEED BATCH STEPS [K [BOOST]]
+    OPENBLAS_NUM_THREADS=1 OPENBLAS_CORETYPE=Haswell python results/tuning/map_over_training.py SEED BATCH STEPS [K [BOOST [B_INIT]]]
 
-(BOOST: TrainSettings.consistency_boost, 1 by default; the main job's ms-E2C(5) has 4)
+(BOOST: TrainSettings.consistency_boost, 1 by default, the main job's ms-E2C(5) has 4;
+B_INIT: Config.B_init, 0.15 by default, the main job's models have 0.3)
 
 prints one line per 500 steps: seed, batch, step, unfolded, affine R², then the step's
 reconstruction, prior KL and consistency terms."""
@@ -24,7 +25,8 @@ from lab import runs  # noqa: E402
 seed, batch, steps = (int(word) for word in sys.argv[1:4])
 K = int(sys.argv[4]) if len(sys.argv) > 4 else 1
 boost = float(sys.argv[5]) if len(sys.argv) > 5 else 1.0
-cfg = mse2c.Config(K=K, stability="none" if K == 1 else "discrete")
+B_init = float(sys.argv[6]) if len(sys.argv) > 6 else mse2c.Config.B_init
+cfg = mse2c.Config(K=K, stability="none" if K == 1 else "discrete", B_init=B_init)
 data = runs.load_planar()
 
 

@@ -949,7 +949,8 @@ def _spread_table(records):
     each seed]. -> name -> {"runs": per kernel, per seed, the state and next state loss
     (means), the map's two measures; "band": per measure [min, max] over every kernel and
     seed; "right_maps": how many maps are right (both measures above 0.95); "of": how many
-    models; "minutes": [min, max] of a model's training time (metrics.json's seconds)}."""
+    models; "minutes": [min, max, sum] of the models' training times (metrics.json's
+    seconds)}."""
     def value(metrics, key):
         return metrics[key]["mean"] if isinstance(metrics[key], dict) else metrics[key]
 
@@ -963,7 +964,7 @@ def _spread_table(records):
                      for key in SPREAD_KEYS},
             "right_maps": sum(m["unfolded"] > 0.95 and m["affine_r2"] > 0.95 for m in every),
             "of": len(every),
-            "minutes": [min(m["seconds"] for m in every) / 60, max(m["seconds"] for m in every) / 60]}
+            "minutes": [f(m["seconds"] for m in every) / 60 for f in (min, max, sum)]}
     return table
 
 
@@ -988,9 +989,12 @@ def _markdown_spread(table):
                      f"{b['unfolded'][0]:.3f} to {b['unfolded'][1]:.3f} | "
                      f"{b['affine_r2'][0]:.3f} to {b['affine_r2'][1]:.3f} | "
                      f"{entry['right_maps']} of {entry['of']} |")
-    lines += ["", "A model trains in " + ", ".join(
-        f"{e['minutes'][0]:.1f} to {e['minutes'][1]:.1f} min ({name})" for name, e in table.items())
-        + ", beside the run's other models (metrics.json's seconds)."]
+    every = [e["minutes"] for e in table.values()]
+    lines += ["", f"Its {sum(e['of'] for e in table.values())} models trained for "
+              f"{sum(m[2] for m in every):.0f} min in all (" + ", ".join(
+                  f"{name} {e['minutes'][0]:.1f} to {e['minutes'][1]:.1f} min a model"
+                  for name, e in table.items()) + "), each beside the run's other models "
+              "(metrics.json's seconds)."]
     return "\n".join(lines) + "\n"
 
 

@@ -162,23 +162,23 @@ PROSE_NUMBERS = [
     ("The discrete criterion barely touches it (0.002", ["discrete 0.002"]),
     ("`λ_1 = 8` for `K > 1` and 40 for E2C", ["E2C: lambda_1 = 40, lambda_2 = 1"]),
     ("`σ_w = 0.1`, `ε = 1e-3`", ["sigma_w = 0.1, eps = 0.001"]),
-    ("starting at `z' = z + 0.15 a` and **held there for the first 2000 steps**",
-     ["the transition started at z' = z + 0.15 a",
-      "E2C: 7500 steps of 128 windows, Adam at lr 0.001 with a cosine decay to 1e-05, the transition held for 2000 steps"]),
-    ("a median standard deviation of 0.170 for E2C and 0.267 for ms-E2C(5)",
-     ["E2C: the encoder's standard deviation over every valid state, median 0.170",
-      "ms-E2C(5): the encoder's standard deviation over every valid state, median 0.267"]),
-    ("E2C's prior KL has nearly levelled off by the end (6.67 nats two thirds in, 7.03 at the end); "
-     "ms-E2C(5)'s is still rising (11.25, then 12.20)",
-     ["6.67 two thirds in, 7.03 at the end", "11.25 two thirds in, 12.20 at the end"]),
-    ("E2C's is bent a little (R² 0.981), ms-E2C(5)'s is nearly affine (R² 0.991)",
-     ["E2C 10.22 / 10.84 9.33 / 10.04 7.6 / 10.1 1.000, 0.981",
-      "ms-E2C(5) 12.40 / 12.86 10.55 / 11.15 7.6 / 7.5 1.000, 0.991"]),
-    ("one step ahead (12.86 against 10.84) and in state loss (12.40 against 10.22, where the paper "
+    ("**both started at `z' = z + 0.3 a`**",
+     ["the transition started at z' = z + 0.3 a",
+      "E2C: 12000 steps of 128 windows, Adam at lr 0.001 with a cosine decay to 1e-05, the transition held for 2000 steps"]),
+    ("a median standard deviation of 0.166 for E2C and 0.270 for ms-E2C(5)",
+     ["E2C: the encoder's standard deviation over every valid state, median 0.166",
+      "ms-E2C(5): the encoder's standard deviation over every valid state, median 0.270"]),
+    ("E2C's prior KL has nearly levelled off by the end (7.07 nats two thirds in, 7.31 at the end); "
+     "ms-E2C(5)'s is still rising (11.07, then 12.14)",
+     ["7.07 two thirds in, 7.31 at the end", "11.07 two thirds in, 12.14 at the end"]),
+    ("both nearly affine (E2C's R² 0.987, ms-E2C(5)'s 0.990)",
+     ["E2C 8.54 / 9.33 9.33 / 10.04 7.6 / 10.1 1.000, 0.987",
+      "ms-E2C(5) 12.52 / 12.98 10.55 / 11.15 7.6 / 7.5 1.000, 0.990"]),
+    ("one step ahead (12.98 against 9.33) and in state loss (12.52 against 8.54, where the paper "
      "has the two equal at 7.6)",
-     ["E2C 10.22 / 10.84", "ms-E2C(5) 12.40 / 12.86 10.55 / 11.15 7.6 / 7.5"]),
+     ["E2C 8.54 / 9.33", "ms-E2C(5) 12.52 / 12.98 10.55 / 11.15 7.6 / 7.5"]),
     ("E2C's next state loss (10.04 against 10.1), and ms-E2C(3) ahead of E2C (8.97 / 9.71 "
-     "against 9.33 / 10.04)", ["E2C 10.22 / 10.84 9.33 / 10.04 7.6 / 10.1", "ms-E2C(3) 8.97 / 9.71"]),
+     "against 9.33 / 10.04)", ["E2C 8.54 / 9.33 9.33 / 10.04 7.6 / 10.1", "ms-E2C(3) 8.97 / 9.71"]),
     ("(Global E2C's is 12.92 against 7.6), and ms-E2C's next state loss rises with K (9.71, "
      "11.15, 12.16)", ["Global E2C 12.92 / 13.31 7.6 / 10.6", "ms-E2C(3) 8.97 / 9.71",
                        "10.55 / 11.15", "ms-E2C(7) 11.64 / 12.16"]),
@@ -191,10 +191,10 @@ PROSE_NUMBERS = [
      ["ms-E2C(7) samples 11.55 / 12.07 means 7.27 / 8.24 paper 7.7 / 6.3"]),
     ("keep ms-E2C(5)'s and (7)'s maps right (3 and 3 of 3) but not ms-E2C(3)'s (1 of 3) nor "
      "E2C's (2 of 3)", ["E2C 3 / 2, ms-E2C(3) 3 / 1, ms-E2C(5) 3 / 3, ms-E2C(7) 3 / 3"]),
-    ("E2C's loss has grown to 35.1 nats and ms-E2C(5)'s only to 17.9",
-     ["E2C: 10 steps ahead, 35.1 nats", "ms-E2C(5): 10 steps ahead, 17.9 nats"]),
-    ("the two stay close (16.0 and 16.7)", ["E2C: 10 steps ahead, 35.1 nats with A_t, B_t, "
-     "o_t held, 16.0", "ms-E2C(5): 10 steps ahead, 17.9 nats with A_t, B_t, o_t held, 16.7"]),
+    ("E2C's loss has grown to 42.3 nats and ms-E2C(5)'s only to 18.0",
+     ["E2C: 10 steps ahead, 42.3 nats", "ms-E2C(5): 10 steps ahead, 18.0 nats"]),
+    ("the two stay close (15.6 and 16.8)", ["E2C: 10 steps ahead, 42.3 nats with A_t, B_t, "
+     "o_t held, 15.6", "ms-E2C(5): 10 steps ahead, 18.0 nats with A_t, B_t, o_t held, 16.8"]),
     ("the maps that form are unfolded (0.98) but not yet straight (R² 0.83 to 0.86)",
      ["freeze, discrete 1800 steps 0.98 0.86", "freeze, gershgorin 1800 steps 0.98 0.83",
       "freeze, none 1800 steps 0.98 0.85"]),

@@ -239,6 +239,33 @@ def test_the_spreads_records_are_of_the_main_jobs_training_and_right_with_margin
                     assert min(metrics["unfolded"], metrics["affine_r2"]) >= 0.97, folder
 
 
+def test_the_kernels_table_gives_the_committed_records():
+    """docs/results.md's table of Table 1's claims with the least margin under each kernel
+    (`./results/kernels/run.sh`): a row for every model of results/kernels, each cell the
+    state / next state loss and affine R² of its record, the first Table 1's seed 0; and
+    each record made under its kernel with one thread."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    section = text[text.index("## Under another BLAS kernel"):]
+    cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
+    rows = re.findall(rf"^\| ([^|]+?), seed 0 \| {cell} \| {cell} \| {cell} \|$", section, re.M)
+    kernels = ("Haswell", "Sandybridge")
+    made = {p.parent.name for k in kernels for p in (ROOT / "results" / "kernels" / k).glob("*/metrics.json")}
+    assert {f"{runs._slug(name)}-seed0" for name, *_ in rows} == made and len(made) >= 2
+    for name, *printed in rows:
+        folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed0"] + [
+            ROOT / "results" / "kernels" / k / f"{runs._slug(name)}-seed0" for k in kernels]
+        for i, folder in enumerate(folders):
+            metrics = json.loads((folder / "metrics.json").read_text())
+            assert printed[3 * i:3 * i + 3] == [f"{metrics['state_loss']['mean']:.2f}",
+                                                f"{metrics['next_state_loss']['mean']:.2f}",
+                                                f"{metrics['affine_r2']:.3f}"], (name, folder)
+            if i:
+                assert metrics["machine"]["blas"]["kernel"] == kernels[i - 1]
+                assert metrics["machine"]["blas"]["threads"] == 1
+            assert runs.Training.of_record(metrics["training"]) == runs.Training.of_record(
+                json.loads((folders[0] / "metrics.json").read_text())["training"]), folder
+
+
 def test_the_spreads_band_is_made_from_its_committed_records_and_the_readme_gives_it():
     """results/spread/spread.json: each number's band is the min and max over the per-seed,
     per-kernel records it names, a map counted right when both measures exceed 0.95; the
@@ -262,6 +289,9 @@ def test_the_spreads_band_is_made_from_its_committed_records_and_the_readme_give
             assert entry["band"][key] == [min(values), max(values)], (name, key)
         assert entry["right_maps"] == sum(r["unfolded"] > 0.95 and r["affine_r2"] > 0.95
                                           for r in records)
+        seconds = [r["seconds"] for r in records]
+        assert entry["minutes"] == pytest.approx([min(seconds) / 60, max(seconds) / 60,
+                                                  sum(seconds) / 60], rel=1e-12), name
         assert {r["machine"]["blas"]["kernel"] for r in records} == set(entry["runs"])
         assert all(r["machine"]["blas"]["threads"] == 1 for r in records)
         printed = rows[name]

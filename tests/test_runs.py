@@ -253,7 +253,7 @@ def test_the_machine_is_read_as_the_process_runs_it():
 
 def spread_metrics(state, r2, unfolded=1.0):
     return {"state_loss": {"mean": state, "std": 1.0}, "next_state_loss": {"mean": state + 0.5},
-            "unfolded": unfolded, "affine_r2": r2}
+            "unfolded": unfolded, "affine_r2": r2, "seconds": 60.0 * state}
 
 
 def test_the_spread_gives_each_run_and_the_band_of_each_measure_over_seeds_and_kernels():
@@ -271,6 +271,10 @@ def test_the_spread_gives_each_run_and_the_band_of_each_measure_over_seeds_and_k
     lines = runs._markdown_spread(table).splitlines()
     assert lines[2] == "| E2C | 0 | 11.00 / 11.50 | 1.000 | 0.980 | 13.00 / 13.50 | 1.000 | 0.940 |"
     assert "| E2C | 10.50 to 13.00 | 11.00 to 13.50 | 0.900 to 1.000 | 0.940 to 0.990 | 2 of 4 |" in lines
+    assert e2c["minutes"] == [10.5, 13.0, 46.5]              # a model's seconds: 60 x its loss
+    assert lines[-1] == ("Its 6 models trained for 65 min in all (E2C 10.5 to 13.0 min a model, "
+                         "ms-E2C(5) 9.0 to 9.2 min a model), each beside the run's other models "
+                         "(metrics.json's seconds).")
 
 
 # --- the worker pool ----------------------------------------------------------------
@@ -456,7 +460,8 @@ def test_a_checkpoint_that_does_not_name_its_training_is_trained_again_and_said(
 def test_compare_runs_the_largest_horizon_first_and_refuses_a_worker_that_left_no_record(
         tmp_path, monkeypatch):
     seen = []
-    monkeypatch.setattr(runs, "run_parallel", lambda todo, jobs, stream: seen.extend(todo))
+    monkeypatch.setattr(runs, "run_parallel",
+                        lambda todo, jobs, stream, threads: seen.extend(todo))
     rows = (("E2C", dict(K=1, stability="none")), ("ms-E2C(7)", dict(K=7)))
     args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[], train_options={})
     made = runs._plan(rows, [0], 5, tmp_path, args)

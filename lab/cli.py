@@ -356,7 +356,7 @@ def _build_parser():
                        "(OPENBLAS_CORETYPE, --threads BLAS threads a model), each with its record in "
                        "OUT/<kernel>/, and write OUT/spread.md and spread.json: every model's "
                        "metrics and map measures, and the band (min to max) of each. "
-                       "Resumable: a whole record of its training and kernel is kept.")
+                       "Resumable: a whole record of its training, kernel and threads is kept.")
     w.add_argument("--seeds", type=_positive_int, default=10, help="seeds per kernel (default 10)")
     w.add_argument("--kernels", nargs="+", default=list(SPREAD_KERNELS),
                    help="OpenBLAS kernels (default: " + " ".join(SPREAD_KERNELS) + ")")

@@ -482,10 +482,10 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
 
 
 def _compare(rows, plan, jobs, tasks=None, stream=None, threads=None):
-    """Run the workers of a Plan (`_plan`), `jobs` at a time (`run_parallel`, with its
-    threads), the largest K first for the
-    load balance, and read every model's record, which must now be whole and of the
-    training asked for. -> (table of `_aggregate`, name -> [the record of each seed])."""
+    """Run the workers of a Plan (`_plan`), `jobs` at a time with `threads` BLAS threads
+    each (`run_parallel`), the largest K first for the load balance, and read every model's
+    record, which must now be whole and of the training asked for. -> (table of
+    `_aggregate`, name -> [the record of each seed])."""
     runs = list(plan.runs)
     if jobs > 1:
         horizon = {folder: overrides.get("K", Config.K)
@@ -889,7 +889,7 @@ def command_table1(args, argv):
 # Config.B_init's: with the default E2C folds or bends its map on some seeds and kernels
 # (docs/training.md). E2C's step sees no more images than ms-E2C(5)'s (128 windows of 2
 # frames against 64 of 6), and E2C, the cheaper step, trains MAIN_LENGTHS["E2C"] times
-# the steps: 3.07 million images against ms-E2C(5)'s 2.88, done within ms-E2C(5)'s time.
+# the steps: 3.07 million images against ms-E2C(5)'s 2.88, in about ms-E2C(5)'s time.
 # ms-E2C(5) weighs its consistency MAIN_BOOST times through the freeze, back to lambda_1
 # 500 steps later: without it two seeds of ten fold their maps (docs/training.md).
 MAIN_B_INIT, MAIN_BOOST = 0.3, 4.0

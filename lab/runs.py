@@ -1022,12 +1022,13 @@ def command_spread(args, argv):
                 for f in folders:
                     try:
                         blas = json.loads((f / "metrics.json").read_text())["machine"]["blas"]
-                        made = blas["kernel"], blas["threads"]
+                        made = blas["kernel"], blas.get("threads")
                     except (OSError, ValueError, KeyError, TypeError):
                         continue                 # no record: _plan trains it
                     if made != (k, args.threads):
                         print(f"{f}: its record was made under the {made[0]} kernel with "
-                              f"{made[1]} BLAS threads: trained again", flush=True)
+                              f"{made[1]} BLAS thread{'' if made[1] == 1 else 's'}: trained "
+                              "again", flush=True)
                         _remove_record(f)
         plans = {k: _plan(MAIN_ROWS, seeds, args.steps, out / k, args, lengths=MAIN_LENGTHS)
                  for k in args.kernels}

@@ -585,14 +585,14 @@ def test_the_spread_trains_each_seed_under_each_kernel_once(tmp_path, capsys, mo
     status, out, err = run(capsys, *args)
     assert (status, err) == (0, "")
     assert (f"{Path('sp') / kernel / 'e2c-seed0'}: its record was made under the Other kernel "
-            "with 1 BLAS threads: trained again") in out.splitlines()
+            "with 1 BLAS thread: trained again") in out.splitlines()
     assert json.loads((folders[0] / "metrics.json").read_text())["machine"]["blas"]["kernel"] == kernel
     assert (folders[1] / "train.log").read_text() == logs[1]
     status, out, err = run(capsys, *args, "--threads", "2")     # records of 1 thread: again
     assert (status, err) == (0, "")
     for folder in folders:
         assert f"{Path('sp') / kernel / folder.name}: its record was made under the {kernel} " \
-               "kernel with 1 BLAS threads: trained again" in out.splitlines()
+               "kernel with 1 BLAS thread: trained again" in out.splitlines()
         assert json.loads((folder / "metrics.json").read_text())["machine"]["blas"]["threads"] == 2
     assert "with 2 BLAS threads a model" in (tmp_path / "sp" / "spread.md").read_text()
     status, out, err = run(capsys, "spread", "--seeds", "1", "--steps", "3", "--kernels",

@@ -133,8 +133,9 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
     """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
     plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
     (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I. A
-    plan whose quadratic model is not finite (its rollout ran away) gets zero gains at the
-    steps where it is not, and gains that ignore what follows before them.
+    plan whose quadratic model is not finite (its rollout ran away), or whose Q_uu is
+    singular in floating point (`_gains`), gets zero gains at the steps where it is, and
+    gains that ignore what follows before them.
     -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
     a gain, not the horizon)."""
     P, T, U = a.shape
@@ -156,8 +157,7 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
             Qx, Qu, Qxx, Qux, Quu = (np.where(lost.reshape((-1,) + (1,) * (q.ndim - 1)), fill, q)
                                      for q, fill in ((Qx, 0.0), (Qu, 0.0), (Qxx, 0.0),
                                                      (Qux, 0.0), (Quu, eye_u)))
-        k[:, t] = -np.linalg.solve(Quu, Qu[..., None])[..., 0]
-        K[:, t] = -np.linalg.solve(Quu, Qux)
+        k[:, t], K[:, t] = _gains(Quu, Qu, Qux)
         KT, QuxT = np.swapaxes(K[:, t], 1, 2), np.swapaxes(Qux, 1, 2)
         Vx = Qx + _matvec(KT, _matvec(Quu, k[:, t])) + _matvec(KT, Qu) + _matvec(QuxT, k[:, t])
         Vxx = Qxx + KT @ Quu @ K[:, t] + KT @ Qux + QuxT @ K[:, t]
@@ -165,6 +165,23 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
         if t > 0:                                                       # the cost of z_t
             Vx = Vx + 2 * settings.Q * (z[:, t] - r[t - 1])
             Vxx = Vxx + 2 * settings.Q * eye_z
+    return k, K
+
+
+def _gains(Quu, Qu, Qux):
+    """iLQR's gains -Q_uu^-1 Q_u (P, U) and -Q_uu^-1 Q_ux (P, U, Z), plan by plan; zero for a
+    plan whose Q_uu is singular in floating point (its F_a so large that the damping is lost
+    to round-off), as for a plan that ran away."""
+    try:
+        return -np.linalg.solve(Quu, Qu[..., None])[..., 0], -np.linalg.solve(Quu, Qux)
+    except np.linalg.LinAlgError:
+        pass
+    k, K = np.zeros(Qu.shape), np.zeros(Qux.shape)
+    for p in range(len(Quu)):
+        try:
+            k[p], K[p] = -np.linalg.solve(Quu[p], Qu[p]), -np.linalg.solve(Quu[p], Qux[p])
+        except np.linalg.LinAlgError:
+            pass
     return k, K
 
 

@@ -331,7 +331,7 @@ def _build_parser():
                    "with lambda_1 = 40 / K; deconv, E2C and ms-E2C(5) with the deconv decoder, "
                    "one seed; and by name, one seed each: length, E2C and ms-E2C(5, 7), samples "
                    "and means decoded, at five times --steps; recipe, the three with the public "
-                   "code's recipe whole at five times --steps; marginal, ms-E2C(3, 5, 7) "
+                   "code's recipe whole at --steps; marginal, ms-E2C(3, 5, 7) "
                    "decoding draws of Q^j")
     r.add_argument("--models", default=None,
                    help="folder of the models' folders (default: OUT)")

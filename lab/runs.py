@@ -80,7 +80,8 @@ DECONV_ROWS = (("E2C, deconv", dict(K=1, stability="none", decoder="deconv")),
 # samples and means decoded;
 LENGTH_ROWS = tuple((f"{name}, long", overrides) for name, overrides in TABLE1_ROWS + MEAN_ROWS
                     if name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
-# the public code's recipe whole (docs/reference.md), at the same length: its networks
+# the public code's recipe whole (docs/reference.md), at Table 1's length (the long part's
+# curves keep the order in K at every point, docs/results.md): its networks
 # (BatchNorm, orthogonal weights, A = I + v r^T from no identity start), float64, its
 # optimiser (`--reference`), lambda_1 = 0.25 on the summed terms, the means decoded,
 # Gershgorin at eps 1e-8 for K > 1;
@@ -98,7 +99,7 @@ TABLE1_PARTS = {"table1": TABLE1_ROWS, "ablation": ABLATION_ROWS, "mean": MEAN_R
                 "recipe": RECIPE_ROWS, "marginal": MARGINAL_ROWS}
 DEFAULT_PARTS = ("table1", "ablation", "mean", "consistency", "deconv")  # the long ones by name
 PART_SEEDS = {"deconv": 1, "length": 1, "recipe": 1, "marginal": 1}   # at most this many seeds
-PART_LENGTH = {"length": 5, "recipe": 5}    # a part's steps, in table1's --steps
+PART_LENGTH = {"length": 5}    # a part's steps, in table1's --steps
 
 
 def table1_rows(parts=DEFAULT_PARTS):
@@ -803,7 +804,7 @@ PART_TITLES = {
     "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K), the means decoded",
     "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
     "length": "Five times table1's --steps (45000 steps of 128 by default), samples and means decoded",
-    "recipe": "The public code's recipe whole, as long as the long part (`PUBLIC_RECIPE`)",
+    "recipe": "The public code's recipe whole, at table1's --steps (`PUBLIC_RECIPE`)",
     "marginal": "The other reading of (4): the predictions drawn from Q^j (`--decoder-input marginal`)",
 }
 

@@ -670,6 +670,27 @@ def test_ilqr_gives_a_plan_whose_model_is_not_finite_no_gains_and_the_others_the
     np.testing.assert_array_equal(K[0], K0[0])
 
 
+def test_ilqr_gives_a_plan_whose_q_uu_is_singular_in_floating_point_no_gains_and_the_others_theirs():
+    """A finite linearisation so large (a collapsed model's B_t) that Q_uu's damping is lost
+    to round-off makes Q_uu exactly singular: that plan gets zero gains at that step, the
+    others the gains they get alone."""
+    A, B = np.eye(2), 0.5 * np.eye(2)
+    z, a, Fz, Fa = control._rollout(linear_step(A, B, np.zeros(2)), np.zeros((2, 2)),
+                                    np.random.default_rng(1).uniform(-1, 1, (2, 4, 2)), 3.0)
+    Fa = Fa.copy()
+    Fa[1, 3] = 1e12 * np.ones((2, 2))                       # rank one: Q_uu = c [[1, 1], [1, 1]]
+    settings = control.ControlSettings(horizon=4)
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(2 * settings.R * np.eye(2) + Fa[1, 3].T @ (2 * settings.Q * Fa[1, 3]),
+                        np.ones(2))
+    k, K = control.ilqr_backward(z, a, Fz, Fa, np.ones(2), settings)
+    assert np.all(k[1, 3] == 0) and np.all(K[1, 3] == 0)
+    assert np.isfinite(k).all() and np.isfinite(K).all()
+    k0, K0 = control.ilqr_backward(z[:1], a[:1], Fz[:1], Fa[:1], np.ones(2), settings)
+    np.testing.assert_array_equal(k[0], k0[0])
+    np.testing.assert_array_equal(K[0], K0[0])
+
+
 def test_whole_move_plan_stands_still_when_every_move_is_blocked_and_tasks_need_a_reachable_distance():
     settings = control.ROADMAP_SETTINGS
     z0 = 0.15 * np.array([10.0, 10.0])

@@ -143,15 +143,19 @@ def committed_plan(rows, seeds, steps, out, train_options=None, tasks=control.TA
 
 
 def test_table1_is_made_again_from_the_committed_records_without_training():
-    """`python mse2c.py table1 --seeds 3 --out results/table1` on a clone: every model's
-    record is whole and of the training the command asks for, so no worker runs; the table
-    made from the records is the committed table1.json, and seed 0's the committed
+    """`python mse2c.py table1 --seeds 3 --parts <every part> --out results/table1` on a
+    clone: every model's record is whole and of the training the command asks for, so no
+    worker runs; the table made from the records is the committed table1.json (the command
+    its run.json names), and seed 0's of the default parts the committed
     results/table1/seed0/table1.json."""
-    rows = runs.table1_rows()
-    plan = committed_plan(rows, [0, 1, 2], 9000, "results/table1")
+    every = runs.table1_rows(tuple(runs.TABLE1_PARTS))
+    plan = committed_plan(every, [0, 1, 2], 9000, "results/table1")
     assert (plan.runs, plan.trains) == ([], False)
-    table = json.loads(json.dumps(runs._aggregate(rows, plan.folders)))
+    table = json.loads(json.dumps(runs._aggregate(every, plan.folders)))
     assert table == json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
+    run = json.loads((ROOT / "results" / "table1" / "run.json").read_text())
+    assert run["parts"] == list(runs.TABLE1_PARTS) and run["seeds"] == [0, 1, 2]
+    rows = runs.table1_rows()
     seed0 = committed_plan(rows, [0], 9000, "results/table1")
     assert seed0.runs == []
     assert json.loads(json.dumps(runs._aggregate(rows, seed0.folders))) == json.loads(

@@ -540,8 +540,8 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
         assert overrides == dict(base[name.split(",")[0]], decoder_input="marginal")
     assert runs._row_seeds("E2C, deconv", [0, 1, 2]) == [0]
     assert runs._row_seeds("E2C, mean", [0, 1, 2]) == [0, 1, 2]
-    assert [runs._row_steps(name, 9000) for name in ("E2C", "E2C, mean, long", "mine")] == [
-        9000, 45000, 9000]
+    assert [runs._row_steps(name, 9000) for name in
+            ("E2C", "E2C, mean, long", "E2C, public recipe", "mine")] == [9000, 45000, 9000, 9000]
 
 
 def test_a_long_part_trains_its_rows_longer_and_draws_their_evaluations(tmp_path):

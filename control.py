@@ -133,9 +133,9 @@ def ilqr_backward(z, a, Fz, Fa, goal, settings):
     """iLQR's backward pass: the Riccati recursion of the quadratic model of J around the
     plans z (P, T+1, Z), a (P, T, U) with the linearisations F_z (P, T, Z, Z), F_a
     (P, T, Z, U) and the goal (Z,) or reference path (T, Z); Q_uu is damped by 1e-6 I. A
-    plan whose quadratic model is not finite (its rollout ran away), or whose Q_uu is
-    singular in floating point (`_gains`), gets zero gains at the steps where it is, and
-    gains that ignore what follows before them.
+    plan whose quadratic model is not finite (its rollout ran away) gets zero gains at the
+    steps where it is not, and gains that ignore what follows before them; a plan whose
+    Q_uu is singular in floating point (`_gains`) gets zero gains at that step.
     -> the feed-forward gains k (P, T, U) and the feedback gains K (P, T, U, Z) (this K is
     a gain, not the horizon)."""
     P, T, U = a.shape

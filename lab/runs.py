@@ -80,8 +80,8 @@ DECONV_ROWS = (("E2C, deconv", dict(K=1, stability="none", decoder="deconv")),
 # samples and means decoded;
 LENGTH_ROWS = tuple((f"{name}, long", overrides) for name, overrides in TABLE1_ROWS + MEAN_ROWS
                     if name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
-# the public code's recipe whole (docs/reference.md), at Table 1's length (the long part's
-# curves keep the order in K at every point, docs/results.md): its networks
+# the public code's recipe whole (docs/reference.md), at Table 1's length (five times it is
+# some 2.5 h on one core for ms-E2C(7); docs/results.md): its networks
 # (BatchNorm, orthogonal weights, A = I + v r^T from no identity start), float64, its
 # optimiser (`--reference`), lambda_1 = 0.25 on the summed terms, the means decoded,
 # Gershgorin at eps 1e-8 for K > 1;

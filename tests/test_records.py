@@ -110,13 +110,15 @@ def test_no_tracked_file_is_a_link_or_a_default_output():
 
 def test_the_readmes_tables_give_the_committed_numbers():
     """Every row of the README's Table 1 (state / next state loss, ours and the public
-    protocol's, right maps) is results/table1/table1.json's, and every row of
-    table1.json is in it; the main job's rows are results/main/metrics.json's."""
+    protocol's, right maps) is results/table1/table1.json's, and every row of its default
+    parts is in it (the untested causes' rows are docs/results.md's, held below); the main
+    job's rows are results/main/metrics.json's."""
     readme = (ROOT / "README.md").read_text()
     pair = r"(\d+\.\d\d) / (\d+\.\d\d)"
     rows = re.findall(rf"^\| ([^|]+?) \| {pair} \| {pair} \| (\d+) of (\d+) \|", readme, re.M)
     table = json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
-    assert [row[0] for row in rows] == list(table)
+    default = dict(runs.table1_rows())
+    assert [row[0] for row in rows] == [name for name in table if name in default]
     for name, *printed in rows:
         row = table[name]
         assert printed == [f"{row[key]['mean']:.2f}" for key in METRIC_KEYS] + [

@@ -329,9 +329,10 @@ def _build_parser():
                    "rows; ablation, ms-E2C(7) with the Gershgorin term and with none; mean, E2C "
                    "and ms-E2C(3, 5, 7) decoding the rollout's means; consistency, ms-E2C(3, 7) "
                    "with lambda_1 = 40 / K; deconv, E2C and ms-E2C(5) with the deconv decoder, "
-                   "one seed; and by name, one seed each: length, E2C and ms-E2C(5, 7), samples "
-                   "and means decoded, at five times --steps; recipe, the three with the public "
-                   "code's recipe whole at --steps; marginal, ms-E2C(3, 5, 7) "
+                   "one seed; and by name, one seed each: recipe, E2C and ms-E2C(5, 7) with the "
+                   "public code's recipe whole at --steps; length, the three with the samples "
+                   "decoded, the means decoded and the recipe, at five times --steps; "
+                   "marginal, ms-E2C(3, 5, 7) "
                    "decoding draws of Q^j")
     r.add_argument("--models", default=None,
                    help="folder of the models' folders (default: OUT)")

@@ -92,7 +92,7 @@ def _figure_length(evals, path):
     (dashed) under this project's protocol and the public code's, and the map's affine R²,
     at every evaluation. evals: label -> a run's evals (TrainState.evals)."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4))
     for label, e in evals.items():
         for ax, suffix in zip(axes, ("", "_public")):
             line, = ax.plot(e["step"], e["next_state_loss" + suffix], lw=1, label=label)
@@ -100,13 +100,13 @@ def _figure_length(evals, path):
         axes[2].plot(e["step"], e.get("affine_r2", [np.nan] * len(e["step"])), lw=1, label=label)
     axes[0].set(title="test: state (--), next state (-)", ylabel="nats per image")
     axes[1].set(title="the public code's protocol: state (--), next state (-)")
-    axes[2].set(title="latent map: affine R²", ylim=(0.8, 1.0))
+    axes[2].set(title="latent map: affine R²", ylim=(0.0, 1.0))
     for ax in axes[:2]:
         ax.set_ylim(top=min(30.0, ax.get_ylim()[1]))
     for ax in axes:
         ax.set_xlabel("step")
-    axes[2].legend(fontsize=7)
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=5, fontsize=8)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return fig

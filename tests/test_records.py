@@ -199,6 +199,20 @@ def test_the_untested_causes_table_gives_the_committed_records():
     assert not trained & {f"{runs._slug(n)}-seed0" for n in committed}
 
 
+def test_the_recipe_at_table1s_length_is_the_first_fifth_of_the_long_one():
+    """The public recipe has no schedule (`--reference`), so its model at Table 1's 9000
+    steps is, under one BLAS kernel, the long one's after 9000 steps, bit for bit: every
+    evaluation of its record
+    is the long record's at the same step, for every recipe row the length part holds."""
+    long_rows = [name for name, _ in runs.RECIPE_ROWS if f"{name}, long" in dict(runs.LENGTH_ROWS)]
+    assert long_rows
+    for name in long_rows:
+        a, b = (json.loads((ROOT / "results" / "table1" / f"{runs._slug(n)}-seed0" /
+                            "figures.json").read_text())["evals"] for n in (name, f"{name}, long"))
+        assert a["step"][-1] == 9000 and b["step"][-1] == 45000, name
+        assert {key: b[key][:len(a["step"])] for key in a} == a, name
+
+
 def test_the_main_jobs_table_is_made_from_its_committed_records():
     """results/main's records are of the main job's training (its rows, seed 0: ms-E2C(5)
     7500 steps, E2C 12000), and its metrics.json is their table."""

@@ -514,7 +514,8 @@ def test_slugs_are_folder_names():
         "ms-e2c-7-gershgorin", "ms-e2c-7-none", "e2c-mean", "ms-e2c-3-mean", "ms-e2c-5-mean",
         "ms-e2c-7-mean", "ms-e2c-3-mean-consistency-40", "ms-e2c-7-mean-consistency-40",
         "e2c-deconv", "ms-e2c-5-deconv", "e2c-long", "ms-e2c-5-long", "ms-e2c-7-long",
-        "e2c-mean-long", "ms-e2c-5-mean-long", "ms-e2c-7-mean-long", "e2c-public-recipe",
+        "e2c-mean-long", "ms-e2c-5-mean-long", "ms-e2c-7-mean-long", "e2c-public-recipe-long",
+        "ms-e2c-5-public-recipe-long", "e2c-public-recipe",
         "ms-e2c-5-public-recipe", "ms-e2c-7-public-recipe", "ms-e2c-3-marginal",
         "ms-e2c-5-marginal", "ms-e2c-7-marginal"]
     assert runs.table1_rows() == runs.table1_rows(runs.DEFAULT_PARTS)
@@ -535,7 +536,7 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
     for name, overrides in runs.DECONV_ROWS:
         assert overrides == dict(base[name.split(",")[0]], decoder="deconv")
     for name, overrides in runs.LENGTH_ROWS:                   # the same models, longer
-        assert overrides == dict(runs.TABLE1_ROWS + runs.MEAN_ROWS)[name.rsplit(", ", 1)[0]]
+        assert overrides == dict(runs.TABLE1_ROWS + runs.MEAN_ROWS + runs.RECIPE_ROWS)[name.rsplit(", ", 1)[0]]
     for name, overrides in runs.MARGINAL_ROWS:
         assert overrides == dict(base[name.split(",")[0]], decoder_input="marginal")
     assert runs._row_seeds("E2C, deconv", [0, 1, 2]) == [0]

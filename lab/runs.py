@@ -87,11 +87,9 @@ RECIPE_ROWS = tuple((f"{name}, public recipe", {**overrides, **PUBLIC_RECIPE, **
     {} if overrides["K"] == 1 else dict(stability="gershgorin", gersh_eps=1e-8))})
     for name, overrides in TABLE1_ROWS if name in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
 # the author's length, five times Table 1's (the public code trains about 78 times as long),
-# with the samples decoded, the means decoded and the recipe whole (ms-E2C(7)'s recipe at
-# this length not yet trained: docs/results.md);
+# with the samples decoded, the means decoded and the recipe whole;
 LENGTH_ROWS = tuple((f"{name}, long", overrides) for name, overrides in TABLE1_ROWS + MEAN_ROWS
-                    + RECIPE_ROWS if name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)")
-                    and name != "ms-E2C(7), public recipe")
+                    + RECIPE_ROWS if name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)"))
 # and the other reading of (4): the K predictions drawn from Q^j itself.
 MARGINAL_ROWS = tuple((f"ms-E2C({K}), marginal", dict(K=K, decoder_input="marginal")) for K in (3, 5, 7))
 
@@ -804,7 +802,8 @@ PART_TITLES = {
     "mean": "The decoder sees the rollout's means (`--decoder-input mean`, the public code's)",
     "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K), the means decoded",
     "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
-    "length": "Five times table1's --steps (45000 steps of 128 by default): samples, means decoded, the recipe",
+    "length": ("Five times table1's --steps (45000 steps of 128 by default): the samples "
+               "decoded, the means decoded, the public code's recipe whole"),
     "recipe": "The public code's recipe whole, at table1's --steps (`PUBLIC_RECIPE`)",
     "marginal": "The other reading of (4): the predictions drawn from Q^j (`--decoder-input marginal`)",
 }

@@ -160,9 +160,11 @@ def test_the_training_a_run_asks_for_is_the_one_its_worker_trains(passed_on):
     passed on (what `_plan` asks a record for) is the Training that train's parser gives
     the worker's own command line (what the worker records)."""
     parser = cli._build_parser()
-    parts = [p for p in runs.TABLE1_PARTS if p != "recipe"]   # it sets --reference itself
+    parts = [p for p, rows in runs.TABLE1_PARTS.items()      # the recipe's rows set
+             if not any(row.get("reference") for _, row in rows)]   # --reference themselves
     words, given = cli._passed_on(parser.commands["train"], passed_on, parts)
-    for _, row in runs.table1_rows(parts) + runs.MAIN_ROWS:
+    rows = [row for _, row in runs.table1_rows(tuple(runs.TABLE1_PARTS)) if "reference" not in row]
+    for row in rows + [row for _, row in runs.MAIN_ROWS]:
         argv = runs._train_argv(row, 2, 7, "out", ["--data-n", "40"] + words)
         worker = runs.training_of(vars(parser.parse_args(argv)))
         asked = runs.training_of({**given, **row, "seed": 2, "steps": 7, "data_n": 40})

@@ -515,7 +515,7 @@ def test_slugs_are_folder_names():
         "ms-e2c-7-mean", "ms-e2c-3-mean-consistency-40", "ms-e2c-7-mean-consistency-40",
         "e2c-deconv", "ms-e2c-5-deconv", "e2c-long", "ms-e2c-5-long", "ms-e2c-7-long",
         "e2c-mean-long", "ms-e2c-5-mean-long", "ms-e2c-7-mean-long", "e2c-public-recipe-long",
-        "ms-e2c-5-public-recipe-long", "e2c-public-recipe",
+        "ms-e2c-5-public-recipe-long", "ms-e2c-7-public-recipe-long", "e2c-public-recipe",
         "ms-e2c-5-public-recipe", "ms-e2c-7-public-recipe", "ms-e2c-3-marginal",
         "ms-e2c-5-marginal", "ms-e2c-7-marginal"]
     assert runs.table1_rows() == runs.table1_rows(runs.DEFAULT_PARTS)

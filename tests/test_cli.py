@@ -156,15 +156,17 @@ def test_table1_reads_the_options_it_passes_on_as_train_does(capsys):
 @pytest.mark.parametrize("passed_on", [[], ["--lr", "3e-4", "--warmup", "16"], ["--reference"],
                                        ["--sigma-w", "0.2", "--freeze-transition", "0"]])
 def test_the_training_a_run_asks_for_is_the_one_its_worker_trains(passed_on):
-    """For every row of Table 1 and the main job: `training_of` the row and the options
+    """For every row of Table 1 and the main job but the recipe's (whose --reference drops
+    the training options passed on: `_passed_on` refuses them): `training_of` the row and the options
     passed on (what `_plan` asks a record for) is the Training that train's parser gives
     the worker's own command line (what the worker records)."""
     parser = cli._build_parser()
-    parts = [p for p, rows in runs.TABLE1_PARTS.items()      # the recipe's rows set
-             if not any(row.get("reference") for _, row in rows)]   # --reference themselves
+    sets_its_own = lambda row: row.get("reference")  # the recipe's rows: --reference itself
+    parts = [p for p, rows in runs.TABLE1_PARTS.items()
+             if not any(sets_its_own(row) for _, row in rows)]
     words, given = cli._passed_on(parser.commands["train"], passed_on, parts)
-    rows = [row for _, row in runs.table1_rows(tuple(runs.TABLE1_PARTS)) if "reference" not in row]
-    for row in rows + [row for _, row in runs.MAIN_ROWS]:
+    rows = [row for _, row in runs.table1_rows(tuple(runs.TABLE1_PARTS)) + runs.MAIN_ROWS]
+    for row in [row for row in rows if not sets_its_own(row)]:
         argv = runs._train_argv(row, 2, 7, "out", ["--data-n", "40"] + words)
         worker = runs.training_of(vars(parser.parse_args(argv)))
         asked = runs.training_of({**given, **row, "seed": 2, "steps": 7, "data_n": 40})

@@ -202,8 +202,8 @@ def test_the_untested_causes_table_gives_the_committed_records():
 def test_the_recipe_at_table1s_length_is_the_first_fifth_of_the_long_one():
     """The public recipe has no schedule (`--reference`), so its model at Table 1's 9000
     steps is, under one BLAS kernel, the long one's after 9000 steps, bit for bit: every
-    evaluation of its record
-    is the long record's at the same step, for every recipe row the length part holds."""
+    evaluation of its record is the long record's at the same step, for every recipe row
+    the length part holds."""
     long_rows = [name for name, _ in runs.RECIPE_ROWS if f"{name}, long" in dict(runs.LENGTH_ROWS)]
     assert long_rows
     for name in long_rows:

@@ -536,7 +536,8 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
     for name, overrides in runs.DECONV_ROWS:
         assert overrides == dict(base[name.split(",")[0]], decoder="deconv")
     for name, overrides in runs.LENGTH_ROWS:                   # the same models, longer
-        assert overrides == dict(runs.TABLE1_ROWS + runs.MEAN_ROWS + runs.RECIPE_ROWS)[name.rsplit(", ", 1)[0]]
+        method = name.rsplit(", ", 1)[0]
+        assert overrides == dict(runs.TABLE1_ROWS + runs.MEAN_ROWS + runs.RECIPE_ROWS)[method]
     for name, overrides in runs.MARGINAL_ROWS:
         assert overrides == dict(base[name.split(",")[0]], decoder_input="marginal")
     assert runs._row_seeds("E2C, deconv", [0, 1, 2]) == [0]

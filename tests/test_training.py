@@ -296,8 +296,9 @@ def _step_params(cfg, steps, **kwargs):
 
 def test_growing_rollout_covariance_stops_the_run_and_keeps_the_last_good_parameters():
     """A recipe that breaks the rollout: rank-one A, K = 4, transition weights scaled up
-    8x. The rollout covariance leaves the positive-definite cone within a few steps: the run records it,
-    names the step and the term, and keeps the parameters that step started from."""
+    8x. The rollout covariance leaves the positive-definite cone within a few steps: the
+    run records it, names the step and the term, and keeps the parameters that step
+    started from."""
     cfg = small_f32(A_form="rank1", K=4, stability="none")
     rng = np.random.default_rng(0)
     state = mse2c.new_state(cfg, rng)

@@ -32,9 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 import planar
-from mse2c import (Config, _as_float, _as_int, _matvec, _outer, encode, init_params,
-                   latent_map, nonlinear_step_backward, nonlinear_step_forward,
-                   transition_backward, transition_forward)
+from mse2c import (TRANSITIONS, Config, _as_float, _as_int, _matvec, _outer, encode,
+                   init_params, latent_map, mean_step, transition_backward, transition_forward)
 
 
 @dataclass(frozen=True)
@@ -89,20 +88,12 @@ def planners(roadmap):
 def latent_step(params, cfg, z, a):
     """The transition's mean and its linearisation: z (P, Z), a (P, U) -> z' (P, Z),
     F_z (P, Z, Z), F_a (P, Z, U). locally_linear, global: z' = A_t z + B_t a + o_t with
-    F_z = A_t, F_a = B_t, A_t, B_t, o_t at z; nonlinear: z' = f(z, a) and its Jacobians,
-    one backward pass of f per output."""
-    if cfg.transition != "nonlinear":
-        A, B, o, _ = transition_forward(params, cfg, z)
-        return _matvec(A, z) + _matvec(B, a) + o, A, B
-    out, cache = nonlinear_step_forward(params, cfg, z, a)
-    Fz, Fa = [], []
-    for i in range(cfg.z_dim):
-        unit = np.zeros_like(out)
-        unit[:, i] = 1.0
-        dz, da = nonlinear_step_backward(unit, cache, cfg, {})          # d f_i / d z, d a
-        Fz.append(dz)
-        Fa.append(da)
-    return out, np.stack(Fz, axis=1), np.stack(Fa, axis=1)
+    F_z = A_t, F_a = B_t, A_t, B_t, o_t at z; a transition of mse2c's section 5 (Non-linear
+    E2C): z' = f(z, a) and its Jacobians (its `jacobians`)."""
+    if TRANSITIONS[cfg.transition] is not None:
+        return TRANSITIONS[cfg.transition].jacobians(params, cfg, z, a)
+    A, B, _, _ = transition_forward(params, cfg, z)
+    return mean_step(params, cfg, z, a), A, B
 
 
 def _plan_cost(z, a, goal, settings):
@@ -514,14 +505,6 @@ def exact_planar_model():
 # that choice would be, without running a controller: in the passages between the rooms
 # (planar.in_passage), where every task between two rooms must go, and in the rooms.
 
-def mean_step(params, cfg, z, a):
-    """The transition's one-step mean: z (P, Z), a (P, U) -> (P, Z)."""
-    if cfg.transition == "nonlinear":
-        return nonlinear_step_forward(params, cfg, z, a)[0]
-    A, B, o, _ = transition_forward(params, cfg, z)
-    return _matvec(A, z) + _matvec(B, a) + o
-
-
 def diagnosis(params, cfg, data=None):
     """The model's one-step predictions of every move, by region ("passages", "rooms").
 
@@ -579,8 +562,8 @@ def transition_jacobians(params, cfg, z, a):
     f (P, Z), J_z (P, Z, Z), J_a (P, Z, U)."""
     if cfg.transition != "locally_linear":
         return latent_step(params, cfg, z, a)          # linear in z (global) or f's
-    A, B, o, cache = transition_forward(params, cfg, z)
-    f = _matvec(A, z) + _matvec(B, a) + o
+    A, B, _, cache = transition_forward(params, cfg, z)
+    f = mean_step(params, cfg, z, a)
     rows = []
     for i in range(cfg.z_dim):
         unit = np.zeros_like(f)
@@ -612,7 +595,7 @@ def curvature(params, cfg, rng, relative_step=0.05, samples=4):
     linear = _matvec(Jz, dz) + _matvec(Ja, da)
     error = np.sum((f_moved - f - linear) ** 2, axis=1)
     result = {"taylor_error": float(np.mean(error) / np.mean(np.sum(linear ** 2, axis=1)))}
-    if cfg.transition == "nonlinear":
+    if TRANSITIONS[cfg.transition] is not None:
         result["A_spread"] = None
     else:
         A = transition_forward(p64, cfg64, mu.astype(np.float64))[0]

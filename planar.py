@@ -443,17 +443,25 @@ def _read_cache(path, key, n, K, dtype):
     return u, pos
 
 
-def _write_cache(path, key, u, pos):
-    """Write (key, u, pos) to `path` atomically: a temporary file, then os.replace."""
+def write_atomically(path, write, mode="wb"):
+    """Write the file at path so that no reader ever sees half of it: write(f) fills a
+    temporary file beside it, which then replaces path at once (os.replace). The one file
+    writer of the project: the data cache, checkpoints (mse2c.save), every record (lab)."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, key=np.array(key), u=u, pos=pos)
+        with os.fdopen(fd, mode) as f:
+            write(f)
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def _write_cache(path, key, u, pos):
+    """Write (key, u, pos) to `path` atomically (`write_atomically`)."""
+    write_atomically(path, lambda f: np.savez(f, key=np.array(key), u=u, pos=pos))
 
 
 DATA_DIR = Path(__file__).resolve().parent / "data"   # the cache, beside this file

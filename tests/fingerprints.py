@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 import control          # noqa: E402
 import mse2c            # noqa: E402
 import planar           # noqa: E402
-import lab              # noqa: E402,F401  (the laboratory's options)
+import lab.variants     # noqa: E402,F401  (the laboratory's options)
 from lab.bench import machine  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"

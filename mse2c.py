@@ -976,17 +976,17 @@ def load(path):
         meta = json.loads(str(groups.pop("meta")[""]))
         if (meta.get("format"), meta.get("version")) != (CHECKPOINT_FORMAT, CHECKPOINT_VERSION):
             raise ValueError(f"format {meta.get('format')!r} version {meta.get('version')!r}, this "
-                             f"mse2c reads {CHECKPOINT_FORMAT!r} {CHECKPOINT_VERSION}")
+                             f"mse2c reads {CHECKPOINT_VERSION}: delete it to train it again")
         cfg, settings = Config(**meta["config"]), TrainSettings(**meta["settings"])
         step, counts = int(meta["step"]), meta["adam_t"]
         for prefix in ("param", "adam_m", "adam_v"):
             _check_params(groups.get(prefix), cfg, name=f"its {prefix} arrays")
         curves = {k: v.tolist() for k, v in groups.get("curve", {}).items()}
-        if any(len(v) != step for v in curves.values()) or not (
-                isinstance(counts, dict) and set(counts) == set(groups["param"]) and all(
-                    type(t) is int and 0 <= t <= step for t in counts.values())):
-            raise ValueError(f"its curves or adam_t: expected one value per step and a step "
-                             f"count in [0, {step}] per parameter, got adam_t {counts!r:.60}")
+        bad = [n for n, t in (counts.items() if isinstance(counts, dict) else ())
+               if type(t) is not int or not 0 <= t <= step]
+        if bad or set(counts) != set(groups["param"]) or {len(v) for v in curves.values()} - {step}:
+            raise ValueError(f"its curves or adam_t: expected one value per step, a step count "
+                             f"in [0, {step}] per parameter, got adam_t {bad[:1] or counts!r:.50}")
         rng = np.random.Generator(getattr(np.random, meta["rng"]["bit_generator"])())
         rng.bit_generator.state = meta["rng"]
         state = TrainState(params=groups["param"], rng=rng, step=step, curves=curves,
@@ -1111,7 +1111,7 @@ def _check_config_fields(cfg):
     for name, allowed in {"decoder": DECODERS, "stability": STABILITIES, "dtype": DTYPES,
                           "transition_init": TRANSITION_INITS, **extensions}.items():
         if (value := getattr(cfg, name)) not in allowed:
-            lab = ("; lab/variants.py adds the laboratory's options: import lab.variants first"
+            lab = ("; the laboratory's options are there after `import lab.variants`"
                    if name in extensions else "")
             raise ValueError(f"{name}: expected one of {tuple(allowed)}, got {value!r}{lab}")
     if cfg.lambda_consistency is None:
@@ -1174,9 +1174,7 @@ def _check_types(**given):
              "settings": (TrainSettings, "a mse2c.TrainSettings")}
     for name, value in given.items():
         if not isinstance(value, kinds[name][0]):
-            order = " (the arguments are (params, cfg, ...))" if isinstance(value, dict) else ""
-            raise ValueError(f"{name}: expected {kinds[name][1]}, got "
-                             f"{type(value).__name__}{order}")
+            raise ValueError(f"{name}: expected {kinds[name][1]}, got {type(value).__name__}")
 
 def _as_finite(name, value, shape, dtype, what="values", bounds=None):
     """value as a finite array of dtype (within bounds), or a ValueError naming it; min and max
@@ -1213,7 +1211,8 @@ def _check_params(params, cfg, finite=False, name="params"):
     specs, kind = param_specs(cfg), type(params).__name__
     if not isinstance(params, dict) or set(params) != set(specs):
         hint = {"TrainState": " (give state.params)", "Checkpoint": " (give ckpt.state.params)",
-                "dict": f" {sorted(params)}: another Config's parameters?"}.get(kind, "")
+                "dict": lambda: f" {sorted(params)}: another Config's parameters?"}.get(kind, "")
+        hint = hint() if callable(hint) else hint
         raise ValueError(f"{name}: expected the dict of init_params(cfg), keys {sorted(specs)}, "
                          f"got {kind}{hint}")
     for key, (shape, _) in specs.items():

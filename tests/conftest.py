@@ -10,7 +10,11 @@ One BLAS thread per process, as the multi-model runs use: at the tests' small si
 OpenBLAS thread costs more than it brings (ms-E2C(7), batch 32: 0.05 s a step with one
 thread, 0.18 s with two, on 2 cores; docs/speed.md). Set before NumPy is first imported;
 a value the caller set is kept. The notebook's kernel and the command-line subprocesses
-inherit it."""
+inherit it.
+
+lab.variants is imported once here, so that every test can build every Config: it plugs the
+laboratory's options (BatchNorm, orthogonal weights, A = I + v r^T, the decoder inputs "mean"
+and "marginal", Non-linear E2C, the conv encoder) into mse2c's section 5 tables."""
 
 import os
 
@@ -18,6 +22,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from hypothesis import settings  # noqa: E402  (after the thread count is set)
+
+import lab.variants  # noqa: F401,E402  (every option of section 5, for the model tests)
 
 settings.register_profile("reproducible", derandomize=True, database=None, deadline=None)
 settings.register_profile("explore", derandomize=False, deadline=None)

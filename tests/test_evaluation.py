@@ -28,7 +28,7 @@ def problem(transition, T=3, N=4, seed=0):
 def one_step(params, cfg, z, a):
     """The transition's mean from one latent z (Z,) under one action a (U,)."""
     if cfg.transition == "nonlinear":
-        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a])[None],
+        g, _ = mse2c.mlp_forward(params, cfg, "trans", np.concatenate([z, a])[None],
                                  len(cfg.transition_hidden) + 1)
         assert cfg.transition_init == "identity" and cfg.u_dim == cfg.z_dim
         return z + cfg.B_init * a + g[0]                 # the skip of the identity start

@@ -32,7 +32,7 @@ def test_a_float32_model_in_the_checker_names_the_config_that_fixes_it():
     with pytest.raises(ValueError, match=r"expected float64 parameters \(Config\(dtype='float64'\)\)"):
         mse2c.check_gradients(lambda p: mse2c.loss(p, cfg, x, u, noise), params, grads)
     cast = {k: v.astype(np.float64) for k, v in params.items()}        # the parameters alone
-    with pytest.raises(ValueError, match=r"dtype float32 \(cfg\.dtype\), got"):
+    with pytest.raises(ValueError, match=r"dtype float32 \(cfg's\), got"):
         mse2c.loss(cast, cfg, x, u, noise)
 
 
@@ -53,8 +53,8 @@ def test_a_run_shorter_than_the_freeze_says_that_it_does_not_train_the_transitio
     state = mse2c.train(cfg, toy_data(), 3, np.random.default_rng(0),
                         mse2c.TrainSettings(batch=4, freeze_transition=5))
     first = capsys.readouterr().out.splitlines()[0]
-    assert first == ("the transition holds its start for all 3 steps (TrainSettings."
-                     "freeze_transition = 5): this run does not train it")
+    assert first == ("the transition holds its start for all 3 steps (freeze_transition = 5): "
+                     "this run does not train it")
     start = mse2c.init_params(cfg, np.random.default_rng(0))
     assert all(np.array_equal(state.params[k], start[k]) for k in start if k.startswith("trans."))
     mse2c.train(cfg, toy_data(), 6, np.random.default_rng(0),
@@ -197,13 +197,21 @@ def test_the_worked_lab_of_docs_teaching_md_runs_as_written(tmp_path, monkeypatc
     assert out[3].startswith("state loss ") and len(out) == 4
 
 
-def test_replace_resolves_the_default_consistency_weight_for_the_new_K_and_keeps_a_given_one():
+def test_replace_keeps_the_resolved_consistency_weight_and_resolves_it_anew_from_None():
+    """lambda_consistency=None resolves once, in Config's __post_init__ (8, 40 at K = 1):
+    dataclasses.replace keeps the number it resolved to, as it keeps a given one; replace
+    with lambda_consistency=None resolves it anew for the new K."""
     from dataclasses import asdict, replace
     e2c, ms3 = mse2c.Config(K=1), mse2c.Config(K=3)
-    assert replace(ms3, K=1).lambda_consistency == e2c.lambda_consistency == 40.0
-    assert replace(e2c, K=5).lambda_consistency == mse2c.Config(K=5).lambda_consistency == 8.0
-    assert replace(mse2c.Config(K=3, lambda_consistency=8.0), K=1).lambda_consistency == 8.0
-    assert replace(ms3, K=1) == e2c
+    assert (e2c.lambda_consistency, ms3.lambda_consistency) == (40.0, 8.0)
+    assert replace(ms3, K=1).lambda_consistency == 8.0                   # kept
+    assert replace(e2c, K=5).lambda_consistency == 40.0
+    assert replace(ms3, K=1) == mse2c.Config(K=1, lambda_consistency=8.0) != e2c
+    assert replace(ms3, K=1, lambda_consistency=None).lambda_consistency == 40.0   # anew
+    assert replace(e2c, K=5, lambda_consistency=None).lambda_consistency == 8.0
+    assert replace(ms3, K=1, lambda_consistency=None) == e2c
+    assert replace(e2c, K=5, lambda_consistency=None) == mse2c.Config(K=5)
+    assert replace(mse2c.Config(K=3, lambda_consistency=0.5), K=1).lambda_consistency == 0.5
     # the resolved default compares and stores as the plain number: records keep matching
     assert ms3 == mse2c.Config(K=3, lambda_consistency=8.0)
     assert json.loads(json.dumps(asdict(e2c)))["lambda_consistency"] == 40.0

@@ -35,6 +35,7 @@ from hypothesis import strategies as st
 
 import mse2c
 from helpers import generic_problem, small_config
+from lab import variants
 
 PRIMITIVE_TOL = 1e-7            # entry by entry, the layers
 MODEL_TOL = 1e-6                # entry by entry, the whole model
@@ -140,7 +141,7 @@ CONV_CASES = [  # (C_in, C_out, H, W, k, stride, padding)
 
 
 CONVOLUTIONS = {  # name: (forward, backward, kernel shape from (C_in, C_out, k))
-    "conv2d": (mse2c.conv2d_forward, mse2c.conv2d_backward, lambda i, o, k: (o, i, k, k)),
+    "conv2d": (variants.conv2d_forward, variants.conv2d_backward, lambda i, o, k: (o, i, k, k)),
     "conv_transpose2d": (mse2c.conv_transpose2d_forward, mse2c.conv_transpose2d_backward,
                          lambda i, o, k: (i, o, k, k)),
 }
@@ -192,8 +193,10 @@ def test_input_gradient_is_the_adjoint_of_the_forward_pass_on_every_small_geomet
     assert checked > 1000
 
 
-def test_col2im_is_its_docstrings_plain_loop_on_every_small_geometry():
-    """`_col2im`'s phase-by-phase adds equal the plain loop its docstring gives, to round-off."""
+def test_col2im_equals_an_independent_loop_on_every_small_geometry():
+    """`_col2im`'s strided adds, one per kernel offset, equal a loop over every window and
+    offset that adds each entry onto its pixel of the unpadded map (those on the padding
+    dropped), to round-off."""
     rng = np.random.default_rng(9)
     checked = 0
     for H, W, k, s, p in SMALL_GEOMETRIES:
@@ -250,7 +253,7 @@ def test_conv2d_equals_the_loop_definition(C_in, C_out, H, W, k, stride, padding
     x = rng.standard_normal((2, C_in, H, W))
     Wt, b = rng.standard_normal((C_out, C_in, k, k)), rng.standard_normal(C_out)
     # mse2c stores maps batch last: (C, H, W, M).
-    y, _ = mse2c.conv2d_forward(x.transpose(1, 2, 3, 0), Wt, b, stride, padding)
+    y, _ = variants.conv2d_forward(x.transpose(1, 2, 3, 0), Wt, b, stride, padding)
     np.testing.assert_allclose(y.transpose(3, 0, 1, 2), naive_conv2d(x, Wt, b, stride, padding),
                                rtol=1e-12, atol=1e-12)
 
@@ -264,7 +267,7 @@ def test_conv_transpose2d_is_the_adjoint_of_conv2d(C_in, C_out, H, W, k, stride,
     rng = np.random.default_rng(6)
     x = rng.standard_normal((C_in, H, W, 2))
     kernel = rng.standard_normal((C_out, C_in, k, k))
-    y, _ = mse2c.conv2d_forward(x, kernel, np.zeros(C_out), stride, padding)
+    y, _ = variants.conv2d_forward(x, kernel, np.zeros(C_out), stride, padding)
     probe = rng.standard_normal(y.shape)
     # conv2d reads W as (C_out, C_in, k, k); its adjoint reads the same array as
     # (C_in of the adjoint, C_out of the adjoint): no transpose.
@@ -293,8 +296,8 @@ def test_batchnorm_gradients_match_differences_in_training_and_evaluation(M, F, 
     running = (rng.standard_normal(F), rng.uniform(0.5, 2, F))
     for stats in (None, running):
         errors = check_primitive(
-            lambda x, gamma, beta: mse2c.batchnorm_forward(x, gamma, beta, stats),
-            lambda d, c: mse2c.batchnorm_backward(d, c), {"x": x, "gamma": gamma, "beta": beta},
+            lambda x, gamma, beta: variants.batchnorm_forward(x, gamma, beta, stats),
+            lambda d, c: variants.batchnorm_backward(d, c), {"x": x, "gamma": gamma, "beta": beta},
             rng)
         assert max(errors.values()) <= PRIMITIVE_TOL, (stats is None, errors)
 
@@ -302,16 +305,16 @@ def test_batchnorm_gradients_match_differences_in_training_and_evaluation(M, F, 
 def test_batchnorm_normalises_by_the_batch_when_training_and_by_the_running_statistics_else():
     rng = np.random.default_rng(4)
     x = 3.0 + 2.0 * rng.standard_normal((50, 3))
-    y, cache = mse2c.batchnorm_forward(x, np.ones(3), np.zeros(3))
+    y, cache = variants.batchnorm_forward(x, np.ones(3), np.zeros(3))
     np.testing.assert_allclose(y.mean(axis=0), 0, atol=1e-12)
-    np.testing.assert_allclose(y.var(axis=0), x.var(axis=0) / (x.var(axis=0) + mse2c.BN_EPS))
+    np.testing.assert_allclose(y.var(axis=0), x.var(axis=0) / (x.var(axis=0) + variants.BN_EPS))
     mean, var = cache[3]                        # the running statistics' update: unbiased
     np.testing.assert_allclose(var, x.var(axis=0, ddof=1))
     np.testing.assert_allclose(mean, x.mean(axis=0))
-    y, cache = mse2c.batchnorm_forward(x, 2 * np.ones(3), np.ones(3), (mean, var))
-    np.testing.assert_allclose(y, 2 * (x - mean) / np.sqrt(var + mse2c.BN_EPS) + 1)
+    y, cache = variants.batchnorm_forward(x, 2 * np.ones(3), np.ones(3), (mean, var))
+    np.testing.assert_allclose(y, 2 * (x - mean) / np.sqrt(var + variants.BN_EPS) + 1)
     assert cache[3] is None
-    one = mse2c.batchnorm_forward(x[:1], 2 * np.ones(3), np.ones(3), (mean, var))[0]
+    one = variants.batchnorm_forward(x[:1], 2 * np.ones(3), np.ones(3), (mean, var))[0]
     np.testing.assert_array_equal(one, y[:1])   # a row's output is its own, whatever the batch
 
 
@@ -560,9 +563,9 @@ def test_conv2d_backward_can_skip_the_input_gradient():
     rng = np.random.default_rng(7)
     x, W = rng.standard_normal((2, 6, 6, 3)), rng.standard_normal((4, 2, 4, 4))
     dy = rng.standard_normal((4, 3, 3, 3))
-    _, cache = mse2c.conv2d_forward(x, W, np.zeros(4), 2, 1)
-    dx, dW, db = mse2c.conv2d_backward(dy, cache, need_dx=False)
-    full = mse2c.conv2d_backward(dy, cache)
+    _, cache = variants.conv2d_forward(x, W, np.zeros(4), 2, 1)
+    dx, dW, db = variants.conv2d_backward(dy, cache, need_dx=False)
+    full = variants.conv2d_backward(dy, cache)
     assert dx is None and full[0].shape == x.shape
     np.testing.assert_array_equal(dW, full[1])
     np.testing.assert_array_equal(db, full[2])

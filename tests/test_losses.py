@@ -16,6 +16,7 @@ from hypothesis.extra.numpy import arrays
 from scipy import integrate, special
 
 import mse2c
+from lab import variants
 
 F64 = np.float64
 KINDS = ("gershgorin", "discrete")
@@ -298,7 +299,7 @@ def test_cholesky_backward_matches_centred_differences(args, seed):
     there, so it must not count."""
     S = args[1]
     G = np.random.default_rng(seed).uniform(-2.0, 2.0, S.shape)
-    dS = mse2c.cholesky_backward(mse2c.cholesky(S, "test"), G)
+    dS = variants.cholesky_backward(mse2c.cholesky(S, "test"), G)
     assert np.array_equal(dS, np.swapaxes(dS, -1, -2))
     assert_gradient(lambda v: float(np.sum(G * np.linalg.cholesky(v))), S, dS,
                     symmetric_directions(S.shape))

@@ -17,8 +17,12 @@ def test_forward_exposes_the_rollout_with_documented_shapes():
     N, K, Z, U, D = 4, 3, cfg.z_dim, cfg.u_dim, cfg.x_dim
     expected = {"mu": (N, K + 1, Z), "logvar": (N, K + 1, Z), "z": (N, Z), "A": (N, Z, Z),
                 "B": (N, Z, U), "o": (N, Z), "mu_hat": (N, K, Z), "Sigma_hat": (N, K, Z, Z),
-                "z_hat": (N, K, Z), "logits": (N, K + 1, D)}
+                "z_hat": (N, K, Z), "decoded": (N * (K + 1), Z), "logits": (N, K + 1, D)}
+    assert set(out) == set(expected)
     assert {k: out[k].shape for k in expected} == expected
+    # the latents the decoder scores: z_t, then the sampled predictions z^_{t+j} of (4)
+    np.testing.assert_array_equal(out["decoded"].reshape(N, K + 1, Z),
+                                  np.concatenate([out["z"][:, None], out["z_hat"]], axis=1))
 
 
 def test_sample_is_the_reparameterised_encoder_mean():
@@ -171,7 +175,7 @@ def rebuilt_terms(params, cfg, x, u, noise):
             if cfg.transition == "nonlinear":
                 # f(z, a) = z + B_init I a + g([z, a]) (identity start) or g (small start);
                 # Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W).
-                g = mse2c.mlp_forward(params, "trans", np.concatenate([sample, a])[None],
+                g = mse2c.mlp_forward(params, cfg, "trans", np.concatenate([sample, a])[None],
                                       len(cfg.transition_hidden) + 1)[0][0]
                 skip = sample + cfg.B_init * np.eye(Z, cfg.u_dim) @ a
                 mean = g + (skip if cfg.transition_init == "identity" else 0.0)
@@ -375,7 +379,7 @@ def test_nonlinear_transition_steps_a_residual_mlp_with_covariance_sigma_w():
     assert out["A"] is None and out["B"] is None and out["o"] is None
     previous = out["z"]
     for j in range(cfg.K):
-        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([previous, u[:, j]], 1),
+        g, _ = mse2c.mlp_forward(params, cfg, "trans", np.concatenate([previous, u[:, j]], 1),
                                  len(cfg.transition_hidden) + 1)
         assert cfg.transition_init == "identity" and cfg.u_dim == cfg.z_dim
         f = previous + cfg.B_init * u[:, j] + g          # the skip of the identity start
@@ -449,7 +453,7 @@ def test_nonlinear_transition_starts_near_z_plus_B_init_a_or_is_a_plain_mlp():
         cfg = mse2c.Config(K=1, transition="nonlinear", transition_init=init, dtype="float64")
         params = mse2c.init_params(cfg, rng)
         f = mse2c.predict_means(params, cfg, z, a[:, None])[:, 0]
-        g, _ = mse2c.mlp_forward(params, "trans", np.concatenate([z, a], 1),
+        g, _ = mse2c.mlp_forward(params, cfg, "trans", np.concatenate([z, a], 1),
                                  len(cfg.transition_hidden) + 1)
         if init == "identity":
             np.testing.assert_allclose(f, z + cfg.B_init * a + g, rtol=1e-12)

@@ -10,6 +10,7 @@ import pytest
 import mse2c
 import planar
 from helpers import small_config
+from lab import variants
 
 
 def toy_data(seed=0, n=24, T=5, D=16):
@@ -75,6 +76,7 @@ def test_checkpoint_reloads_a_model_with_bit_identical_losses(tmp_path):
     path = tmp_path / "model.npz"
     mse2c.save(path, cfg, state, _settings(batch=8), 15, {"note": "x"})
     ckpt = mse2c.load(path)
+    assert ckpt._fields == ("cfg", "state", "settings", "steps", "info")
     assert ckpt.cfg == cfg and ckpt.steps == 15 and ckpt.info == {"note": "x"}
     assert ckpt.state.step == 15 and ckpt.state.curves == state.curves
     noise = mse2c.sample_noise(cfg, 4, np.random.default_rng(0))
@@ -165,7 +167,9 @@ def test_batchnorm_running_statistics_follow_the_batches_and_evaluation_reads_th
     images = data.x[:4, 0]
     alone = mse2c.encode(state.params, cfg, images[:1])[0]
     np.testing.assert_allclose(mse2c.encode(state.params, cfg, images)[0][:1], alone, rtol=1e-5)
-    trained = [mse2c.encoder_forward(state.params, cfg, b, {})[0][:1] for b in (images, images[:2])]
+    assert mse2c.training_notes() is None                   # here, outside a training pass
+    with mse2c._training_pass():                            # as loss_and_grads and train do
+        trained = [mse2c.encoder_forward(state.params, cfg, b)[0][:1] for b in (images, images[:2])]
     assert not np.allclose(trained[0], trained[1])
 
 
@@ -409,7 +413,7 @@ def test_learning_rate_schedules():
 
 
 def test_reference_settings_are_the_public_codes():
-    ref = mse2c.reference_settings()
+    ref = variants.reference_settings()
     assert (ref.lr, ref.weight_decay, ref.batch, ref.schedule) == (1e-4, 1e-3, 128, "constant")
 
 
@@ -498,11 +502,12 @@ def test_bad_train_arguments_raise_value_error_naming_them():
     data = toy_data()
     with pytest.raises(ValueError, match="steps: expected a positive int"):
         mse2c.train(cfg, data, 0, np.random.default_rng(0), verbose=False)
-    with pytest.raises(ValueError, match="rng: expected a numpy.random.Generator"):
+    with pytest.raises(ValueError, match="rng: expected a numpy Generator"):
         mse2c.train(cfg, data, 5, 0, verbose=False)
     with pytest.raises(ValueError, match="settings: expected a mse2c.TrainSettings"):
         mse2c.train(cfg, data, 5, np.random.default_rng(0), {"lr": 1e-3}, verbose=False)
-    with pytest.raises(ValueError, match="data: expected trajectories .* T >= K = 6"):
+    with pytest.raises(ValueError,
+                       match=r"data\.x: expected trajectories of at least 7 frames \(T >= 6\)"):
         mse2c.train(small_f32(K=6), data, 5, np.random.default_rng(0), verbose=False)
     with pytest.raises(ValueError, match="x: expected pixel values in"):
         mse2c.train(cfg, SimpleNamespace(x=data.x * 2, u=data.u), 5, np.random.default_rng(0),
@@ -537,15 +542,25 @@ def test_windows_are_k_plus_1_consecutive_frames_of_one_trajectory():
 
 def test_a_checkpoint_of_an_older_version_says_so_and_what_to_do(checkpoint_file):
     _meta_set(checkpoint_file, version=1)
-    with pytest.raises(mse2c.CheckpointError, match=r"checkpoint version 1, this mse2c reads "
-                       r"2: delete it to train the model"):
+    with pytest.raises(mse2c.CheckpointError, match=r"version 1, this mse2c reads .*2\b.*"
+                       r"delete it to train it again"):
         mse2c.load(checkpoint_file)
+
+
+def test_a_folder_given_for_a_checkpoint_says_it_is_one_and_where_train_writes(tmp_path):
+    """`train --out <folder>` writes <folder>/checkpoint.npz; the folder itself is refused
+    as a folder, not as a damaged file."""
+    with pytest.raises(mse2c.CheckpointError, match=rf"^{re.escape(str(tmp_path))}: .*it is a "
+                       r"folder, not a checkpoint file \(train writes <folder>/checkpoint\.npz\)"):
+        mse2c.load(tmp_path)
 
 
 def test_step_counts_are_checked_against_the_step_naming_the_parameter(checkpoint_file):
     _every_step_count(checkpoint_file, 4)                # the checkpoint is at step 3
-    with pytest.raises(mse2c.CheckpointError, match=r"its adam_t\['[a-z.0-9A-Z]+'\]: "
-                                                    r"expected an int in \[0, 3\], got 4"):
+    # the message names the first parameter whose count is off
+    with pytest.raises(mse2c.CheckpointError, match=r"adam_t: expected .*a step count in "
+                                                    r"\[0, 3\] per parameter, got adam_t "
+                                                    r"\['[a-z.0-9A-Z]+'\]"):
         mse2c.load(checkpoint_file)
 
 

@@ -27,6 +27,7 @@ solved as a box QP.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -385,7 +386,7 @@ def control_episode(params, cfg, start, goal, rng, settings=None, roadmap=None):
     settings = ControlSettings() if settings is None else settings
 
     def image(p):                                      # what the controller sees, (1, D)
-        return planar.render(p, cfg.dtype).reshape(1, -1)
+        return planar.render(p, cfg.dtype, planar.side_of(cfg.x_dim)).reshape(1, -1)
 
     def encoded(p):                                    # the mean of the image at p, (Z,)
         return encode(params, cfg, image(p))[0][0]
@@ -478,6 +479,32 @@ def control_report(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roa
                                                 if not e["ends_in_goal"]]},
             "oracle": mean(oracle), "episodes": model[:keep],
             "tasks": {"starts": starts.tolist(), "goals": goals.tolist()}}
+
+
+def analysis(params, cfg, data, tasks=None, seed=0):
+    """Every planner of `planners` on each protocol's tasks drawn from `seed` (the same for
+    every model; tasks: protocol -> count, default TASKS), and the diagnosis. -> {protocol:
+    {"tasks", "oracle", planner -> its numbers}, "diagnosis": `diagnosis` with data's coverage}."""
+    tasks = dict(TASKS, **(tasks or {}))
+    roadmap = latent_roadmap(params, cfg, data.train.x)
+    result = {}
+    for protocol, n in tasks.items():
+        entry = {}
+        for name, (settings, planner_roadmap) in planners(roadmap).items():
+            report = control_report(params, cfg, n, seed, settings, roadmap=planner_roadmap,
+                                    protocol=protocol)
+            entry[name] = report["model"]
+        result[protocol] = {"tasks": report["tasks"], "oracle": report["oracle"], **entry}
+    result["diagnosis"] = diagnosis(params, cfg, data)
+    return result
+
+
+def settings_key():
+    """What decides `analysis`'s results besides the model, its data and the task counts: each
+    planner's ControlSettings and this module's constants, as data (a cache's key)."""
+    return json.loads(json.dumps({
+        "planners": {name: dataclasses.asdict(settings) for name, (settings, _) in planners(None).items()},
+        "line_search": LINE_SEARCH, "whole_moves": WHOLE_MOVES, "min_moves": MIN_MOVES, "task_seed": 0}))
 
 
 def exact_planar_model():

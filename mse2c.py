@@ -84,7 +84,7 @@ class Config:
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
     x_dim: int = 1600                       # D; deconv needs a square image, D = side^2
-    encoder_hidden: tuple = (150, 150, 150)
+    encoder_hidden: tuple = (150, 150, 150)  # the encoder's hidden widths
     decoder_hidden: tuple = (200, 200)      # mlp decoder only
     transition_hidden: tuple = (100, 100)   # the trunk of locally_linear
     deconv_channels: tuple = (32, 16, 8)    # deconv: input channels of each transposed conv
@@ -1088,14 +1088,14 @@ def evaluate(params, cfg, data, horizon=10):
 def _quick_eval(params, cfg, data, n=300):
     """EVAL_NAMES on the first n trajectories and, on Planar at Z = 2, the map's quality."""
     metrics = evaluate(params, cfg, SimpleNamespace(x=data.x[:n], u=data.u[:n]), horizon=1)
-    planar_2d = (cfg.z_dim, cfg.x_dim) == (2, planar.PIXELS)
+    planar_2d = cfg.z_dim == 2 and planar.side_of(cfg.x_dim) is not None
     quality = planar.map_quality(*latent_map(params, cfg)) if planar_2d else {}
     return {**{name: metrics[name]["mean"] for name in EVAL_NAMES}, **quality}
 
 def latent_map(params, cfg):
     """The paper's Fig 2: every valid Planar position's mean -> pos (M, 2) int, mu (M, Z)."""
     pos = planar.valid_positions()
-    images = planar.render(pos, cfg.dtype).reshape(len(pos), -1)
+    images = planar.render(pos, cfg.dtype, planar.side_of(cfg.x_dim)).reshape(len(pos), -1)
     return pos, encode(params, cfg, images)[0]
 
 

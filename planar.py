@@ -255,8 +255,18 @@ def in_passage(pos):
                                                              # position p's centre is p + 0.5
 
 
-def render(pos, dtype=np.float64):
-    """Draw the image of the world with the agent at each position.
+SIDES = (IMAGE_SIZE, IMAGE_SIZE // 2, IMAGE_SIZE // 4)    # the world's sides: 40, 20 and 10
+
+
+def side_of(x_dim):
+    """The side S of the images of D = S^2 pixels the world renders at (SIDES), or None."""
+    return next((side for side in SIDES if side * side == x_dim), None)
+
+
+def render(pos, dtype=np.float64, side=IMAGE_SIZE):
+    """Draw the image of the world with the agent at each position, at IMAGE_SIZE x IMAGE_SIZE
+    or, for a smaller side of SIDES, that image averaged over side-filling square blocks (20:
+    2 x 2 blocks, pixels in 0, 1/4, ..., 1): the same world, positions, moves and valid grid.
 
     Parameters
     ----------
@@ -265,14 +275,19 @@ def render(pos, dtype=np.float64):
         may touch or overlap an obstacle (the image is then the union of the two).
     dtype : floating dtype
         Dtype of the images.
+    side : int in SIDES
+        The images' side S.
 
     Returns
     -------
-    image : array (..., S, S) of 0.0 / 1.0
-        1.0 on obstacle and agent pixels, 0.0 elsewhere, indexed [..., y, x].
+    image : array (..., S, S)
+        At S = IMAGE_SIZE, 1.0 on obstacle and agent pixels, 0.0 elsewhere, indexed [..., y, x];
+        at a smaller S, each pixel the mean of its block.
     """
     pos = _as_positions(pos)
     dtype = _float_dtype(dtype)
+    if side not in SIDES:
+        raise ValueError(f"side: expected one of {SIDES}, got {side!r}")
     inside = _agent_inside(pos)
     if not inside.all():
         lo, hi = -_agent_offsets().min(), IMAGE_SIZE - 1 - _agent_offsets().max()
@@ -287,7 +302,10 @@ def render(pos, dtype=np.float64):
     rows = flat[:, None, 1] + offsets[:, 1]                                    # (N, P)
     cols = flat[:, None, 0] + offsets[:, 0]                                    # (N, P)
     np.put_along_axis(images, rows * IMAGE_SIZE + cols, 1.0, axis=1)
-    return images.reshape(*pos.shape[:-1], IMAGE_SIZE, IMAGE_SIZE)
+    if side != IMAGE_SIZE:                                      # the mean of each block
+        block = IMAGE_SIZE // side
+        images = images.reshape(-1, side, block, side, block).mean(axis=(2, 4), dtype=dtype)
+    return images.reshape(*pos.shape[:-1], side, side)
 
 
 def step(pos, u):
@@ -468,7 +486,7 @@ DATA_DIR = Path(__file__).resolve().parent / "data"   # the cache, beside this f
 
 
 def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir=None, test_fraction=0.25,
-                 dtype=np.float32):
+                 dtype=np.float32, side=IMAGE_SIZE):
     """The Planar data set for (n, K, seed), sampled once and then read from a cache.
 
     The n trajectories are ``sample_trajectories(n, K, np.random.default_rng(seed),
@@ -501,6 +519,8 @@ def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir=None, test_fracti
         Share of the trajectories in the test split; both splits must be non-empty.
     dtype : floating dtype
         Dtype of `x` and `u`.
+    side : int in SIDES
+        The images' side (`render`): 20 gives the same trajectories at 20 x 20 (D = 400).
 
     Returns
     -------
@@ -521,13 +541,16 @@ def load_dataset(n=DATA_N, K=DATA_T, seed=DATA_SEED, cache_dir=None, test_fracti
     key = _cache_key(n, K, seed, test_fraction, dtype)
     path = Path(DATA_DIR if cache_dir is None else cache_dir) / (f"planar_n{n}_K{K}_seed{seed}_test{float(test_fraction)!r}_"
                               f"{dtype.name}_v{CACHE_VERSION}.npz")
+    if side not in SIDES:
+        raise ValueError(f"side: expected one of {SIDES}, got {side!r}")
     cached = _read_cache(path, key, n, K, dtype)
     if cached is None:
         x, u, pos = sample_trajectories(n, K, np.random.default_rng(seed), dtype)
         _write_cache(path, key, u, pos)
     else:
         u, pos = cached
-        x = render(pos, dtype).reshape(n, K + 1, PIXELS)
+    if cached is not None or side != IMAGE_SIZE:
+        x = render(pos, dtype, side).reshape(n, K + 1, side * side)
     n_train = n - n_test
     return Dataset(train=Trajectories(x[:n_train], u[:n_train], pos[:n_train]),
                    test=Trajectories(x[n_train:], u[n_train:], pos[n_train:]))

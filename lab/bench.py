@@ -12,7 +12,6 @@ import numpy as np
 from mse2c import (DECODERS, Config, adam_init, adam_step, init_params, loss_and_grads,
                    param_specs, sample_noise)
 
-
 def _matmul_flops(cfg, N):
     """2 x the multiply-adds of the dense and conv layers in one loss_and_grads call, the
     dominant cost: each weight is used once forward and twice backward (dx and dW)."""
@@ -33,7 +32,6 @@ def _matmul_flops(cfg, N):
         flops += (2 if first else 3) * 2 * uses * math.prod(shape)
     return flops
 
-
 def _best_seconds(f, repeats):
     f()                                                               # warm-up
     times = []
@@ -42,7 +40,6 @@ def _best_seconds(f, repeats):
         f()
         times.append(time.perf_counter() - start)
     return min(times)
-
 
 def _problem(cfg, N, rng):
     """The model cfg at its starting point and one batch of N windows of sparse images,
@@ -55,7 +52,6 @@ def _problem(cfg, N, rng):
 
 SPEED_PROBE = "loss_and_grads of ms-E2C(5), mlp decoder, N = 128, float32, best of 5 calls"
 
-
 def speed_ms(repeats=5, seed=0):
     """The machine's speed, as a run record states it: milliseconds per loss_and_grads call
     of ms-E2C(5) with the mlp decoder on N = 128 windows, float32, the best of `repeats`
@@ -63,7 +59,6 @@ def speed_ms(repeats=5, seed=0):
     cfg = Config(K=5, decoder="mlp", dtype="float32")
     params, x, u, noise = _problem(cfg, 128, np.random.default_rng(seed))
     return 1e3 * _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)
-
 
 def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
     """Milliseconds per loss_and_grads call, and per step with Adam, float32, for both
@@ -84,7 +79,6 @@ def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
         print(f"{decoder:>8} {best * 1e3:9.1f} {_matmul_flops(cfg, N) / best / 1e9:9.1f} "
               f"{step * 1e3:9.1f}")
 
-
 def _cpu_model():
     """The CPU's model name, as the operating system gives it ("" if it says none)."""
     try:
@@ -95,7 +89,6 @@ def _cpu_model():
         pass
     return platform.processor()
 
-
 def _numpy_blas(libraries):
     """Of threadpoolctl's libraries, the BLAS that NumPy calls: the one in NumPy's folder
     (SciPy, once imported, brings a BLAS of its own), else the first. {} if none."""
@@ -103,7 +96,6 @@ def _numpy_blas(libraries):
     home = str(Path(np.__file__).resolve().parent)
     return next((i for i in blas if str(Path(i.get("filepath", "")).resolve()).startswith(home)),
                 blas[0] if blas else {})
-
 
 def machine():
     """What a run's float32 numbers depend on besides the code and its settings: numpy's

@@ -14,7 +14,7 @@ import numpy as np
 
 import planar
 from control import control_episode, episode_rng, latent_roadmap, planners
-from mse2c import decoder_forward, encode, predict_means
+from mse2c import LOSS_TERMS, decoder_forward, encode, latent_map, predict_means
 
 def _pyplot():
     """matplotlib's pyplot on the file-only Agg backend, imported when a figure is drawn."""
@@ -22,7 +22,6 @@ def _pyplot():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
-
 
 def _figure_latent_maps(maps, path, columns=4):
     """One panel per method: the latent means of every valid position, coloured by x."""
@@ -46,16 +45,12 @@ def _figure_latent_maps(maps, path, columns=4):
     plt.close(fig)
     return fig
 
-
-CURVE_NAMES = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
-
-
 def curve_record(curves, points=100):
     """What the curves figure draws of a run: each term's per-step values averaged over
     windows of len // points steps. curves: name -> one value per step -> name ->
     {"step": the window's last step, "value": its mean}, lists."""
     record = {}
-    for name in CURVE_NAMES:
+    for name in LOSS_TERMS:
         values = np.asarray(curves.get(name, []), dtype=np.float64)
         width = max(1, len(values) // points)
         smooth = values[:len(values) // width * width].reshape(-1, width).mean(axis=1)
@@ -63,12 +58,11 @@ def curve_record(curves, points=100):
                         "value": smooth.tolist()}
     return record
 
-
 def _figure_curves(curves, path):
     """Training curves (each term, smoothed) and the test losses measured during training.
     curves: label -> (`curve_record` of the run, its evals)."""
     plt = _pyplot()
-    names = CURVE_NAMES
+    names = LOSS_TERMS
     fig, axes = plt.subplots(1, len(names) + 1, figsize=(16, 3))
     for label, (record, evals) in curves.items():
         for ax, name in zip(axes, names):
@@ -85,7 +79,6 @@ def _figure_curves(curves, path):
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return fig
-
 
 def _figure_length(evals, path):
     """How the test metrics go as training lengthens: next state loss (solid) and state loss
@@ -111,7 +104,6 @@ def _figure_length(evals, path):
     plt.close(fig)
     return fig
 
-
 def _figure_jstep(table, path):
     """The j-step prediction loss, held and re-evaluated, one curve per method."""
     plt = _pyplot()
@@ -131,12 +123,11 @@ def _figure_jstep(table, path):
 
 CONTROL_PLANNERS = ("roadmap_plain", "roadmap")         # before and after, in the figure
 
-
 def control_episodes(params, cfg, data, anywhere, tasks=3, seed=0):
     """What the control figure draws of a model: the tasks anywhere that the plain roadmap
     planner fails (the first `tasks` of those `anywhere` lists, or the first tasks if it
     fails none), run again with it and with the roadmap planner. anywhere: the "anywhere"
-    part of a `_control_analysis`, its tasks drawn from `seed`. -> {"shown": task indices,
+    part of a `control.analysis`, its tasks drawn from `seed`. -> {"shown": task indices,
     "goals": [[x, y]], planner: [{"path": agent positions, "latent": their encodings,
     "ends_in_goal"}]}, lists."""
     shown = (anywhere["roadmap_plain"]["failed"][:tasks]
@@ -154,7 +145,6 @@ def control_episodes(params, cfg, data, anywhere, tasks=3, seed=0):
                                     "latent": np.asarray(episode["latent"]).tolist(),
                                     "ends_in_goal": bool(episode["ends_in_goal"])})
     return record
-
 
 def _figure_control(episodes, maps, path, methods=("E2C", "ms-E2C(5)")):
     """For a few methods (seed 0): the paths of `control_episodes` before (plain roadmap
@@ -197,7 +187,6 @@ def _figure_control(episodes, maps, path, methods=("E2C", "ms-E2C(5)")):
     plt.close(fig)
     return fig
 
-
 def predicted_frames(params, cfg, data, index=0, horizon=10):
     """What the predictions figure draws of a model: its reconstruction of s_0 of test
     trajectory `index` and its predicted frames j = 1..horizon (the held mean rollout,
@@ -216,12 +205,10 @@ def predicted_frames(params, cfg, data, index=0, horizon=10):
             "frames": base64.b64encode(pixels.tobytes()).decode(),
             "not_finite": int(np.sum(~finite))}
 
-
 def _frames(record):
     """The probabilities of a `predicted_frames` record: (J + 1, D) floats."""
     pixels = np.frombuffer(base64.b64decode(record["frames"]), dtype=np.uint8)
     return pixels.reshape(record["shape"]) / 255.0
-
 
 def _figure_predictions(frames, data, path):
     """A test trajectory's true frames above each model's reconstruction of s_0 and its
@@ -243,5 +230,34 @@ def _figure_predictions(frames, data, path):
         axes[r, 0].set_ylabel(name, fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return fig
+
+def model_figure(params, cfg, data, path=None, index=0, title=None):
+    """One model at a glance: its latent map (the paper's Fig 2: every valid position's mean,
+    coloured by the agent's x, with the map's two measures) beside a test trajectory's true
+    frames and its predicted ones (the held mean rollout from s_0, decoded). params, cfg: any
+    model of Planar's world at Z = 2; data: a split (data.test). Saved to path if given.
+    -> the figure (closed)."""
+    plt = _pyplot()
+    pos, mu = latent_map(params, cfg)
+    quality = planar.map_quality(pos, mu)
+    frames = _frames(predicted_frames(params, cfg, data, index, horizon=min(6, data.u.shape[1])))
+    side = math.isqrt(cfg.x_dim)
+    fig = plt.figure(figsize=(10, 3.6))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.scatter(mu[:, 0], mu[:, 1], c=planar.position_colours(pos), s=5, linewidths=0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set(xlabel="$z_1$", ylabel="$z_2$", title=(title or "latent map") + f": unfolded "
+           f"{quality['unfolded']:.3f}, affine R² {quality['affine_r2']:.3f}")
+    for j in range(len(frames)):
+        for r, image in enumerate((data.x[index, j], frames[j])):
+            cell = fig.add_subplot(4, 2 * len(frames), (2 * r + 1) * len(frames) + j + 1)
+            cell.imshow(image.reshape(side, side), cmap="gray", vmin=0, vmax=1)
+            cell.set(xticks=[], yticks=[])
+            cell.set_title(("true" if r == 0 else "predicted") + f" t+{j}", fontsize=6)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=90)
     plt.close(fig)
     return fig

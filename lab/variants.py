@@ -27,7 +27,6 @@ from mse2c import (CONV_KERNEL, CONV_PADDING, CONV_STRIDE, _add_gradients, _col2
                    _map_side, _outer, cholesky, mlp_backward, mlp_forward, relu_backward,
                    relu_forward)
 
-
 def _refuse(field, value, why):
     raise ValueError(f"{field}: {value!r} {why}")
 
@@ -42,7 +41,6 @@ def _refuse(field, value, why):
 
 BN_EPS, BN_MOMENTUM = 1e-5, 0.1             # PyTorch's BatchNorm1d defaults
 
-
 def batchnorm_forward(x, gamma, beta, running=None):
     """x (M, F), gamma, beta (F,); running: (mean, var) in evaluation, None in training (the
     batch's). -> y, cache; the cache's last entry, in training, is (m, v M / (M - 1))."""
@@ -56,7 +54,6 @@ def batchnorm_forward(x, gamma, beta, running=None):
     x_hat = (x - m) * inv_std
     return gamma * x_hat + beta, (x_hat, inv_std, gamma, batch)
 
-
 def batchnorm_backward(dy, cache):
     """dy (M, F) -> dx (M, F), dgamma (F,), dbeta (F,). In training m and v depend on every
     row, which adds the two mean terms; in evaluation the map is affine."""
@@ -68,7 +65,6 @@ def batchnorm_backward(dy, cache):
         dx = inv_std * (dx_hat - dx_hat.mean(axis=0) - x_hat * (dx_hat * x_hat).mean(axis=0))
     return dx, (dy * x_hat).sum(axis=0), dy.sum(axis=0)
 
-
 def _bn_forward(params, layer, h):
     notes = mse2c.training_notes()
     running = None if notes is not None else (params[layer + ".bn_mean"], params[layer + ".bn_var"])
@@ -77,11 +73,9 @@ def _bn_forward(params, layer, h):
         notes[layer] = cache[-1]                                     # the batch's m, v
     return h, cache
 
-
 def _bn_backward(dh, cache, layer, grads):
     dh, grads[layer + ".bn_gamma"], grads[layer + ".bn_beta"] = batchnorm_backward(dh, cache)
     return dh
-
 
 def update_running_statistics(params, notes):
     """After a training step, in place: each running mean and variance moves a BN_MOMENTUM
@@ -90,7 +84,6 @@ def update_running_statistics(params, notes):
         for name, value in ((".bn_mean", mean), (".bn_var", var)):
             params[layer + name] *= 1.0 - BN_MOMENTUM
             params[layer + name] += BN_MOMENTUM * value
-
 
 def _bn_check(cfg):
     if cfg.encoder == "conv" or cfg.decoder == "deconv":
@@ -121,7 +114,6 @@ def orthogonal(a):
     q = q * np.sign(np.diagonal(r))
     return q.T if wide else q
 
-
 def _orthogonal_draw(name, shape, std, rng, params):
     """Each dense W orthogonal, each of its biases uniform in +-1/sqrt(fan_in), PyTorch's
     nn.Linear default; everything else as the paper's initialiser."""
@@ -130,7 +122,6 @@ def _orthogonal_draw(name, shape, std, rng, params):
     if name.endswith(".b"):
         return rng.uniform(-1.0, 1.0, shape) / math.sqrt(params[name[:-1] + "W"].shape[0])
     return rng.standard_normal(shape) * std
-
 
 def _orthogonal_check(cfg):
     if cfg.encoder == "conv" or cfg.decoder == "deconv":
@@ -152,7 +143,6 @@ ORTHOGONAL.check = _orthogonal_check
 def _rank1_backward(dA, heads):
     return {"v": np.einsum("nij,nj->ni", dA, heads["r"]),          # undoes v r^T
             "r": np.einsum("nij,ni->nj", dA, heads["v"])}
-
 
 def _rank1_check(cfg):
     if cfg.transition != "locally_linear":
@@ -187,17 +177,14 @@ def cholesky_backward(L, dL):
     dS = np.swapaxes(L_inv, -1, -2) @ P @ L_inv
     return 0.5 * (dS + np.swapaxes(dS, -1, -2))
 
-
 def _marginal_forward(out, noise):
     out["L_hat"] = cholesky(out["Sigma_hat"], "prediction")
     out["z_hat"] = out["mu_hat"] + np.einsum("nkpq,nkq->nkp", out["L_hat"], noise["w"])
     return out["z_hat"]
 
-
 def _marginal_backward(dz_pred, dmu_hat, dSigma_hat, out, noise):
     dSigma_hat = dSigma_hat + cholesky_backward(out["L_hat"], _outer(dz_pred, noise["w"]))
     return dmu_hat + dz_pred, dSigma_hat, np.zeros_like(dz_pred)
-
 
 def _marginal_check(cfg):
     if cfg.transition == "nonlinear":
@@ -224,7 +211,6 @@ def _skip_B(cfg, dtype):
     """B_init I (Z, U), the fixed skip from a: zero-padded or cut when U != Z."""
     return cfg.B_init * np.eye(cfg.z_dim, cfg.u_dim, dtype=dtype)
 
-
 def nonlinear_specs(cfg):
     """The parameters of g: dense layers "trans.<i>", (Z + U) -> hidden -> Z."""
     sizes = (cfg.z_dim + cfg.u_dim,) + cfg.transition_hidden + (cfg.z_dim,)
@@ -238,7 +224,6 @@ def nonlinear_specs(cfg):
         specs[f"trans.{i}.b"] = ((sizes[i + 1],), 0.0)
     return specs
 
-
 def nonlinear_step_forward(params, cfg, z, a):
     """f(z, a): z (N, Z), a (N, U) -> (f (N, Z), cache)."""
     g, cache = mlp_forward(params, cfg, "trans", np.concatenate([z, a], axis=1),
@@ -247,7 +232,6 @@ def nonlinear_step_forward(params, cfg, z, a):
         return g, cache
     return z + a @ _skip_B(cfg, z.dtype).T + g, cache
 
-
 def nonlinear_step_backward(df, cache, cfg, grads):
     """df (N, Z) -> (dz (N, Z), da (N, U)); writes g's gradients into grads."""
     dinput = mlp_backward(df, cache, "trans", grads)
@@ -255,7 +239,6 @@ def nonlinear_step_backward(df, cache, cfg, grads):
     if cfg.transition_init == "small":
         return dz, da
     return dz + df, da + df @ _skip_B(cfg, df.dtype)             # undoes z + a B^T
-
 
 def nonlinear_rollout_forward(params, cfg, z, u, w):
     """z (N, Z) the sample z_t, u (N, K, U), w (N, K, Z) -> mu_hat (N, K, Z), Sigma_hat
@@ -270,7 +253,6 @@ def nonlinear_rollout_forward(params, cfg, z, u, w):
         caches.append(cache)
     return np.stack(means, axis=1), Sigma, np.stack(samples[1:], axis=1), caches
 
-
 def nonlinear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, caches, cfg, grads):
     """dmu_hat, dz_hat (N, K, Z) -> dz (N, Z) at z_t; f's gradients, summed over K, into
     grads. Sigma_hat is the constant Sigma_W: dSigma_hat has nowhere to go."""
@@ -282,7 +264,6 @@ def nonlinear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, caches, cfg, grads):
         dsample, _ = nonlinear_step_backward(dmu_hat[:, j] + dsample, caches[j], cfg, step)
         _add_gradients(grads, step)                   # f is shared by the K steps
     return dsample
-
 
 def nonlinear_jacobians(params, cfg, z, a):
     """f(z, a) and its Jacobians, one backward pass of f per output: z (P, Z), a (P, U) ->
@@ -324,7 +305,6 @@ def conv2d_forward(x, W, b, stride=1, padding=0):
     y += b[:, None, None, None]
     return y, (cols, W, x.shape, stride, padding)
 
-
 def conv2d_backward(dy, cache, need_dx=True):
     """dy (C_out, H_out, W_out, M) -> dx (C_in, H, W, M) or None, dW (C_out, C_in, k, k),
     db (C_out,)."""
@@ -340,7 +320,6 @@ def conv2d_backward(dy, cache, need_dx=True):
                      x_shape[1], x_shape[2], 0)                  # undoes _im2col
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
-
 def conv_specs(cfg):
     k, channels = CONV_KERNEL, (1,) + cfg.conv_channels
     specs = {}
@@ -349,7 +328,6 @@ def conv_specs(cfg):
                                    math.sqrt(2.0 / (channels[i] * k * k)))
         specs[f"enc.conv{i}.b"] = ((channels[i + 1],), 0.0)
     return specs
-
 
 def conv_encoder_forward(params, cfg, x):
     """x (M, D) -> the flattened map (M, C H W), caches."""
@@ -362,7 +340,6 @@ def conv_encoder_forward(params, cfg, x):
         caches.append((conv, relu))
     return h.reshape(-1, M).T, caches
 
-
 def conv_encoder_backward(dh, caches, grads):
     """dh (M, C H W) -> None (x is data); writes the convolutions' gradients into grads."""
     dh = dh.T.reshape(caches[-1][1].shape)                         # undoes the flattening
@@ -370,7 +347,6 @@ def conv_encoder_backward(dh, caches, grads):
         conv, relu = caches[i]
         dh, grads[f"enc.conv{i}.W"], grads[f"enc.conv{i}.b"] = conv2d_backward(
             relu_backward(dh, relu), conv, need_dx=i > 0)
-
 
 def _conv_check(cfg):
     if not cfg.conv_channels:
@@ -382,6 +358,21 @@ CONV = SimpleNamespace(
     width=lambda cfg: cfg.conv_channels[-1] * _map_side(cfg.x_dim, len(cfg.conv_channels)) ** 2,
     specs=conv_specs, forward=conv_encoder_forward, backward=conv_encoder_backward,
     check=_conv_check)
+
+
+# --- the public code's optimiser (`train --reference`) --------------------------------
+
+# The public code's recipe whole (docs/reference.md), as train's options: its networks
+# (BatchNorm, orthogonal weights, A = I + v r^T from no identity start), float64, its
+# optimiser (--reference), lambda_1 = 0.25 on the summed terms, the means decoded.
+PUBLIC_RECIPE = dict(norm="batch", weight_init="orthogonal", A_form="rank1",
+                     transition_init="small", dtype="float64", reference=True,
+                     lambda_consistency=0.25, decoder_input="mean")
+
+def reference_settings():
+    """The public ms-E2C code's optimiser: Adam, lr 1e-4, weight decay 1e-3, batch 128."""
+    return mse2c.TrainSettings(batch=128, lr=1e-4, schedule="constant", weight_decay=1e-3,
+                               freeze_transition=0)
 
 
 # --- plugged in ----------------------------------------------------------------------

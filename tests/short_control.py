@@ -11,14 +11,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import control                                          # noqa: E402
-from lab import figures, runs                            # noqa: E402
+from lab import figures                                  # noqa: E402
 
 STEPS = 4
 
 
 def shorten(setattr, steps=STEPS):
-    """Patch `runs.control_report` and `figures.control_episode` through setattr (pytest's
-    monkeypatch.setattr, or the builtin)."""
+    """Patch `control.control_report` (what `control.analysis` runs) and
+    `figures.control_episode` through setattr (pytest's monkeypatch.setattr, or the builtin)."""
     real, episode = control.control_report, control.control_episode
 
     def short(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roadmap=None,
@@ -28,7 +28,7 @@ def shorten(setattr, steps=STEPS):
         settings = dataclasses.replace(settings, steps=steps, iterations=1)
         return real(params, cfg, n_tasks, seed, settings, keep, roadmap, protocol)
 
-    setattr(runs, "control_report", short)
+    setattr(control, "control_report", short)
     setattr(figures, "control_episode", lambda *args: episode(
         *args[:5], dataclasses.replace(args[5], steps=steps, iterations=1), *args[6:]))
 

@@ -57,7 +57,8 @@ def test_latent_maps_draw_each_methods_means_in_a_panel_of_its_own(tmp_path):
 
 
 def test_curves_draw_each_term_smoothed_and_the_test_losses(tmp_path):
-    names = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
+    names = mse2c.LOSS_TERMS                 # the loss's terms, as mse2c names them
+    assert names == ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
     rng = np.random.default_rng(0)
     runs = {label: ({name: list(1 + rng.random(250)) for name in names},
                     {"step": [50, 100, 150], "state_loss": [9.0, 8.0, 7.0],
@@ -174,3 +175,31 @@ def test_control_draws_the_failed_tasks_before_and_after_on_the_world_and_the_la
     fig = figures._figure_control({"exact": episodes}, {"exact": mse2c.latent_map(params, cfg)},
                                   tmp_path / "d.png")
     assert [ax.get_title().split(",")[0] for ax in fig.axes[:2]] == ["exact", "exact"]
+
+
+def test_a_models_figure_draws_its_map_beside_the_true_and_predicted_frames(tmp_path):
+    """model_figure: the latent map of every valid position (its means, coloured by x, the
+    map's two measures in the title), then test trajectory `index`'s true frames s_0..s_6
+    above the model's reconstruction and predicted frames (`predicted_frames`, 6 ahead)."""
+    params, cfg = control.exact_planar_model()
+    data = planar.Trajectories(*planar.sample_trajectories(3, 8, np.random.default_rng(0)))
+    fig = figures.model_figure(params, cfg, data, tmp_path / "model.png", index=1, title="exact")
+    pos, mu = mse2c.latent_map(params, cfg)
+    quality = planar.map_quality(pos, mu)
+    ax, cells = fig.axes[0], fig.axes[1:]
+    assert ax.get_title() == (f"exact: unfolded {quality['unfolded']:.3f}, affine R² "
+                              f"{quality['affine_r2']:.3f}")
+    (points,) = [c for c in ax.collections if isinstance(c, PathCollection)]
+    np.testing.assert_array_equal(points.get_offsets(), mu)
+    np.testing.assert_allclose(points.get_facecolors()[:, :3], planar.position_colours(pos)[:, :3],
+                               atol=1e-6)
+    predicted = figures._frames(figures.predicted_frames(params, cfg, data, 1, horizon=6))
+    assert len(cells) == 2 * 7 and len(predicted) == 7
+    true = {c.get_title(): c.get_images()[0].get_array() for c in cells}
+    for j in range(7):
+        np.testing.assert_array_equal(true[f"true t+{j}"], data.x[1, j].reshape(40, 40))
+        np.testing.assert_array_equal(true[f"predicted t+{j}"], predicted[j].reshape(40, 40))
+    assert_drawn(fig, tmp_path / "model.png")
+    untitled = figures.model_figure(params, cfg, data)               # no path: nothing written
+    assert untitled.axes[0].get_title().startswith("latent map: unfolded ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.png"]

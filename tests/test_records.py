@@ -14,8 +14,8 @@ import pytest
 import control
 import planar
 from lab import runs
-from lab.cli import _build_parser
-from lab.runs import METRIC_KEYS
+from lab.cli import _build_parser, _check_values, _passed_on
+from mse2c import EVAL_NAMES
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCUMENTS = [ROOT / "README.md", ROOT / "results" / "README.md",
@@ -29,12 +29,33 @@ def tracked_files():
     return [ROOT / name for name in listed.stdout.split()]
 
 
+def command_words(line):
+    """A shell line -> (the variables it sets before its command, the command's words):
+    "OPENBLAS_CORETYPE=Haswell python mse2c.py main" -> ({"OPENBLAS_CORETYPE": "Haswell"},
+    ["python", "mse2c.py", "main"])."""
+    words, env = shlex.split(line), {}
+    while words and "=" in words[0] and words[0].split("=")[0].isidentifier():
+        name, _, value = words.pop(0).partition("=")
+        env[name] = value
+    return env, words
+
+
 def parses(command):
-    """Whether `python mse2c.py ...` is a command line the parser accepts."""
-    words = shlex.split(command)
+    """Whether `python mse2c.py ...` (after the variables it sets, if any) is a command line
+    the command line accepts before any work: its parser, the options table1 passes on to
+    train, and the values the model's own checks refuse (as `lab.cli.main` checks them)."""
+    words = command_words(command)[1]
     assert words[:2] == ["python", "mse2c.py"], command
+    parser = _build_parser()
     try:
-        _build_parser().parse_args(words[2:])
+        args, rest = parser.parse_known_args(words[2:] or ["main"])
+        if args.command == "table1":
+            args.train_args, args.train_options = _passed_on(parser.commands["train"], rest,
+                                                             args.parts)
+        elif rest:
+            parser.error(f"unrecognized arguments: {' '.join(rest)}")
+        if args.command in ("train", "table1"):
+            _check_values(parser, args)
     except SystemExit as stop:
         return stop.code == 0
     return True
@@ -44,6 +65,14 @@ def test_parses_refuses_an_option_that_does_not_exist(capsys):
     assert parses("python mse2c.py train --K 5 --steps 10")
     assert not parses("python mse2c.py train --K 5 --no-such-option 1")
     assert not parses("python mse2c.py train --K 0")
+    assert not parses("python mse2c.py train --steps 0")
+    assert parses("python mse2c.py table1 --parts mean --lr 3e-4")
+    assert not parses("python mse2c.py table1 --seed 3")
+    assert not parses("python mse2c.py spread --seeds held-in")
+    assert parses("python mse2c.py spread --seeds held-out")
+    assert parses("OPENBLAS_CORETYPE=Haswell OPENBLAS_NUM_THREADS=1 python mse2c.py train --K 5")
+    assert command_words("A=1 B='x y' python mse2c.py main") == (
+        {"A": "1", "B": "x y"}, ["python", "mse2c.py", "main"])
 
 
 def test_every_committed_command_still_parses():
@@ -117,11 +146,11 @@ def test_the_readmes_tables_give_the_committed_numbers():
     pair = r"(\d+\.\d\d) / (\d+\.\d\d)"
     rows = re.findall(rf"^\| ([^|]+?) \| {pair} \| {pair} \| (\d+) of (\d+) \|", readme, re.M)
     table = json.loads((ROOT / "results" / "table1" / "table1.json").read_text())
-    default = dict(runs.table1_rows())
+    default = {row.name for row in runs.table1_rows()}
     assert [row[0] for row in rows] == [name for name in table if name in default]
     for name, *printed in rows:
         row = table[name]
-        assert printed == [f"{row[key]['mean']:.2f}" for key in METRIC_KEYS] + [
+        assert printed == [f"{row[key]['mean']:.2f}" for key in EVAL_NAMES] + [
             str(row["right_maps"]), str(row["runs"])], name
     main = json.loads((ROOT / "results" / "main" / "metrics.json").read_text())
     spread = r"(\d+\.\d\d) ± (\d+\.\d\d)"
@@ -130,18 +159,27 @@ def test_the_readmes_tables_give_the_committed_numbers():
     assert [row[0] for row in rows] == list(main)
     for name, *printed in rows:
         row = main[name]
-        assert printed == [f"{row[key][part]:.2f}" for key in METRIC_KEYS[:2]
+        assert printed == [f"{row[key][part]:.2f}" for key in EVAL_NAMES[:2]
                            for part in ("mean", "std")] + [
             f"{row[key]['mean']:.3f}" for key in ("unfolded", "affine_r2")], name
 
 
 def committed_plan(rows, seeds, steps, out, train_options=None, tasks=control.TASKS,
-                   lengths=None):
-    """_plan of a documented command over the committed records (no checkpoints in a clone)."""
+                   kernel=None, threads=1):
+    """_plan of a documented command over the committed records (no checkpoints in a clone),
+    which it must never remove: a record `_plan` would train again fails the test instead."""
     args = SimpleNamespace(data_n=planar.DATA_N, data_dir="data", train_args=[],
                            train_options=train_options or {})
-    return runs._plan(rows, seeds, steps, ROOT / out, args, tasks, stream=io.StringIO(),
-                      lengths=lengths)
+
+    def kept(folder):
+        raise AssertionError(f"{folder}: a committed record would be removed and trained again")
+
+    real, runs._remove_record = runs._remove_record, kept
+    try:
+        return runs._plan(rows, seeds, steps, ROOT / out, args, tasks, stream=io.StringIO(),
+                          kernel=kernel, threads=threads)
+    finally:
+        runs._remove_record = real
 
 
 def test_table1_is_made_again_from_the_committed_records_without_training():
@@ -174,7 +212,8 @@ def test_the_untested_causes_table_gives_the_committed_records():
     number = r"(\d+\.\d\d)"
     rows = re.findall(rf"^\| ([^|]+?) \| (\d+) \| {number} / {number} \| {number} / {number} \| "
                       r"(\d\.\d{3}), (\d\.\d{3}) \| (\d+) \|$", section, re.M)
-    causes = [name for part in ("length", "recipe", "marginal") for name, _ in runs.TABLE1_PARTS[part]]
+    causes = [row.name for part in ("length", "recipe", "marginal")
+              for row in runs.TABLE1_PARTS[part]]
     committed = [n for n in causes
                  if (ROOT / "results" / "table1" / f"{runs._slug(n)}-seed0" / "metrics.json").exists()]
     assert committed and set(committed) <= {row[0] for row in rows}
@@ -195,7 +234,7 @@ def test_the_untested_causes_table_gives_the_committed_records():
         assert printed == [f"{at[step]:.2f}" for step in (9000, 18000, 27000, 36000, 45000)], name
     plan = committed_plan(runs.table1_rows(("length", "recipe", "marginal")), [0], 9000,
                           "results/table1")
-    trained = {folder.name for _, folder, _ in plan.runs}
+    trained = {folder.name for _, folder, _, _ in plan.runs}
     assert not trained & {f"{runs._slug(n)}-seed0" for n in committed}
 
 
@@ -204,7 +243,8 @@ def test_the_recipe_at_table1s_length_is_the_first_fifth_of_the_long_one():
     steps is, under one BLAS kernel, the long one's after 9000 steps, bit for bit: every
     evaluation of its record is the long record's at the same step, for every recipe row
     the length part holds."""
-    long_rows = [name for name, _ in runs.RECIPE_ROWS if f"{name}, long" in dict(runs.LENGTH_ROWS)]
+    long_rows = [row.name for row in runs.TABLE1_PARTS["recipe"]
+                 if f"{row.name}, long" in {r.name for r in runs.TABLE1_PARTS["length"]}]
     assert long_rows
     for name in long_rows:
         a, b = (json.loads((ROOT / "results" / "table1" / f"{runs._slug(n)}-seed0" /
@@ -216,8 +256,7 @@ def test_the_recipe_at_table1s_length_is_the_first_fifth_of_the_long_one():
 def test_the_main_jobs_table_is_made_from_its_committed_records():
     """results/main's records are of the main job's training (its rows, seed 0: ms-E2C(5)
     7500 steps, E2C 12000), and its metrics.json is their table."""
-    plan = committed_plan(runs.MAIN_ROWS, [0], runs.MAIN_STEPS, "results/main", tasks=None,
-                          lengths=runs.MAIN_LENGTHS)
+    plan = committed_plan(runs.MAIN_ROWS, [0], runs.MAIN_STEPS, "results/main", tasks=None)
     assert (plan.runs, plan.trains) == ([], False)
     table = json.loads(json.dumps(runs._aggregate(runs.MAIN_ROWS, plan.folders)))
     assert table == json.loads((ROOT / "results" / "main" / "metrics.json").read_text())
@@ -225,15 +264,21 @@ def test_the_main_jobs_table_is_made_from_its_committed_records():
 
 def test_each_committed_models_command_makes_its_record_again():
     """The command.txt of every model of Table 1 and the main job is `train` with the very
-    training its metrics.json names, and names its own folder."""
+    training its metrics.json names, and names its own folder; where it sets the BLAS kernel
+    and threads (`runs.command_line`), they are those its record names."""
     folders = sorted(p.parent for p in ROOT.glob("results/*/*/metrics.json")
                      if p.parts[-3] in ("table1", "main") and p.parent.name != "seed0")
     assert len(folders) >= 46
     parser = _build_parser().commands["train"]
     for folder in folders:
-        words = shlex.split((folder / "command.txt").read_text())
+        env, words = command_words((folder / "command.txt").read_text())
+        assert words[:3] == ["python", "mse2c.py", "train"], folder
         args = parser.parse_args(words[3:])
         metrics = json.loads((folder / "metrics.json").read_text())
+        if env:
+            blas = metrics["machine"]["blas"]
+            assert env == {"OPENBLAS_CORETYPE": blas["kernel"],
+                           "OPENBLAS_NUM_THREADS": str(blas["threads"])}, folder
         assert runs.training_of(vars(args)) == runs.Training.of_record(metrics["training"]), folder
         assert Path(args.out) == folder.relative_to(ROOT), folder
         assert args.analysis == (folder / "analysis.json").exists(), folder
@@ -241,15 +286,16 @@ def test_each_committed_models_command_makes_its_record_again():
 
 def test_the_spreads_records_are_of_the_main_jobs_training_and_right_with_margin():
     """`python mse2c.py spread` on a clone trains nothing: every committed record of
-    results/spread is whole and of the main job's training (its rows, MAIN_LENGTHS, seeds 0
-    to 9), under each kernel; and every map is right with margin (unfolded and affine R² of
-    at least 0.97), as the README says. So are the records of seed 0 at two BLAS threads
+    results/spread is whole, of the main job's training (its rows, E2C at 1.6 times the
+    steps, seeds 0 to 9) and made under its kernel with its threads, as spread's plan asks;
+    and every map is right with margin (unfolded and affine R² of at least 0.97), as the
+    README says. So are the records of seed 0 at two BLAS threads
     (`spread --seeds 1 --threads 2 --jobs 1 --out results/spread/two-threads`)."""
     for out, seeds, threads in (("results/spread", range(10), 1),
                                 ("results/spread/two-threads", [0], 2)):
         for kernel in runs.SPREAD_KERNELS:
             plan = committed_plan(runs.MAIN_ROWS, list(seeds), runs.MAIN_STEPS,
-                                  f"{out}/{kernel}", tasks=None, lengths=runs.MAIN_LENGTHS)
+                                  f"{out}/{kernel}", tasks=None, kernel=kernel, threads=threads)
             assert (plan.runs, plan.trains) == ([], False), (out, kernel)
             for folders in plan.folders.values():
                 for folder in folders:

@@ -181,20 +181,60 @@ def test_the_check_by_term_catches_each_one_line_bug(bug, monkeypatch):
     assert worst[term] > THRESHOLD, (bug, worst)
 
 
-def test_the_worked_lab_of_docs_teaching_md_runs_as_written(tmp_path, monkeypatch, capsys):
-    """Its code block, run as it stands (the data set's cache in a folder of the test's)."""
-    import functools
+def _teaching_blocks():
+    """docs/teaching.md's Python code blocks, in order: one program."""
     from pathlib import Path
     text = (Path(__file__).resolve().parent.parent / "docs" / "teaching.md").read_text()
-    lab = text.split("## A worked lab", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
-    monkeypatch.setattr(planar, "load_dataset",
-                        functools.partial(planar.load_dataset, cache_dir=tmp_path))
-    right = mse2c.relu_backward
-    exec(compile(lab, "docs/teaching.md", "exec"), {"__name__": "lab"})
-    assert mse2c.relu_backward is right                       # put back as the lab says
+    return "\n".join(block.split("```", 1)[0] for block in text.split("```python\n")[1:])
+
+
+def test_the_code_of_docs_teaching_md_runs_as_written(tmp_path, monkeypatch, capsys):
+    """Every code block of the page, run in order as one program (the lab-sized model's
+    training at 300 steps, its data set's cache in a folder of the test's), each check it
+    makes holding, every replaced function put back."""
+    import functools
+    from lab import runs
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(runs, "LAB_STEPS", 300)
+    monkeypatch.setattr(planar, "load_dataset", functools.partial(planar.load_dataset, n=400,
+                                                                  cache_dir=tmp_path))
+    inputs = dict(mse2c.DECODER_INPUTS)
+    exec(compile(_teaching_blocks(), "docs/teaching.md", "exec"), {"__name__": "lab"})
+    assert mse2c.DECODER_INPUTS == inputs                     # put back as the page does
     out = capsys.readouterr().out.splitlines()
-    assert [line.split(":")[0] for line in out[:3]] == ["K = 1", "K = 3", "ReLU without its mask"]
-    assert out[3].startswith("state loss ") and len(out) == 4
+    assert [line.split(":")[0].split(" {")[0].split(" ")[0] for line in out[:8]] == [
+        "K", "K", "kl_gaussian_diag", "kl_gaussian_full_diag", "stability_loss", "bernoulli_nll",
+        "the", "unfolded"]
+    assert out[6].startswith("the means decoded, their gradient halved: ")
+    assert (tmp_path / "lab-map.png").stat().st_size > 10000
+
+
+def _kl_with(dm0_sign=-1.0, dlogvar0_factor=1.0):
+    """kl_gaussian_diag with a student's bug: dm0's sign, or dlogvar0 scaled."""
+    right = mse2c.kl_gaussian_diag
+
+    def mine(m1, logvar1, m0, logvar0):
+        kl, (dm1, dlogvar1, dm0, dlogvar0) = right(m1, logvar1, m0, logvar0)
+        return kl, (dm1, dlogvar1, -dm0_sign * dm0, dlogvar0_factor * dlogvar0)
+    return mine
+
+
+@pytest.mark.parametrize("bug", [dict(dm0_sign=1.0), dict(dlogvar0_factor=0.5)])
+def test_the_whole_function_check_catches_a_dm0_sign_and_a_dlogvar0_factor(bug, monkeypatch):
+    """docs/teaching.md's check_function fails a kl_gaussian_diag whose dm0 has the wrong sign
+    or whose dlogvar0 is halved; the check by term, through the model, which calls the prior
+    KL with m0 = logvar0 = 0 held fixed, passes both."""
+    namespace = {}
+    blocks = _teaching_blocks()
+    exec(compile(blocks.split("rng = np.random.default_rng(0)")[0], "docs/teaching.md", "exec"),
+         namespace)
+    rng = np.random.default_rng(0)
+    inputs = {k: 0.5 * rng.standard_normal((4, 2)) for k in ("m1", "logvar1", "m0", "logvar0")}
+    assert max(namespace["check_function"](mse2c.kl_gaussian_diag, inputs).values()) < THRESHOLD
+    errors = namespace["check_function"](_kl_with(**bug), inputs)
+    assert errors["m0" if "dm0_sign" in bug else "logvar0"] > THRESHOLD, errors
+    monkeypatch.setattr(mse2c, "kl_gaussian_diag", _kl_with(**bug))
+    assert max(worst_by_term(*teaching_problem()).values()) < THRESHOLD
 
 
 def test_replace_keeps_the_resolved_consistency_weight_and_resolves_it_anew_from_None():

@@ -274,10 +274,12 @@ def differences(held, asked):
                      for key in dict.fromkeys(list(held) + list(asked)) if held.get(key) != asked.get(key))
 
 def _option_words(options):
-    """train's options of a dict of their argparse names: {"K": 1} -> ["--K", "1"]; a flag
+    """train's options of a dict of their argparse names: {"K": 1} -> ["--K", "1"], a tuple a word each; a flag
     {"reference": True} -> ["--reference"]."""
     return [word for key, value in options.items()
-            for word in ("--" + key.replace("_", "-"),) + (() if value is True else (str(value),))]
+            for word in ("--" + key.replace("_", "-"),) + (
+                () if value is True else tuple(map(str, value)) if isinstance(value, (tuple, list))
+                else (str(value),))]
 
 def _train_argv(options, seed, steps, out, passed_on=()):
     """The `python mse2c.py train` arguments of one model."""

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The main job's length: E2C and ms-E2C(5), 8000 steps, with batch 128 (the training
 # default, seed 0) and with the main job's batch 64 on seeds 1 and 2; and E2C, the model
-# whose map comes right last, at the main job's 7500 steps on seeds 0, 1, 2 (seed 0 is
-# also results/main), and at 7000 on seed 0. Two at a time, one BLAS thread each.
+# whose map comes right last, at 7500 steps of 64 on seeds 0, 1, 2, and at 7000 on seed 0
+# (the main job itself trains E2C for 12000 steps of 128). Two at a time, one BLAS thread
+# each.
 # Run from anywhere: ./results/tuning/main.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."

@@ -10,19 +10,20 @@ loss_and_grads; 5. extension points, where lab/variants.py plugs in; 6. the grad
 7. Adam; 8. training and checkpoints; 9. evaluation: the paper's metrics, the latent map;
 10. the argument checks of every public function.
 
-Left out: GPUs, and what only Table 1's experiments use (BatchNorm, orthogonal weights,
-A = I + v r^T, other decoder inputs, Non-linear E2C, a conv encoder; lab/variants.py).
+Left out: GPUs, and what only Table 1's experiments use (the public code's, the author's
+PyTorch code: BatchNorm, orthogonal weights, A = I + v r^T, the means decoded; Non-linear E2C;
+a conv encoder): lab/variants.py. Where the paper is silent or this departs from it (the mlp
+decoder and the discrete stability term by default, the start z' = z + B_init a held for
+the first steps, lambda_1, the initialisation): docs/choices.md.
 
-Names: x, u are the paper's images s and actions a; `mu_hat`, `Sigma_hat`, `z_hat` its mu^j,
-Sigma^j, z^_{t+j}, j = 1..K; "eps" the draw of (1), the margin of (8) or Adam's guard. Shapes:
-
+Names: x, u are the paper's s, a; `mu_hat`, `Sigma_hat`, `z_hat` its mu^j, Sigma^j, z^_{t+j}.
     N  batch size                 K  prediction horizon (K = 1 is E2C)
     D  pixels per image (x_dim)   Z  latent size (z_dim)       U  action size (u_dim)
     M  images in one network call (N * (K + 1) for the encoder)
     C  channels, H x W  a feature map, k  kernel size; maps are stored (C, H, W, M)
 
-The equations the backward passes undo, numbered here and in the tutorial notebook (the
-paper numbers none); (5) is the Bernoulli term, NLL below (many codes' BCE):
+The equations the backward passes undo, numbered here and in the tutorial (the paper numbers
+none); (5) is the Bernoulli term (many codes' BCE); "eps" is (1)'s draw or (8)'s margin:
 
     (1)  z_t = mu + exp(logvar / 2) * eps                      reparameterisation
     (2)  mu^j = A mu^{j-1} + B a_{t+j-1} + o,    mu^0 = mu      mean rollout
@@ -75,8 +76,8 @@ CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 
 @dataclass(frozen=True)
 class Config:
-    """Everything that defines a model (the last six fields: section 5's options, each default
-    the paper's); its floats are Python floats, so float32 stays float32."""
+    """Everything that defines a model; its floats are Python floats, so float32 stays float32.
+    A field whose comment names a table of section 5 chooses its entry (lab/variants.py adds)."""
     K: int = 5                              # prediction horizon; K = 1 (no stability) is E2C
     transition: str = "locally_linear"      # TRANSITIONS: "locally_linear" (E2C), "global"
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
@@ -91,7 +92,7 @@ class Config:
     transition_init: str = "identity"       # start at z' = z + B_init a; "small": near 0, E2C's
     B_init: float = 0.15                    # latent move per unit action at the start
     sigma_w: float = 0.1                    # Sigma_W = sigma_w^2 I, the transition noise
-    lambda_consistency: float | None = None  # lambda_1; None: 8, 40 at K = 1 (replace keeps it)
+    lambda_consistency: float | None = None  # lambda_1; None: 8, 40 at K = 1, resolved once
     lambda_stability: float = 1.0           # lambda_2
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"                  # "float32" or "float64"
@@ -279,7 +280,7 @@ def param_specs(cfg):
     Z, U, D, k = cfg.z_dim, cfg.u_dim, cfg.x_dim, CONV_KERNEL
     encoder, norm = ENCODERS[cfg.encoder], NORMALISERS[cfg.norm]
     dense = {"enc": ((D if encoder is None else encoder.width(cfg),) + cfg.encoder_hidden
-                     + (2 * Z,), False)}            # each stack's widths; a ReLU at its end?
+                     + (2 * Z,), False)}          # widths, input first; relu_last
     if cfg.decoder == "mlp":
         dense["dec"] = ((Z,) + cfg.decoder_hidden + (D,), False)
     else:
@@ -329,8 +330,8 @@ def _init_means(cfg):
     return {"trans.B.b": B.ravel(), **A_FORMS[cfg.A_form].start(Z), **means}
 
 def init_params(cfg, rng):
-    """A fresh parameter dict, name -> array of cfg.dtype, drawn from rng by INITIALISERS (the
-    paper's: N(0, std^2)), then moved to `_init_means`."""
+    """A fresh parameter dict, name -> array of cfg.dtype, drawn from rng by INITIALISERS
+    (the reference's: N(0, std^2); the paper names none), then moved to `_init_means`."""
     _check_types(cfg=cfg, rng=rng)
     draw, params = INITIALISERS[cfg.weight_init], {}
     for name, (shape, std) in param_specs(cfg).items():
@@ -706,7 +707,7 @@ def check_gradients(f, params, grads, h=1e-5, keys=None):
     """Centred differences in float64 against the analytic grads. f: params -> the loss (or
     (total, terms)); params: float64, perturbed in place and restored; keys: default all but
     buffers. -> {key: max |g - n| / max(max |g|, max |n|)}, scaled by the tensor's largest
-    gradient, or 0 where all lie within the round-off 16 eps |f| / h (a bias before a BatchNorm)."""
+    gradient, or 0 where all lie within the round-off 16 eps |f| / h (a gradient that vanishes)."""
     h, keys = _as_float("h", h), [k for k in params if not is_buffer(k)] if keys is None else keys
     if isinstance(keys, str) or not set(keys) <= set(params) & set(grads):
         raise ValueError(f"keys: expected a list of names in params and grads, got {keys!r}")

@@ -35,3 +35,32 @@ def pytest_collection_modifyitems(items):
     if any(item.name == "test_tutorial_executes_in_quick_mode_without_error" for item in items):
         import notebook_run
         notebook_run.start()
+
+
+# With MSE2C_RECORD_TESTS=1, the suite writes its own record, results/tests/run.json: the
+# command, the tests run and passed, the wall time, the cores and the machine's speed
+# measured as the suite starts (the README quotes the suite's time from it).
+_record = {}
+
+
+def pytest_sessionstart(session):
+    if os.environ.get("MSE2C_RECORD_TESTS") == "1":
+        import time
+        from lab.runs import _machine
+        _record.update(started=time.perf_counter(), machine=_machine())
+
+
+def pytest_runtest_logreport(report):
+    if _record and (report.when == "call" or report.outcome != "passed"):
+        _record[report.outcome] = _record.get(report.outcome, 0) + 1
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _record:
+        import time
+        from pathlib import Path
+        from lab.runs import _write_json
+        _write_json(Path(__file__).resolve().parent.parent / "results" / "tests" / "run.json", {
+            "command": "python -m pytest", **{k: _record.get(k, 0) for k in ("passed", "failed",
+                                                                         "skipped")},
+            **_record["machine"], "wall_seconds": round(time.perf_counter() - _record["started"], 1)})

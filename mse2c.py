@@ -69,8 +69,7 @@ LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stabil
 # lambda_1 by default: 8 per rollout step for K > 1; 40 (ms-E2C(5)'s K lambda_1) at K = 1,
 # where one consistency term must hold the map's pieces against the prior KL's pull. Global
 # E2C's row of Table 1 uses 100: at 40 its map tears for some seeds (docs/training.md).
-LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
-LAMBDA_CONSISTENCY_GLOBAL = 100.0
+LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1, LAMBDA_CONSISTENCY_GLOBAL = 8.0, 40.0, 100.0
 # Every transposed convolution doubles the side: kernel 4, stride 2, padding 1.
 CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 
@@ -159,10 +158,9 @@ def _im2col(x, k, stride, padding, H_out, W_out):
 def _col2im(cols, stride, padding, H, W, start):
     """The adjoint of `_im2col`: each window of cols (k, k, C, h, w, M) added back where it came
     from, offset (i, j) of window (r, c) on padded pixel (r s + i, c s + j), onto start (a bias
-    (C,) or 0), the padding dropped -> (C, H, W, M)."""
+    (C,) or 0), the padding dropped -> (C, H, W, M). lab/fast.py adds alike, faster."""
     k, _, C, h, w, M = cols.shape
-    out = np.zeros((C, max(H + 2 * padding, (h - 1) * stride + k),
-                    max(W + 2 * padding, (w - 1) * stride + k), M), dtype=cols.dtype)
+    out = np.zeros((C, H + 2 * padding, W + 2 * padding, M), dtype=cols.dtype)  # padded
     out[:, padding:padding + H, padding:padding + W] = np.reshape(start, (-1, 1, 1, 1))
     for i in range(k):
         for j in range(k):
@@ -196,14 +194,21 @@ def conv_transpose2d_backward(dy, cache):
 # === 3. Losses: each returns its per-sample value and its gradients together ===========
 
 def bernoulli_nll(logits, x):
-    """(5) summed over the last axis: logits, x (..., D) -> nll (...), dlogits (..., D): nll =
-    sum(softplus(l) - x l), dlogits = sigmoid(l) - x, softplus(l) = max(l, 0) + log1p(exp(-|l|)),
-    sigmoid(l) = (1 + tanh(l / 2)) / 2: finite for any finite l, where exp(l) overflows."""
+    """(5) summed over the last axis: logits, x (..., D) -> nll (...), dlogits (..., D). Plainly
+    nll = sum(np.logaddexp(0, l) - x l), dlogits = sigmoid(l) - x (tests hold the two equal);
+    written with softplus(l) = (l + |l|) / 2 + log1p(exp(-|l|)), sigmoid(l) = (1 + tanh(l / 2))
+    / 2, finite for any finite l, and temporaries updated in place: the step's largest cost."""
     abs_logits = np.abs(logits)
     nll = 0.5 * (np.sum(logits, axis=-1) + np.sum(abs_logits, axis=-1)) \
         - np.einsum("...d,...d->...", x, logits)
-    nll += np.sum(np.log1p(np.exp(-abs_logits)), axis=-1)
-    return nll, 0.5 * np.tanh(0.5 * logits) + 0.5 - x
+    tail = np.log1p(np.exp(np.negative(abs_logits, out=abs_logits), out=abs_logits), out=abs_logits)
+    nll += np.sum(tail, axis=-1)                        # log1p(exp(-|l|))
+    dlogits = np.multiply(logits, 0.5)                  # sigmoid(l) - x
+    np.tanh(dlogits, out=dlogits)
+    dlogits *= 0.5
+    dlogits += 0.5
+    dlogits -= x
+    return nll, dlogits
 
 def kl_gaussian_diag(m1, logvar1, m0, logvar0):
     """(6) KL(N(m1, diag exp(logvar1)) || N(m0, diag exp(logvar0))) per sample, all (N, Z) -> kl
@@ -255,8 +260,7 @@ def stability_loss(X, kind, eps):
     if kind not in ("gershgorin", "discrete"):
         raise ValueError(f"kind: expected 'gershgorin' or 'discrete', got {kind!r}")
     eps = _as_float("eps", eps)
-    n = X.shape[-1]
-    diag = np.diagonal(X, axis1=-2, axis2=-1)
+    n, diag = X.shape[-1], np.diagonal(X, axis1=-2, axis2=-1)
     off_diag = np.sum(np.abs(X) * (1 - np.eye(n, dtype=X.dtype)), axis=-1)  # sum_{j!=i} |X_ij|
     rows = diag + off_diag + eps if kind == "gershgorin" else np.abs(diag) + off_diag - 1.0 + eps
     active = rows > 0                                             # (N, n)
@@ -272,8 +276,7 @@ def stability_loss(X, kind, eps):
 # Parameters live in one flat dict, name -> array, prefixed by network: "enc", "dec", "trans".
 # Dense layer i is "<net>.<i>.W" (I, O) and "<net>.<i>.b" (O,); transposed convolutions
 # "dec.deconv<i>.W" and ".b"; the transition's heads "trans.A.W", "trans.A.b", likewise B and
-# o; the global transition's free matrices are plain "trans.A" (Z, Z), "trans.B" (Z, U),
-# "trans.o" (Z,).
+# o; the global transition's free matrices "trans.A" (Z, Z), "trans.B" (Z, U), "trans.o" (Z,).
 
 def param_specs(cfg):
     """name -> (shape, init std) of every parameter: He's std before a ReLU, else 1/sqrt(fan_in)."""
@@ -863,8 +866,8 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
                                                       eval_data, checkpoint, checkpoint_every)
     state = new_state(cfg, rng) if state is None else state
     _check_params(state.params, cfg, finite=True)
-    params, adam, weight = state.params, state.adam, default_weights(cfg)
-    norm = NORMALISERS[cfg.norm]
+    params, adam, norm = state.params, state.adam, NORMALISERS[cfg.norm]
+    weight = default_weights(cfg)
     first_step, started, earlier = state.step, time.perf_counter(), (info or {}).get("seconds", 0.0)
     last_line, recent, evaluating = started, [], 0.0
     if verbose and state.step < steps <= settings.freeze_transition:
@@ -1081,9 +1084,8 @@ def evaluate(params, cfg, data, horizon=10):
     J = min(horizon, T)
     for hold, name in ((True, "jstep_held"), (False, "jstep_reevaluated")):
         means = predict_means(params, cfg, mu[:, 0], u[:, :J], hold=hold)
-        nll = _nll(params, cfg, means.reshape(N * J, -1),
-                   x[:, 1:J + 1].reshape(-1, D)).reshape(N, J)
-        result[name] = _mean_std(nll, axis=0)
+        nll = _nll(params, cfg, means.reshape(N * J, -1), x[:, 1:J + 1].reshape(-1, D))
+        result[name] = _mean_std(nll.reshape(N, J), axis=0)
     return result
 
 def _quick_eval(params, cfg, data, n=300):
@@ -1118,8 +1120,8 @@ def _check_config_fields(cfg):
     if cfg.lambda_consistency is None:
         object.__setattr__(cfg, "lambda_consistency",
                            LAMBDA_CONSISTENCY_K1 if cfg.K == 1 else LAMBDA_CONSISTENCY)
-    for name in ("K", "z_dim", "u_dim", "x_dim", "decode_chunk")[:4 + (cfg.decode_chunk is
-                                                                       not None)]:
+    for name in ("K", "z_dim", "u_dim", "x_dim") + ("decode_chunk",) * (cfg.decode_chunk
+                                                                        is not None):
         object.__setattr__(cfg, name, _as_int(name, getattr(cfg, name)))
     for name in ("encoder_hidden", "decoder_hidden", "transition_hidden", "conv_channels",
                  "deconv_channels"):
@@ -1160,8 +1162,7 @@ def _as_int(name, value, zero_ok=False):
     return int(value)
 
 def _as_float(name, value, zero_ok=False):
-    """A positive (or, zero_ok, non-negative) finite number as a Python float: a NumPy float64
-    would promote float32 arrays."""
+    """A positive (or non-negative) finite number as a Python float (a float64 promotes float32)."""
     if isinstance(value, bool) or not (isinstance(value, (int, float, np.integer, np.floating))
                                        and math.isfinite(value)
                                        and (value >= 0 if zero_ok else value > 0)):
@@ -1212,10 +1213,9 @@ def _check_params(params, cfg, finite=False, name="params"):
     specs, kind = param_specs(cfg), type(params).__name__
     if not isinstance(params, dict) or set(params) != set(specs):
         hint = {"TrainState": " (give state.params)", "Checkpoint": " (give ckpt.state.params)",
-                "dict": lambda: f" {sorted(params)}: another Config's parameters?"}.get(kind, "")
-        hint = hint() if callable(hint) else hint
+                "dict": " {}: another Config's parameters?"}.get(kind, "")
         raise ValueError(f"{name}: expected the dict of init_params(cfg), keys {sorted(specs)}, "
-                         f"got {kind}{hint}")
+                         f"got {kind}{hint.format(sorted(params) if kind == 'dict' else '')}")
     for key, (shape, _) in specs.items():
         p = params[key]
         if not isinstance(p, np.ndarray) or p.shape != shape or p.dtype != np.dtype(cfg.dtype):

@@ -1,4 +1,5 @@
 """The laboratory: the command line, the experiments and their records, the figures. Importing
-any part of it plugs the experiments' options into mse2c (lab/variants.py)."""
+any part of it plugs the experiments' options into mse2c (lab/variants.py) and puts a faster,
+bit-identical col2im in place of mse2c's plain one (lab/fast.py)."""
 
-from lab import variants  # noqa: F401  (mse2c's section 5 gains the laboratory's options)
+from lab import fast, variants  # noqa: F401  (a faster col2im; section 5 gains the options)

@@ -1004,14 +1004,14 @@ def command_spread(args, argv):
                 f"this CPU ({machine()['cpu']}) cannot run it" if ran is None else
                 f"OpenBLAS runs its {ran} kernel when asked for it") + "; give kernels it runs")
     seeds, args.plan, args.train_args, args.train_options = list(args.seeds), None, [], {}
+    steps = args.steps or (LAB_STEPS if args.model == "lab" else MAIN_STEPS)
     with locked(out), _recorded(out, argv, lambda: args.plan, dict(
-            seeds=seeds, steps=args.steps, model=args.model, lengths={"E2C": 1.6} if
+            seeds=seeds, steps=steps, model=args.model, lengths={"E2C": 1.6} if
             args.model == "main" else {}, jobs=args.jobs,
             threads=args.threads, train_args=[], kernels=list(args.kernels), data_n=args.data_n)):
         load_planar(args.data_n, cache_dir=args.data_dir)    # made once, before the workers
         rows = LAB_ROWS if args.model == "lab" else MAIN_ROWS
-        _, _, records = _run(rows, seeds, args.steps or (LAB_STEPS if args.model == "lab" else
-                                                          MAIN_STEPS), out, args, args.jobs,
+        _, _, records = _run(rows, seeds, steps, out, args, args.jobs,
                              kernels=tuple(args.kernels), threads=args.threads)
         n = len(seeds)
         table = _spread_table({name: {k: [r["metrics"] for r in rs[i * n:(i + 1) * n]]

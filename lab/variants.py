@@ -23,7 +23,7 @@ from types import SimpleNamespace
 import numpy as np
 
 import mse2c
-from mse2c import (CONV_KERNEL, CONV_PADDING, CONV_STRIDE, _add_gradients, _col2im, _im2col,
+from mse2c import (CONV_KERNEL, CONV_PADDING, CONV_STRIDE, _add_gradients, _im2col,
                    _map_side, _outer, cholesky, mlp_backward, mlp_forward, relu_backward,
                    relu_forward)
 
@@ -316,7 +316,7 @@ def conv2d_backward(dy, cache, need_dx=True):
     dx = None
     if need_dx:
         dcols = W.transpose(2, 3, 1, 0).reshape(-1, C_out) @ dy_flat   # rows (k, k, C_in)
-        dx = _col2im(dcols.reshape(k, k, C_in, H_out, W_out, M), stride, padding,
+        dx = mse2c._col2im(dcols.reshape(k, k, C_in, H_out, W_out, M), stride, padding,
                      x_shape[1], x_shape[2], 0)                  # undoes _im2col
     return dx, dW, dy.sum(axis=(1, 2, 3))
 

@@ -43,7 +43,7 @@ def pytest_collection_modifyitems(items):
 _record = {}
 
 
-def pytest_sessionstart(session):
+def pytest_sessionstart():
     if os.environ.get("MSE2C_RECORD_TESTS") == "1":
         import time
         from lab.runs import _machine
@@ -55,7 +55,7 @@ def pytest_runtest_logreport(report):
         _record[report.outcome] = _record.get(report.outcome, 0) + 1
 
 
-def pytest_sessionfinish(session, exitstatus):
+def pytest_sessionfinish(exitstatus):
     if _record:
         import time
         from pathlib import Path

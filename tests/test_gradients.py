@@ -35,6 +35,7 @@ from hypothesis import strategies as st
 
 import mse2c
 from helpers import generic_problem, small_config
+import lab.fast
 from lab import variants
 
 PRIMITIVE_TOL = 1e-7            # entry by entry, the layers
@@ -194,9 +195,10 @@ def test_input_gradient_is_the_adjoint_of_the_forward_pass_on_every_small_geomet
 
 
 def test_col2im_equals_an_independent_loop_on_every_small_geometry():
-    """`_col2im`'s strided adds, one per kernel offset, equal a loop over every window and
-    offset that adds each entry onto its pixel of the unpadded map (those on the padding
-    dropped), to round-off."""
+    """mse2c's plain `_col2im` (strided adds, one per kernel offset) equals a loop over every
+    window and offset that adds each entry onto its pixel of the unpadded map (those on the
+    padding dropped), to round-off; lab.fast's phase form, which the command line runs, equals
+    the plain form bit for bit."""
     rng = np.random.default_rng(9)
     checked = 0
     for H, W, k, s, p in SMALL_GEOMETRIES:
@@ -208,8 +210,11 @@ def test_col2im_equals_an_independent_loop_on_every_small_geometry():
         for i, j, r, c in itertools.product(range(k), range(k), range(h), range(w)):
             if 0 <= r * s + i - p < H and 0 <= c * s + j - p < W:
                 plain[:, r * s + i - p, c * s + j - p] += cols[i, j, :, r, c]
-        fast = mse2c._col2im(cols.copy(), s, p, H, W, start)
-        np.testing.assert_allclose(fast, plain, rtol=0, atol=1e-12, err_msg=str((H, W, k, s, p)))
+        reference = lab.fast.plain_col2im(cols.copy(), s, p, H, W, start)
+        np.testing.assert_allclose(reference, plain, rtol=0, atol=1e-12,
+                                   err_msg=str((H, W, k, s, p)))
+        assert np.array_equal(lab.fast.col2im(cols.copy(), s, p, H, W, start), reference), \
+            (H, W, k, s, p)
         checked += 1
     assert checked > 1000
 

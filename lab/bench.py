@@ -54,8 +54,7 @@ SPEED_PROBE = "loss_and_grads of ms-E2C(5), mlp decoder, N = 128, float32, best 
 
 def speed_ms(repeats=5, seed=0):
     """The machine's speed, as a run record states it: milliseconds per loss_and_grads call
-    of ms-E2C(5) with the mlp decoder on N = 128 windows, float32, the best of `repeats`
-    calls after a warm-up (SPEED_PROBE)."""
+    as SPEED_PROBE says, the best of `repeats` calls after a warm-up."""
     cfg = Config(K=5, decoder="mlp", dtype="float32")
     params, x, u, noise = _problem(cfg, 128, np.random.default_rng(seed))
     return 1e3 * _best_seconds(lambda: loss_and_grads(params, cfg, x, u, noise), repeats)

@@ -76,7 +76,8 @@ def command_train(args, argv):
                    "training": asked.record(), "machine": machine()}
         _write_json(out / "figures.json", figures, compact=True)
         if args.analysis:
-            _analysis(out, ckpt, data, {"corner": args.control_tasks, "anywhere": args.anywhere_tasks})
+            _analysis(out, ckpt, data, {"corner": args.control_tasks,
+                                        "anywhere": args.anywhere_tasks})
         _write_json(out / "metrics.json", metrics)      # last: the record is whole
         (out / "command.txt").write_text(command_line(argv) + "\n")
     if not args.quiet:
@@ -87,7 +88,8 @@ def _metrics_line(metrics):
     s, n = metrics["state_loss"], metrics["next_state_loss"]
     line = (f"state loss {s['mean']:.2f} ± {s['std']:.2f}   next state loss "
             f"{n['mean']:.2f} ± {n['std']:.2f}   (public code's protocol: "
-            f"{metrics['state_loss_public']['mean']:.2f} / {metrics['next_state_loss_public']['mean']:.2f})")
+            f"{metrics['state_loss_public']['mean']:.2f} / "
+            f"{metrics['next_state_loss_public']['mean']:.2f})")
     if "unfolded" in metrics:
         line += f"   map: unfolded {metrics['unfolded']:.3f}, affine R² {metrics['affine_r2']:.3f}"
     return line + (f"   DIVERGED at {metrics['diverged']}" if metrics.get("diverged") else "")
@@ -95,11 +97,12 @@ def _metrics_line(metrics):
 def _checkpoint_data(ckpt, path, data_dir):
     """The data set a checkpoint was trained on; for one that does not name it (written by
     mse2c.save, not by train), the default one, said on stderr."""
-    if not {"data_n", "data_seed"} <= set(ckpt.info):
+    info = ckpt.info
+    if not {"data_n", "data_seed"} <= set(info):
         print(f"{path} does not name its data set: using the default one (--data-n "
               f"{planar.DATA_N}, data seed {planar.DATA_SEED})", file=sys.stderr, flush=True)
-    return load_planar(ckpt.info.get("data_n", planar.DATA_N), ckpt.info.get("data_seed", planar.DATA_SEED),
-                       data_dir, ckpt.info.get("data_side", planar.IMAGE_SIZE))
+    return load_planar(info.get("data_n", planar.DATA_N), info.get("data_seed", planar.DATA_SEED),
+                       data_dir, info.get("data_side", planar.IMAGE_SIZE))
 
 def command_evaluate(args):
     """Evaluate a checkpoint on the test split of the data it was trained on; with --check,
@@ -112,8 +115,8 @@ def command_evaluate(args):
         differ = [key for key, value in metrics.items() if key in stored and stored[key] != value]
         if differ:
             raise ValueError(f"{args.check} is not the record of {args.checkpoint}: its "
-                             + ", ".join(f"{k} {stored[k]!r:.40} (the checkpoint's {metrics[k]!r:.40})"
-                                         for k in differ))
+                             + ", ".join(f"{k} {stored[k]!r:.40} (the checkpoint's "
+                                         f"{metrics[k]!r:.40})" for k in differ))
         print(f"{args.check}: its {len(set(metrics) & set(stored))} metrics are the checkpoint's")
     return metrics
 
@@ -190,10 +193,11 @@ _seed_list.__name__ = "seeds (N, A-B or held-out)"
 # train's options are Config's and TrainSettings' fields: each option's type, default and
 # choices (section 5's tables with lab/variants.py's entries) are its field's, its help the
 # field's comment in mse2c.py.
-CHOICES = {"transition": mse2c.TRANSITIONS, "encoder": mse2c.ENCODERS, "decoder": mse2c.DECODERS,
-           "stability": mse2c.STABILITIES, "dtype": mse2c.DTYPES, "A_form": mse2c.A_FORMS,
-           "transition_init": mse2c.TRANSITION_INITS, "decoder_input": mse2c.DECODER_INPUTS,
-           "norm": mse2c.NORMALISERS, "weight_init": mse2c.INITIALISERS, "schedule": mse2c.SCHEDULES}
+CHOICES = {"transition": mse2c.TRANSITIONS, "encoder": mse2c.ENCODERS,
+           "decoder": mse2c.DECODERS, "stability": mse2c.STABILITIES, "dtype": mse2c.DTYPES,
+           "A_form": mse2c.A_FORMS, "transition_init": mse2c.TRANSITION_INITS,
+           "decoder_input": mse2c.DECODER_INPUTS, "norm": mse2c.NORMALISERS,
+           "weight_init": mse2c.INITIALISERS, "schedule": mse2c.SCHEDULES}
 
 def _add_fields(group, cls):
     """An option --<field> for every field of the dataclass cls: its type, its default (cls()'s),
@@ -213,10 +217,19 @@ def _add_fields(group, cls):
                            .replace("%", "%%"))
 
 def _add_data_options(p, size=False):
-    p.add_argument("--data-dir", default="data", help="folder of the Planar data cache (default: data)")
+    p.add_argument("--data-dir", default="data",
+                   help="folder of the Planar data cache (default: data)")
     if size:
-        p.add_argument("--data-n", type=POSITIVE, default=planar.DATA_N,
-                       help=f"trajectories in the data set, 75%% for training (default {planar.DATA_N})")
+        p.add_argument("--data-n", type=POSITIVE, default=planar.DATA_N, help="trajectories in "
+                       f"the data set, 75%% for training (default {planar.DATA_N})")
+
+def _add_tasks(p, corner_option, corner, anywhere):
+    """corner_option and --anywhere-tasks, the control tasks of each protocol (default
+    control.TASKS); corner, anywhere: their help, before the default it names."""
+    p.add_argument(corner_option, type=POSITIVE, default=TASKS["corner"],
+                   help=f"{corner} (default {TASKS['corner']})")
+    p.add_argument("--anywhere-tasks", type=POSITIVE, default=TASKS["anywhere"],
+                   help=f"{anywhere} (default {TASKS['anywhere']})")
 
 def _row_options(parts=tuple(TABLE1_PARTS)):
     """The train options the rows of these parts of Table 1 set, each for its models."""
@@ -245,11 +258,13 @@ def _build_parser():
     _add_fields(t.add_argument_group("model (mse2c.Config)"), Config)
     o = t.add_argument_group("training (mse2c.TrainSettings)")
     o.add_argument("--steps", type=POSITIVE, default=20000, help="Adam steps (default 20000)")
-    o.add_argument("--seed", type=INTEGER, default=0, help="seed of the run's generator (default 0)")
+    o.add_argument("--seed", type=INTEGER, default=0,
+                   help="seed of the run's generator (default 0)")
     _add_fields(o, TrainSettings)
     o.add_argument("--reference", action="store_true",
                    help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
-    t.add_argument("--data-seed", type=INTEGER, default=planar.DATA_SEED, help="seed of the data set")
+    t.add_argument("--data-seed", type=INTEGER, default=planar.DATA_SEED,
+                   help="seed of the data set")
     t.add_argument("--side", type=int, choices=planar.SIDES, default=planar.IMAGE_SIZE,
                    help="the images' side: 40, or 20 (the lab-sized world, --x-dim 400)")
     _add_data_options(t, size=True)
@@ -261,10 +276,8 @@ def _build_parser():
     t.add_argument("--analysis", action="store_true",
                    help="also write OUT/analysis.json: control on both protocols, the "
                    "diagnosis, the curvature (what table1 reports of every model)")
-    t.add_argument("--control-tasks", type=POSITIVE, default=TASKS["corner"],
-                   help=f"with --analysis: corner tasks (default {TASKS['corner']})")
-    t.add_argument("--anywhere-tasks", type=POSITIVE, default=TASKS["anywhere"],
-                   help=f"with --analysis: tasks anywhere (default {TASKS['anywhere']})")
+    _add_tasks(t, "--control-tasks", "with --analysis: corner tasks",
+               "with --analysis: tasks anywhere")
 
     e = sub.add_parser("evaluate", help="evaluate a checkpoint on its test split",
                        description="State loss, next state loss, j-step losses and the latent "
@@ -281,10 +294,7 @@ def _build_parser():
                        "data's moves, and the same without whole moves and memory; beside the "
                        "oracle, the diagnosis of the one-step predictions and the curvature.")
     c.add_argument("checkpoint", help="a checkpoint.npz written by train")
-    c.add_argument("--tasks", type=POSITIVE, default=TASKS["corner"],
-                   help=f"corner tasks (default {TASKS['corner']})")
-    c.add_argument("--anywhere-tasks", type=POSITIVE, default=TASKS["anywhere"],
-                   help=f"tasks anywhere (default {TASKS['anywhere']})")
+    _add_tasks(c, "--tasks", "corner tasks", "tasks anywhere")
     c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
     c.add_argument("--figure", help="also draw, into this PNG, the tasks anywhere that the plain "
                    "roadmap planner fails, before and after")
@@ -313,10 +323,8 @@ def _build_parser():
                    "decoded (all seeds) and the recipe (one seed each), at five times --steps; "
                    "marginal, ms-E2C(3, 5, 7) decoding draws of Q^j, one seed")
     r.add_argument("--models", default=None, help="folder of the models' folders (default: OUT)")
-    r.add_argument("--control-tasks", type=POSITIVE, default=TASKS["corner"],
-                   help=f"corner control tasks per model (default {TASKS['corner']})")
-    r.add_argument("--anywhere-tasks", type=POSITIVE, default=TASKS["anywhere"],
-                   help=f"control tasks anywhere per model (default {TASKS['anywhere']})")
+    _add_tasks(r, "--control-tasks", "corner control tasks per model",
+               "control tasks anywhere per model")
     _add_data_options(r, size=True)
 
     q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",

@@ -1,13 +1,9 @@
 """lab.runs: the multi-model runs, Table 1, the main job and its spread, and their records.
 
-A run trains each model of its rows (`Row`) as a process of `python mse2c.py train`, `jobs`
-at a time with `threads` BLAS threads each, in a folder of its own with its log, command and
-record. A record says what it is: metrics.json holds the model's fingerprint, the Training it
-stands for (Config, TrainSettings, steps, seed, data set) and the machine it was made on; a
-run compares that with the Training it asks for (`_plan`): a checkpoint of that training goes
-on, one of another training is trained again, a whole record of it is kept (where a run says
-records suffice). Every run writes run.json: its command, machine and wall time, and for each
-model whether this run trained it or reused it, its machine and its training time.
+A run trains each model of its rows (`Row`) as a process of `python mse2c.py train`, in a
+folder of its own with its log, command and record; the record names the model, the Training
+it stands for and its machine, and `_plan` holds it to the Training the run asks for. Every
+run writes run.json: its command, machine and wall time, and what it did with each model.
 """
 
 from __future__ import annotations
@@ -59,21 +55,17 @@ TABLE1 = (Row("Non-linear E2C", dict(K=1, transition="nonlinear", stability="non
           Row("ms-E2C(3)", dict(K=3)),          # stability "discrete", the Config default
           Row("ms-E2C(5)", dict(K=5)),
           Row("ms-E2C(7)", dict(K=7)))
-PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)), "Global E2C": ((7.6, 5.7), (10.6, 5.2)),
-                "E2C": ((7.6, 2.3), (10.1, 2.7)), "ms-E2C(3)": ((7.3, 1.7), (8.7, 1.9)),
-                "ms-E2C(5)": ((7.6, 2.1), (7.5, 1.6)), "ms-E2C(7)": ((7.7, 2.0), (6.3, 0.9))}
+PAPER_TABLE1 = {"Non-linear E2C": ((9.2, 4.5), (11.7, 8.8)),
+                "Global E2C": ((7.6, 5.7), (10.6, 5.2)), "E2C": ((7.6, 2.3), (10.1, 2.7)),
+                "ms-E2C(3)": ((7.3, 1.7), (8.7, 1.9)), "ms-E2C(5)": ((7.6, 2.1), (7.5, 1.6)),
+                "ms-E2C(7)": ((7.7, 2.0), (6.3, 0.9))}
 _LINEAR = tuple(r for r in TABLE1 if r.name in ("E2C", "ms-E2C(3)", "ms-E2C(5)", "ms-E2C(7)"))
 _MEANS = tuple(Row(f"{r.name}, mean", dict(r.options, decoder_input="mean")) for r in _LINEAR)
 _RECIPE = tuple(Row(f"{r.name}, public recipe", {**r.options, **PUBLIC_RECIPE, **(
     {} if r.options["K"] == 1 else dict(stability="gershgorin", gersh_eps=1e-8))}, seeds=1)
     for r in _LINEAR if r.name != "ms-E2C(3)")
-# Why Table 1 looks as it does (docs/results.md), a part each, each row changing one thing
-# against the row its name extends: the stability terms at K = 7; the decoder sees the
-# rollout's means, as in the public code; the consistency weight's total held at E2C's 40
-# (lambda_1 = 40 / K; at K = 5 that is the default 8); the paper's decoder; and by name,
-# Table 1's untested causes: the public code's recipe whole, the author's length (five times
-# Table 1's) with the samples decoded, the means decoded and the recipe, and the other reading
-# of (4), the K predictions drawn from Q^j itself.
+# Why Table 1 looks as it does (docs/results.md), a part each (PART_TITLES says what each
+# tries), each row changing one thing against the row its name extends.
 TABLE1_PARTS = {
     "table1": TABLE1,
     "ablation": tuple(Row(f"ms-E2C(7), {kind}", dict(K=7, stability=kind))
@@ -94,33 +86,31 @@ DEFAULT_PARTS = ("table1", "ablation", "mean", "consistency", "deconv")  # the r
 PART_TITLES = {
     "ablation": "Stability ablation at K = 7 (ms-E2C(7) is the discrete criterion)",
     "mean": "The decoder sees the rollout's means (`--decoder-input mean`, the public code's)",
-    "consistency": "The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K), the means decoded",
+    "consistency": ("The consistency weight's total held at E2C's 40 (lambda_1 = 40 / K), the "
+                    "means decoded"),
     "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
     "length": ("Five times table1's --steps (45000 steps of 128 by default): the samples "
                "decoded, the means decoded, the public code's recipe whole"),
     "recipe": "The public code's recipe whole, at table1's --steps (`PUBLIC_RECIPE`)",
-    "marginal": "The other reading of (4): the predictions drawn from Q^j (`--decoder-input marginal`)",
+    "marginal": ("The other reading of (4): the predictions drawn from Q^j "
+                 "(`--decoder-input marginal`)"),
 }
 
-# The main job's rows (docs/training.md, "The main job's settings"). Both start their
-# transition at z' = z + 0.3 a, a move twice Config.B_init's: with the default E2C folds or
-# bends its map on some seeds and kernels. E2C's step sees no more images than ms-E2C(5)'s
-# (128 windows of 2 frames against 64 of 6), and E2C, the cheaper step, trains 1.6 times the
-# steps: 3.07 million images against ms-E2C(5)'s 2.88, in about ms-E2C(5)'s time. ms-E2C(5)
-# weighs its consistency 4 times through the freeze, back to lambda_1 500 steps later: without
-# it two seeds of ten fold their maps.
+# The main job's rows, each setting's why in docs/training.md, "The main job's settings":
+# both start the transition at z' = z + 0.3 a (twice Config.B_init), E2C's cheaper step sees
+# as many images and trains 1.6 times the steps, ms-E2C(5) weighs its consistency 4 times
+# through the freeze.
 MAIN_STEPS, MAIN_BATCH = 7500, 64
-MAIN_ROWS = (Row("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH, B_init=0.3), length=1.6),
+MAIN_ROWS = (Row("E2C", dict(K=1, stability="none", batch=2 * MAIN_BATCH, B_init=0.3),
+                 length=1.6),
              Row("ms-E2C(5)", dict(K=5, batch=MAIN_BATCH, consistency_boost=4.0, B_init=0.3)))
 # The lab-sized model (docs/teaching.md, "A lab hour"): the same world at 20 x 20, narrower
 # networks, a shorter freeze; E2C and ms-E2C(3) draw a right map in well under a minute.
 LAB_STEPS = 4000
-LAB_ROWS = (Row("E2C", dict(K=1, stability="none", batch=128, side=20, x_dim=400,
-                            encoder_hidden=(100, 100), decoder_hidden=(100, 100),
-                            transition_hidden=(50, 50), B_init=0.3, freeze_transition=1000)),
-            Row("ms-E2C(3)", dict(K=3, batch=64, side=20, x_dim=400, encoder_hidden=(100, 100),
-                                  decoder_hidden=(100, 100), transition_hidden=(50, 50),
-                                  B_init=0.3, freeze_transition=1000)))
+_LAB = dict(side=20, x_dim=400, encoder_hidden=(100, 100), decoder_hidden=(100, 100),
+            transition_hidden=(50, 50), B_init=0.3, freeze_transition=1000)
+LAB_ROWS = (Row("E2C", dict(K=1, stability="none", batch=128, **_LAB)),
+            Row("ms-E2C(3)", dict(K=3, batch=64, **_LAB)))
 SPREAD_KERNELS = ("Haswell", "Sandybridge")   # OpenBLAS's AVX2 and AVX kernels
 REFERENCE_MS = 65.0   # a slow 2-core machine's ms per loss_and_grads of ms-E2C(5), N = 128
 HELD_OUT_SEEDS = range(100, 120)              # no setting was or will be chosen on them
@@ -141,16 +131,17 @@ def _row_steps(row, steps):
     """The steps of a row: `steps`, times its length."""
     return round(steps * row.length)
 
-def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data", side=planar.IMAGE_SIZE):
-    """The Planar data set every command uses: n trajectories of planar.DATA_T steps, 75 % train."""
+def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data",
+                side=planar.IMAGE_SIZE):
+    """The Planar data set every command uses: n trajectories of planar.DATA_T steps, 75 %
+    train."""
     return planar.load_dataset(n, planar.DATA_T, seed, cache_dir=cache_dir, side=side)
-
 
 def lab_model(K=1):
     """The lab-sized model of LAB_ROWS (E2C at K = 1, ms-E2C(K) else) -> (Config,
     TrainSettings, steps); its data: `load_planar(side=20)`."""
-    options = {**LAB_ROWS[0 if K == 1 else 1].options, "K": K}
-    training = training_of({**options, "steps": LAB_STEPS})
+    row = LAB_ROWS[0 if K == 1 else 1]
+    training = training_of({**row.options, "K": K, "steps": LAB_STEPS})
     return training.cfg, training.settings, training.steps
 
 def _slug(name):
@@ -192,8 +183,9 @@ def locked(folder):
             else:
                 msvcrt.locking(f.fileno(), msvcrt.LK_NBLCK, 1)
         except OSError:
-            raise RuntimeError(f"{folder} is in use by another run (it holds {folder / '.lock'}); "
-                               "wait for that run to end, or give this one another folder") from None
+            raise RuntimeError(f"{folder} is in use by another run (it holds "
+                               f"{folder / '.lock'}); wait for that run to end, or give this "
+                               "one another folder") from None
         yield
 
 
@@ -224,11 +216,12 @@ class Training:
         """The Training a metrics.json's "training" names (a field added since takes its
         default); None if it names none."""
         try:
-            if stored["data"]["T"] != planar.DATA_T:
+            data = stored["data"]
+            if data["T"] != planar.DATA_T:
                 return None
             return Training(Config(**stored["config"]), TrainSettings(**stored["settings"]),
-                            stored["steps"], stored["seed"], stored["data"]["n"],
-                            stored["data"]["seed"], stored["data"].get("side", planar.IMAGE_SIZE))
+                            stored["steps"], stored["seed"], data["n"], data["seed"],
+                            data.get("side", planar.IMAGE_SIZE))
         except (KeyError, TypeError, ValueError):
             return None
 
@@ -239,10 +232,12 @@ def training_of(options):
     def given(cls):
         return {f.name: options[f.name] for f in dataclasses.fields(cls) if f.name in options}
 
-    settings = reference_settings() if options.get("reference") else TrainSettings(**given(TrainSettings))
+    settings = (reference_settings() if options.get("reference")
+                else TrainSettings(**given(TrainSettings)))
     return Training(Config(**given(Config)), settings, options.get("steps", 20000),
                     options.get("seed", 0), options.get("data_n", planar.DATA_N),
-                    options.get("data_seed", planar.DATA_SEED), options.get("side", planar.IMAGE_SIZE))
+                    options.get("data_seed", planar.DATA_SEED),
+                    options.get("side", planar.IMAGE_SIZE))
 
 def checkpoint_training(ckpt):
     """The Training a checkpoint of `train` holds, or None if it does not say (a checkpoint
@@ -265,36 +260,34 @@ def differences(held, asked):
     """Where two Training records differ, in one line: "steps 3, not 6; settings.lr 0.001,
     not 0.0003"; "" if they do not."""
     def leaves(value, prefix=""):
-        if isinstance(value, dict):
-            return {k: v for key, item in value.items() for k, v in leaves(item, f"{prefix}{key}.").items()}
-        return {prefix[:-1]: value}
+        if not isinstance(value, dict):
+            return {prefix[:-1]: value}
+        return {k: v for key, item in value.items()
+                for k, v in leaves(item, f"{prefix}{key}.").items()}
 
     held, asked = leaves(held), leaves(asked)
     return "; ".join(f"{key} {held.get(key)}, not {asked.get(key)}"
-                     for key in dict.fromkeys(list(held) + list(asked)) if held.get(key) != asked.get(key))
-
-def _option_words(options):
-    """train's options of a dict of their argparse names: {"K": 1} -> ["--K", "1"], a tuple a word each; a flag
-    {"reference": True} -> ["--reference"]."""
-    return [word for key, value in options.items()
-            for word in ("--" + key.replace("_", "-"),) + (
-                () if value is True else tuple(map(str, value)) if isinstance(value, (tuple, list))
-                else (str(value),))]
+                     for key in {**held, **asked} if held.get(key) != asked.get(key))
 
 def _train_argv(options, seed, steps, out, passed_on=()):
-    """The `python mse2c.py train` arguments of one model."""
-    return (["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
-            + _option_words(options) + list(passed_on))
+    """The `python mse2c.py train` arguments of one model; options by their argparse names,
+    {"K": 1} -> --K 1, a tuple a word each, a flag {"reference": True} -> --reference."""
+    argv = ["train", "--seed", str(seed), "--steps", str(steps), "--out", str(out), "--resume"]
+    for key, value in options.items():
+        argv.append("--" + key.replace("_", "-"))
+        argv += ([] if value is True else list(map(str, value))
+                 if isinstance(value, (tuple, list)) else [str(value)])
+    return argv + list(passed_on)
 
 def _train_command(argv):
     """The process that runs `python mse2c.py` with argv: this Python, this mse2c."""
     return [sys.executable, str(Path(mse2c.__file__).resolve())] + list(argv)
 
-def command_line(argv, env=None):
-    """The shell line that makes a result again: the BLAS kernel and threads it ran under
-    (env, else this process's own), then `python mse2c.py` and argv."""
+def command_line(argv):
+    """The shell line that makes a result again: the BLAS kernel and threads this process
+    runs under, then `python mse2c.py` and argv."""
     blas = machine()["blas"]
-    env = env or {"OPENBLAS_CORETYPE": blas["kernel"], "OPENBLAS_NUM_THREADS": str(blas["threads"])}
+    env = {"OPENBLAS_CORETYPE": blas["kernel"], "OPENBLAS_NUM_THREADS": blas["threads"]}
     return " ".join(f"{k}={shlex.quote(str(v))}" for k, v in env.items()) + " " + shlex.join(
         ["python", "mse2c.py"] + list(argv))
 
@@ -323,9 +316,9 @@ def run_parallel(runs, jobs, stream=None, every=30.0, threads=None):
                 log = open(Path(folder) / "train.log", "a")
                 process = subprocess.Popen(command, env=dict(env, **(own[0] if own else {})),
                                            stdout=log, stderr=subprocess.STDOUT)
-                running[process] = (name, folder, log, log.tell())   # where this run's log starts
+                running[process] = (name, log, log.tell())     # where this run's log starts
             for process in [p for p in running if p.poll() is not None]:
-                name, folder, log, start = running.pop(process)
+                name, log, start = running.pop(process)
                 log.close()
                 if process.returncode != 0:
                     lines = [line for line in _lines_since(log.name, start) if line.strip()]
@@ -337,13 +330,13 @@ def run_parallel(runs, jobs, stream=None, every=30.0, threads=None):
             now = time.perf_counter()
             if running and now - last >= every:
                 last = now
-                for name, _, log, start in running.values():
+                for name, log, start in running.values():
                     lines = _lines_since(log.name, start)
                     print(f"[{now - started:6.0f} s] {name}: {lines[-1] if lines else 'starting'}",
                           file=stream, flush=True)
             time.sleep(min(0.2, every))
     finally:
-        for process, (_, _, log, _) in running.items():
+        for process, (_, log, _) in running.items():
             process.kill()
             process.wait()
             log.close()
@@ -382,7 +375,7 @@ def _remove_record(folder):
         (Path(folder) / name).unlink(missing_ok=True)
 
 def _made_under(folder):
-    """(kernel, threads) of the machine a model folder's record names, or None if it names none."""
+    """(kernel, threads) of the BLAS a model folder's record names; None if it names none."""
     try:
         blas = json.loads((Path(folder) / "metrics.json").read_text())["machine"]["blas"]
         return blas["kernel"], blas.get("threads")
@@ -390,28 +383,26 @@ def _made_under(folder):
         return None
 
 def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, stream=None,
-          kernel=None, threads=1):
-    """Decide, for every (row, seed) in out/<slug>-seed<s>, what the run does, from what the
-    folder holds against the Training asked for (the row's options, args.train_options, the
+          kernel=None, threads=1, plan=None):
+    """Decide, for every (row, seed) in out/<slug>-seed<s>, what the run does with what the
+    folder holds, against the Training asked for (the row's options, args.train_options, the
     seed, the row's steps, args.data_n):
-    - its checkpoint, of that training: go on from it; a finished one with its whole record
-      (`_record`) is left as it is;
-    - a checkpoint of another training, or of one it does not name: removed with the record,
-      and trained from the start;
-    - no checkpoint, but the whole record of that training: kept when records_suffice (the
-      tables and figures need the records alone) and, given a kernel, made under it with
-      `threads` BLAS threads; trained again otherwise;
-    - nothing of that training: trained.
-    Every model not kept says why on `stream`. tasks: the control tasks of each model's
-    analysis (protocol -> count), None for none; kernel: OPENBLAS_CORETYPE for the workers.
-    -> Plan."""
+    - a checkpoint of that training goes on; a finished one with its whole record (`_record`)
+      is left as it is;
+    - a checkpoint of another training, or of one it does not name, is removed with the record;
+    - a whole record of that training alone is kept when records_suffice and, given a kernel,
+      it was made under it with `threads` BLAS threads;
+    - the rest is trained from the start, each model trained again saying why on `stream`.
+    tasks: the control tasks of each model's analysis (protocol -> count), None for none;
+    kernel: OPENBLAS_CORETYPE for the workers; plan: a Plan to add to (none: a new one).
+    -> the Plan."""
     stream = sys.stdout if stream is None else stream
-    passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir] + list(args.train_args)
+    passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir, *args.train_args]
     if tasks is not None:
         passed_on += ["--analysis", "--control-tasks", str(tasks["corner"]),
                       "--anywhere-tasks", str(tasks["anywhere"])]
     env = {} if kernel is None else {"OPENBLAS_CORETYPE": kernel}
-    plan = Plan([], {}, {}, {})
+    plan = Plan([], {}, {}, {}) if plan is None else plan
 
     def say(folder, why):
         plan.said.append(f"{folder}: {why}")
@@ -419,12 +410,13 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
 
     for row in rows:
         row_steps = _row_steps(row, steps)
-        plan.folders[row.name] = []
+        plan.folders.setdefault(row.name, [])
         for s in _row_seeds(row, seeds):
             folder = Path(out) / f"{_slug(row.name)}-seed{s}"
             plan.folders[row.name].append(folder)
-            asked = plan.training[folder] = training_of(
-                {**args.train_options, **row.options, "seed": s, "steps": row_steps, "data_n": args.data_n})
+            asked = plan.training[folder] = training_of({**args.train_options, **row.options,
+                                                         "seed": s, "steps": row_steps,
+                                                         "data_n": args.data_n})
             path, whole = folder / "checkpoint.npz", _record(folder, tasks, asked) is not None
             made, did = _made_under(folder), "trains"
             if whole and kernel is not None and made != (kernel, threads):
@@ -436,17 +428,17 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
             if path.exists():
                 ckpt = mse2c.load(path)
                 why, ran = held_against(ckpt, asked), ckpt.info.get("machine", {}).get("blas", {})
-                if why is None and kernel is not None and (ran.get("kernel"), ran.get("threads")) \
-                        not in ((kernel, threads), (None, None)):
-                    why = (f"was trained under the {ran['kernel']} kernel with {ran['threads']} "
-                           "BLAS threads")
-                if why is None and ckpt.state.step < ckpt.steps and ckpt.state.diverged is None:
-                    did = "resumes"
-                elif why is None:
-                    did = "reused" if whole else "re-evaluates"
+                ran = ran.get("kernel"), ran.get("threads")
+                other = ran not in ((kernel, threads), (None, None))    # (None, None): not named
+                if why is None and kernel is not None and other:
+                    why = f"was trained under the {ran[0]} kernel with {ran[1]} BLAS threads"
                 if why is not None:
                     say(folder, f"its checkpoint {why}: trained again from the start")
                     _remove_record(folder)
+                elif ckpt.state.step < ckpt.steps and ckpt.state.diverged is None:
+                    did = "resumes"
+                else:
+                    did = "reused" if whole else "re-evaluates"
             elif whole and records_suffice:
                 did = "reused"
             elif whole:
@@ -466,19 +458,17 @@ def _compare(rows, plan, jobs, tasks=None, stream=None, threads=None):
                  jobs, stream, threads=threads)
     records = {row.name: [_record(f, tasks, plan.training[f]) for f in plan.folders[row.name]]
                for row in rows}
-    incomplete = [str(f) for row in rows for f, r in zip(plan.folders[row.name], records[row.name])
-                  if r is None]
-    if incomplete:
-        raise RuntimeError(f"a model's record is incomplete after its training: {incomplete[0]}")
+    for row in rows:
+        for folder, record in zip(plan.folders[row.name], records[row.name]):
+            if record is None:
+                raise RuntimeError(f"a model's record is incomplete after its training: {folder}")
     return _aggregate(rows, plan.folders), records
 
 def _record(folder, tasks=None, training=None):
-    """A trained model's record in its folder, everything the tables and figures need:
-    metrics.json (`_model_metrics`, with the model's fingerprint and its Training),
-    figures.json (`_figures_record`) and, with tasks, analysis.json (`_analysis`) of those
-    task counts and the planners' settings; all of one model and, given a Training, of that
-    training. -> {"metrics", "figures", "analysis" (or None)}, or None if a part is missing
-    or of another model or training."""
+    """A trained model's record in its folder (docs/evaluation.md), what the tables and
+    figures need: metrics.json, figures.json and, with tasks, analysis.json of those task
+    counts, all of one model and, given a Training, of that training. -> {"metrics",
+    "figures", "analysis" (or None)}, or None if a part is missing or of another model."""
     try:
         record = {name.split(".")[0]: json.loads((Path(folder) / name).read_text())
                   for name in RECORD_FILES + (("analysis.json",) if tasks is not None else ())}
@@ -497,7 +487,7 @@ def _record(folder, tasks=None, training=None):
     return record
 
 @contextlib.contextmanager
-def _recorded(out, argv, plan_of, settings, stream=None):
+def _recorded(out, argv, plan_of, settings):
     """Around a multi-model run: the machine measured before any worker runs, and run.json
     written however the run ends (SIGTERM included): `_run_record`. plan_of: a callable that
     gives the run's Plan once it is made (None before)."""
@@ -512,15 +502,13 @@ def _recorded(out, argv, plan_of, settings, stream=None):
 
 def _run(rows, seeds, steps, out, args, jobs, tasks=None, records_suffice=True,
          kernels=(None,), threads=1, stream=None):
-    """Plan, train and read the models of every row for each seed (`_plan`, `_compare`), under
-    each BLAS kernel of `kernels` (None: this machine's, the folders out/<slug>-seed<s>; a name:
-    OPENBLAS_CORETYPE, the folders out/<kernel>/...). -> (Plan, table, records), the records
-    kernel by kernel for each name."""
-    plans = [_plan(rows, seeds, steps, out if k is None else Path(out) / k, args, tasks,
-                   records_suffice, stream, k, threads) for k in kernels]
-    plan = Plan([r for p in plans for r in p.runs], {f: t for p in plans for f, t in p.training.items()},
-                {row.name: [f for p in plans for f in p.folders[row.name]] for row in rows},
-                {f: d for p in plans for f, d in p.did.items()}, [s for p in plans for s in p.said])
+    """Plan, train and read the models of every row for each seed (`_plan`, `_compare`) under
+    each BLAS kernel of `kernels` (None: this machine's, in out; a name: OPENBLAS_CORETYPE, in
+    out/<kernel>). -> (Plan, table, records), the records kernel by kernel for each name."""
+    plan = Plan([], {}, {}, {})
+    for k in kernels:
+        _plan(rows, seeds, steps, out if k is None else Path(out) / k, args, tasks,
+              records_suffice, stream, k, threads, plan)
     args.plan = plan
     table, records = _compare(rows, plan, jobs, tasks, stream, threads)
     return plan, table, records
@@ -559,20 +547,18 @@ def _right(metrics):
 def _markdown_table(table, paper=True):
     """The table of `_aggregate` as Markdown, beside the paper's numbers; the spread across
     seeds, in brackets, where a method has more than one seed."""
-    head = ("| method | state loss | next state loss | public code's protocol: state loss | "
-            "next state loss | map unfolded | map affine R² | right maps |")
-    rule = "|---|---|---|---|---|---|---|---|"
-    if paper:
-        head += " paper: state loss | paper: next state loss |"
-        rule += "---|---|"
-    lines = [head, rule]
+    lines = ["| method | state loss | next state loss | public code's protocol: state loss | "
+             "next state loss | map unfolded | map affine R² | right maps |"
+             + (" paper: state loss | paper: next state loss |" if paper else ""),
+             "|---|---|---|---|---|---|---|---|" + ("---|---|" if paper else "")]
     for name, e in table.items():
-        seeds = (lambda std, digits: f" (± {std:.{digits}f})") if e["runs"] > 1 else (lambda *_: "")
+        def seeds(key, digits):                # the spread across seeds, if there are seeds
+            return f" (± {e[key]['seed_std']:.{digits}f})" if e["runs"] > 1 else ""
+
         cells = [name + (f" ({e['diverged']} of {e['runs']} diverged)" if e["diverged"] else "")]
-        for key in EVAL_NAMES:
-            cells.append(f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f}{seeds(e[key]['seed_std'], 2)}")
-        for key in ("unfolded", "affine_r2"):
-            cells.append(f"{e[key]['mean']:.3f}{seeds(e[key]['seed_std'], 3)}")
+        cells += [f"{e[key]['mean']:.2f} ± {e[key]['std']:.2f}{seeds(key, 2)}"
+                  for key in EVAL_NAMES]
+        cells += [f"{e[key]['mean']:.3f}{seeds(key, 3)}" for key in ("unfolded", "affine_r2")]
         cells.append(f"{e['right_maps']} of {e['runs']}")
         if paper:
             theirs = PAPER_TABLE1.get(name.split(",")[0])
@@ -645,15 +631,16 @@ def _fingerprint(params):
 def _analysis_key(model, tasks):
     """The key of a model's analysis.json: its fingerprint, the task counts and the
     planners' settings."""
-    return {"model": model, "tasks": dict(TASKS, **(tasks or {})), "planners": control.settings_key()}
+    return {"model": model, "tasks": dict(TASKS, **(tasks or {})),
+            "planners": control.settings_key()}
 
-def _cached_json(path, field, key):
-    """The JSON object at path if its `field` is key (what it was made of), else None."""
+def _cached_json(path, key):
+    """The JSON object at path if its "of" is key (what it was made of), else None."""
     try:
         cached = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
-    return cached if isinstance(cached, dict) and cached.get(field) == key else None
+    return cached if isinstance(cached, dict) and cached.get("of") == key else None
 
 def _analysis(folder, ckpt, data, tasks=None):
     """Control on both protocols with every planner, the diagnosis, the curvature and the
@@ -662,7 +649,7 @@ def _analysis(folder, ckpt, data, tasks=None):
     params, cfg = ckpt.state.params, ckpt.cfg
     tasks = dict(TASKS, **(tasks or {}))
     path, key = Path(folder) / "analysis.json", _analysis_key(_fingerprint(params), tasks)
-    result = _cached_json(path, "of", key) or {"of": key}
+    result = _cached_json(path, key) or {"of": key}
     if ANALYSIS_PARTS <= set(result):
         return result
     if not {"corner", "anywhere", "diagnosis"} <= set(result):
@@ -676,11 +663,12 @@ def _analysis(folder, ckpt, data, tasks=None):
 
 def _exact_analysis(out, data, tasks):
     """`control.analysis` and the curvature of `exact_planar_model` on the tasks, cached in
-    out/exact-model.json for those task counts, that training split and the planners' settings."""
+    out/exact-model.json for those task counts, that training split and the planners'
+    settings."""
     path = Path(out) / "exact-model.json"
     key = {"tasks": dict(TASKS, **tasks), "data": _fingerprint(vars(data.train)),
            "planners": control.settings_key()}
-    cached = _cached_json(path, "of", key)
+    cached = _cached_json(path, key)
     if cached:
         return cached["analysis"]
     params, cfg = exact_planar_model()
@@ -717,8 +705,8 @@ def _markdown_control(rows, analyses, exact, protocol):
     lines.append(f"| oracle (shortest path on the true grid) | - | - | {o['score']:.3f} | 100 % | "
                  f"{o['final_distance']:.2f} | {o['ends_in_goal']:.2f} | 0 | 0 | - | - |")
     if protocol == "corner":
-        lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 | - | - | - | - | - | - | - | - | - |",
-                  "| PC3, as it reports itself | 0.744 ± 0.008 | - | - | - | - | - | - | - | - | - |"]
+        lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 |" + " - |" * 9,
+                  "| PC3, as it reports itself | 0.744 ± 0.008 |" + " - |" * 9]
     return "\n".join(lines) + "\n"
 
 def _markdown_diagnosis(rows, analyses, exact):
@@ -754,7 +742,8 @@ def _control_sections(rows, analyses, exact, tasks):
         f"\nThe corner protocol: {tasks['corner']} tasks per model, start in [3, 7]^2, goal "
         "(37, 37), (37, 3) or (3, 37).\n\n", _markdown_control(rows, analyses, exact, "corner"),
         f"\nTasks anywhere: {tasks['anywhere']} tasks per model, start and goal anywhere, at "
-        "least 8 of the oracle's moves apart.\n\n", _markdown_control(rows, analyses, exact, "anywhere"),
+        "least 8 of the oracle's moves apart.\n\n",
+        _markdown_control(rows, analyses, exact, "anywhere"),
         "\nBoth: 40 steps; score = the share of steps within 2 pixels of the goal; the same tasks "
         "(seed 0) for every model; the planners and the columns: docs/control.md.\n",
         "\n## Why a model fails a controller, and curvature\n\n",
@@ -794,11 +783,9 @@ def _machine():
             "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}, **machine()}
 
 def _run_record(out, argv, started, plan, machine, **settings):
-    """Write out/run.json: the command, its settings (seeds, steps, jobs, threads, ...; data_n,
-    with the data set's T and seed), the machine of the run (`_machine`; each model's record
-    names its own), its wall time since `started`, and per model folder what this run did
-    ("trained", "resumed" or "reused"), the machine its record names (None: it names none)
-    and its training time (its metrics.json's seconds). -> the record."""
+    """Write out/run.json (docs/cli.md): the command, its settings (data_n with the data set's
+    T and seed), the run's machine (`_machine`), its wall time since `started`, and per model
+    folder what this run did, its record's machine and training time. -> the record."""
     data_n = settings.pop("data_n")
     models = {}
     for folder, did in plan.did.items():
@@ -821,8 +808,7 @@ def _protocol_note(record):
     how = (f"Each model's mean over the test samples, under each OpenBLAS kernel of "
            f"{record['kernels']} with {threads} a model" if "kernels" in record else
            "Mean ± std over test samples (± std across seeds, in brackets)")
-    longer = "".join(f", the {part} part's 5 times as many" for part in ("length",)
-                     if part in record.get("parts", ()))
+    longer = ", the length part's 5 times as many" if "length" in record.get("parts", ()) else ""
     longer += "".join(f", {name} {factor} times as many" for name, factor in
                       record.get("lengths", {}).items())
     models = record.get("models", {}).values()
@@ -832,8 +818,8 @@ def _protocol_note(record):
     hours = sum(m["seconds"] or 0 for m in models) / 3600
     made = (f"It trained {len(trained)} of its {len(trained) + len(reused)} models and read the "
             f"records of {len(reused)}" + (f" ({unknown} of which name no machine)" if unknown
-                                           else "") + f"; their training times sum to {hours:.1f} h "
-            "(run.json, per model)")
+                                           else "")
+            + f"; their training times sum to {hours:.1f} h (run.json, per model)")
     return (f"\n{how}; seeds {record['seeds']}, {record['steps']} steps each{longer}. Map "
             f"columns: see docs/evaluation.md, \"How the maps are judged\"; a map is right when "
             f"both are above 0.95. Made by `{record['command']}` in "
@@ -842,13 +828,16 @@ def _protocol_note(record):
             f"{record['numpy']}, {record['blas']['library']} {record['blas']['version']}, "
             f"{record['cpu']}. {made}.\n")
 
-def _report(out, name, title, sections, table, record, figures=True):
-    """Write out/<name>.md and .json, and print the tables."""
+def _report(out, name, title, sections, table, record=None, figures=True):
+    """Write out/<name>.md and .json, and print the tables; record: the run's run.json
+    (default: out's)."""
+    record = record or json.loads((out / "run.json").read_text())
     text = [f"# {title}\n"] + sections + [_protocol_note(record)]
     (out / f"{name}.md").write_text("\n".join(text))
     _write_json(out / f"{name}.json", table)
     print("\n".join(text))
-    print(f"wrote {out}/{name}.md, {name}.json, " + ("the figures and " if figures else "") + "run.json")
+    print(f"wrote {out}/{name}.md, {name}.json, " + ("the figures and " if figures else "")
+          + "run.json")
 
 
 # --- the commands ----------------------------------------------------------------------
@@ -874,8 +863,7 @@ def command_table1(args, argv):
         sections += ["\n## How long each part took\n", _markdown_times(args.parts, table),
                      "\n## Every model\n", _markdown_runs(table)]
         _write_figures(out, table, records, data)
-    _report(out, "table1", "Table 1, reproduced", sections, table,
-            json.loads((out / "run.json").read_text()))
+    _report(out, "table1", "Table 1, reproduced", sections, table)
 
 def command_main(args, argv):
     """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
@@ -897,7 +885,7 @@ def command_main(args, argv):
             "0.95), as it is for some seeds nobody tuned on: results/heldout/spread.md gives "
             "the rate of right maps.\n"] if wrong else []
     _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
-            [_markdown_table(table)] + note, table, json.loads((out / "run.json").read_text()))
+            [_markdown_table(table)] + note, table)
 
 def wilson(right, n, z=1.96):
     """Wilson's 95 % interval for a rate of `right` in n -> [low, high]."""

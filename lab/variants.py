@@ -30,6 +30,11 @@ from mse2c import (CONV_KERNEL, CONV_PADDING, CONV_STRIDE, _add_gradients, _im2c
 def _refuse(field, value, why):
     raise ValueError(f"{field}: {value!r} {why}")
 
+def _dense_only(field, value, cfg):
+    if cfg.encoder == "conv" or cfg.decoder == "deconv":
+        _refuse(field, value, f"applies to the dense networks, the public code's, got "
+                f"encoder={cfg.encoder!r}, decoder={cfg.decoder!r}")
+
 
 # --- BatchNorm (norm="batch"), the public code's ------------------------------------
 #
@@ -67,8 +72,9 @@ def batchnorm_backward(dy, cache):
 
 def _bn_forward(params, layer, h):
     notes = mse2c.training_notes()
-    running = None if notes is not None else (params[layer + ".bn_mean"], params[layer + ".bn_var"])
-    h, cache = batchnorm_forward(h, params[layer + ".bn_gamma"], params[layer + ".bn_beta"], running)
+    running = (params[layer + ".bn_mean"], params[layer + ".bn_var"]) if notes is None else None
+    h, cache = batchnorm_forward(h, params[layer + ".bn_gamma"], params[layer + ".bn_beta"],
+                                 running)
     if notes is not None:
         notes[layer] = cache[-1]                                     # the batch's m, v
     return h, cache
@@ -86,9 +92,7 @@ def update_running_statistics(params, notes):
             params[layer + name] += BN_MOMENTUM * value
 
 def _bn_check(cfg):
-    if cfg.encoder == "conv" or cfg.decoder == "deconv":
-        _refuse("norm", "batch", f"applies to the dense networks, the public code's, got "
-                f"encoder={cfg.encoder!r}, decoder={cfg.decoder!r}")
+    _dense_only("norm", "batch", cfg)
     if cfg.transition == "nonlinear" or cfg.decode_chunk is not None:
         _refuse("norm", "batch", "takes its statistics over one pass of each network, got "
                 f"transition={cfg.transition!r} (nonlinear: K passes), decode_chunk="
@@ -124,9 +128,7 @@ def _orthogonal_draw(name, shape, std, rng, params):
     return rng.standard_normal(shape) * std
 
 def _orthogonal_check(cfg):
-    if cfg.encoder == "conv" or cfg.decoder == "deconv":
-        _refuse("weight_init", "orthogonal", f"applies to the dense networks, the public "
-                f"code's, got encoder={cfg.encoder!r}, decoder={cfg.decoder!r}")
+    _dense_only("weight_init", "orthogonal", cfg)
     if cfg.transition_init == "identity":
         _refuse("weight_init", "orthogonal", "starts the transition where the public code "
                 "does, with no small heads: it takes transition_init='small', got 'identity'")
@@ -177,14 +179,21 @@ def cholesky_backward(L, dL):
     dS = np.swapaxes(L_inv, -1, -2) @ P @ L_inv
     return 0.5 * (dS + np.swapaxes(dS, -1, -2))
 
+
+MEAN = SimpleNamespace(
+    forward=lambda out, noise: out["mu_hat"],
+    backward=lambda dz_pred, dmu_hat, dSigma_hat, out, noise: (
+        dmu_hat + dz_pred, dSigma_hat, np.zeros_like(dz_pred)))
+
 def _marginal_forward(out, noise):
     out["L_hat"] = cholesky(out["Sigma_hat"], "prediction")
     out["z_hat"] = out["mu_hat"] + np.einsum("nkpq,nkq->nkp", out["L_hat"], noise["w"])
     return out["z_hat"]
 
 def _marginal_backward(dz_pred, dmu_hat, dSigma_hat, out, noise):
+    """As MEAN's, with the draw's path to Sigma^j through its Cholesky factor L_hat."""
     dSigma_hat = dSigma_hat + cholesky_backward(out["L_hat"], _outer(dz_pred, noise["w"]))
-    return dmu_hat + dz_pred, dSigma_hat, np.zeros_like(dz_pred)
+    return MEAN.backward(dz_pred, dmu_hat, dSigma_hat, out, noise)
 
 def _marginal_check(cfg):
     if cfg.transition == "nonlinear":
@@ -192,10 +201,6 @@ def _marginal_check(cfg):
                 "transition='nonlinear'")
 
 
-MEAN = SimpleNamespace(
-    forward=lambda out, noise: out["mu_hat"],
-    backward=lambda dz_pred, dmu_hat, dSigma_hat, out, noise: (
-        dmu_hat + dz_pred, dSigma_hat, np.zeros_like(dz_pred)))
 MARGINAL = SimpleNamespace(forward=_marginal_forward, backward=_marginal_backward,
                            check=_marginal_check)
 

@@ -365,3 +365,69 @@ def test_the_spreads_band_is_made_from_its_committed_records_and_the_readme_give
                                     (("state_loss", 2), ("next_state_loss", 2), ("affine_r2", 3))
                                     for i in (0, 1)), name
         assert printed[6:] == (str(entry["right_maps"]), str(entry["of"])), name
+
+
+HELD_OUT = ROOT / "results" / "heldout"
+
+
+def test_the_held_out_rates_are_made_from_their_records_and_the_readme_gives_them():
+    """results/heldout (`spread --seeds held-out --kernels Haswell --out results/heldout`): a
+    whole record of the main job's training for each model and held-out seed, made under
+    Haswell with one BLAS thread, so a clone trains nothing; spread.json's rate of right maps,
+    Wilson's interval, wrong seeds and bands are those of the records; the README's table and
+    docs/results.md give the same rates, intervals and wrong seeds."""
+    seeds = list(runs.HELD_OUT_SEEDS)
+    plan = committed_plan(runs.MAIN_ROWS, seeds, runs.MAIN_STEPS, "results/heldout/Haswell",
+                          tasks=None, kernel="Haswell", threads=1)
+    assert (plan.runs, plan.trains) == ([], False)
+    table = json.loads((HELD_OUT / "spread.json").read_text())
+    assert list(table) == ["E2C", "ms-E2C(5)"]
+    readme = (ROOT / "README.md").read_text()
+    results = (ROOT / "docs" / "results.md").read_text()
+    band = r"(\d+\.\d+) to (\d+\.\d+)"
+    printed = {row[0]: row[1:] for row in re.findall(
+        rf"^\| ([^|]+?) \| (\d+) of (\d+) \| (\d+) to (\d+) % \| {band} \| {band} \| ([^|]+) \|$",
+        readme, re.M)}
+    assert list(printed) == list(table)
+    for name, entry in table.items():
+        records = [json.loads((HELD_OUT / "Haswell" / f"{runs._slug(name)}-seed{s}" /
+                               "metrics.json").read_text()) for s in seeds]
+        assert all(r["machine"]["blas"]["kernel"] == "Haswell" and
+                   r["machine"]["blas"]["threads"] == 1 for r in records), name
+        right = [r for r in records if r["unfolded"] > 0.95 and r["affine_r2"] > 0.95]
+        wrong = [s for s, r in zip(seeds, records) if r not in right]
+        assert (entry["right_maps"], entry["of"]) == (len(right), 20), name
+        assert entry["interval"] == pytest.approx(runs.wilson(len(right), 20), abs=1e-12)
+        assert entry["wrong"] == [["Haswell", s] for s in wrong], name
+        for key in ("state_loss", "affine_r2"):
+            values = [r[key]["mean"] if key == "state_loss" else r[key] for r in right]
+            assert entry["band_right"][key] == [min(values), max(values)], (name, key)
+        low, high = (round(100 * x) for x in entry["interval"])
+        said = printed[name]
+        assert said[:4] == (str(len(right)), "20", str(low), str(high)), name
+        assert said[4:8] == tuple(f"{entry['band_right'][key][i]:.{d}f}" for key, d in
+                                  (("state_loss", 2), ("affine_r2", 3)) for i in (0, 1)), name
+        assert said[8] == ("none" if not wrong else ", ".join(
+            f"seed {s} (unfolded {r['unfolded']:.3f}, R² {r['affine_r2']:.3f})"
+            for s, r in zip(seeds, records) if s in wrong)), name
+        assert (f"{name}: {len(right)} of 20 held-out seeds ({low} to {high} %" in results), name
+    assert (HELD_OUT / "wrong_maps.png").exists() == any(e["wrong"] for e in table.values())
+
+
+def test_the_readme_says_which_records_name_their_machine():
+    """The README's count of results/table1's model records that name their machine, and of
+    those that name none, is the records' own; every record that names one names the same
+    CPU, numpy and OpenBLAS as the README, and a kernel it names."""
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    records = [json.loads(p.read_text()) for p in sorted((ROOT / "results").glob("*/*/metrics.json"))
+               + sorted((ROOT / "results").glob("*/*/*/metrics.json"))]
+    table1 = [json.loads(p.read_text()) for p in sorted(
+        (ROOT / "results" / "table1").glob("*-seed*/metrics.json"))]
+    named = sum("machine" in r for r in table1)
+    assert f"{named} of {len(table1)} name their machine" in readme
+    assert f"the {len(table1) - named} others" in readme
+    machines = {(r["machine"]["cpu"], r["machine"]["numpy"], r["machine"]["blas"]["version"][:6],
+                 r["machine"]["blas"]["kernel"]) for r in records if "machine" in r}
+    assert {m[:3] for m in machines} == {("AMD EPYC", "2.4.6", "0.3.31")}
+    assert "AMD EPYC" in readme and "numpy 2.4.6" in readme and "OpenBLAS 0.3.31" in readme
+    assert {m[3] for m in machines} == {"Haswell", "Sandybridge"}

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Why E2C's map comes out in misplaced pieces, and what puts them together
 # (docs/training.md, "K = 1"): K = 1 runs of 5000 steps on the Planar data set (seed 0),
-# two at a time with one BLAS thread each, about 10 minutes on 2 cores; metrics in
+# two at a time with one BLAS thread each; metrics in
 # results/tuning/<name>/metrics.json. The E2C run at lambda_1 = 8 is e2c-lambda-8 in
 # run.sh. The committed numbers come from Adam with one step count shared by every
 # parameter, a variant of mse2c.adam_step's per-parameter count; with adam_step, adam.sh

@@ -2,7 +2,7 @@
 # The measurements behind the training defaults (docs/training.md, "ms-E2C(5): the
 # freeze, the start, lambda_1, the stability term"). Each line trains one model on the
 # Planar data set (seed 0) for 5000 steps and writes results/tuning/<name>/metrics.json;
-# two at a time, one BLAS thread each, about 30 minutes on 2 cores. The committed numbers
+# two at a time, one BLAS thread each. The committed numbers
 # come from Adam with one step count shared by every parameter, a variant of
 # mse2c.adam_step's per-parameter count; with adam_step, adam.sh shows the difference.
 # Run from anywhere: ./results/tuning/run.sh

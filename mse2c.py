@@ -917,9 +917,8 @@ def train(cfg, data, steps, rng=None, settings=None, *, state=None, eval_data=No
             recent.append(terms)
         now = time.perf_counter()
         if verbose and recent and not state.diverged and (now - last_line > 5 or step == steps):
-            means = "  ".join(f"{label} {np.mean([t[name] for t in recent]):.2f}" for name, label
-                              in zip(LOSS_TERMS + ("total",), ("rec", "pred", "kl", "cons", "stab",
-                                                               "total")))
+            short = zip(LOSS_TERMS + ("total",), ("rec", "pred", "kl", "cons", "stab", "total"))
+            means = "  ".join(f"{s} {np.mean([t[k] for t in recent]):.2f}" for k, s in short)
             rate = len(recent) * settings.batch / (now - last_line - evaluating)
             left = time.gmtime((steps - step) * (now - started) / (step - first_step))
             print(f"step {step:>6}/{steps}  {means}  |  {rate:6.0f} ex/s  "
@@ -1097,6 +1096,7 @@ def _quick_eval(params, cfg, data, n=300):
 
 def latent_map(params, cfg):
     """The paper's Fig 2: every valid Planar position's mean -> pos (M, 2) int, mu (M, Z)."""
+    _check_params(params, cfg)
     pos = planar.valid_positions()
     images = planar.render(pos, cfg.dtype, planar.side_of(cfg.x_dim)).reshape(len(pos), -1)
     return pos, encode(params, cfg, images)[0]

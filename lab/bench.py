@@ -64,8 +64,9 @@ def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
     decoders; prints a table. decode_chunk: Config.decode_chunk (None: its default)."""
     rng = np.random.default_rng(seed)
     chunk = "default" if decode_chunk is None else decode_chunk
-    print(f"loss_and_grads, N={N}, K={K}, float32, decode_chunk={chunk}, "
-          f"best of {repeats} calls")
+    blas = machine()["blas"]
+    print(f"loss_and_grads, N={N}, K={K}, float32, decode_chunk={chunk}, best of {repeats} "
+          f"calls; {blas['library']} {blas['kernel']}, BLAS threads: {blas['threads']}")
     print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
     for decoder in DECODERS:
         cfg = Config(K=K, decoder=decoder, decode_chunk=decode_chunk)

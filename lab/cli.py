@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import inspect
 import json
 import re
@@ -199,21 +200,25 @@ CHOICES = {"transition": mse2c.TRANSITIONS, "encoder": mse2c.ENCODERS,
            "decoder_input": mse2c.DECODER_INPUTS, "norm": mse2c.NORMALISERS,
            "weight_init": mse2c.INITIALISERS, "schedule": mse2c.SCHEDULES}
 
+@functools.cache
+def _field_comments(cls):
+    """name -> the comment beside each field of the dataclass cls in mse2c.py (read once)."""
+    return dict(re.findall(r"^    (\w+): [^#\n]*# (.*)$", inspect.getsource(cls), re.M))
+
 def _add_fields(group, cls):
     """An option --<field> for every field of the dataclass cls: its type, its default (cls()'s),
     its choices, and as its help the field's comment in mse2c.py."""
-    source = inspect.getsource(cls)
-    defaults = cls()
+    defaults, comments = cls(), _field_comments(cls)
     for f in dataclasses.fields(cls):
         default, kind = getattr(defaults, f.name), f.type.split(" |")[0]
-        comment = re.search(rf"^    {f.name}: [^#\n]*# (.*)$", source, re.M)
+        comment = comments.get(f.name)
         extra = ({"choices": tuple(CHOICES[f.name])} if f.name in CHOICES else
                  {"type": POSITIVE, "nargs": "+"} if kind == "tuple" else
                  {"type": {"int": INTEGER, "float": NUMBER}.get(kind, str)})
         default = None if f.name == "lambda_consistency" else default
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
         group.add_argument(f"--{f.name.replace('_', '-')}", default=default, **extra,
-                           help=f"{comment.group(1) if comment else f.name} (default {shown})"
+                           help=f"{comment or f.name} (default {shown})"
                            .replace("%", "%%"))
 
 def _add_data_options(p, size=False):
@@ -362,9 +367,11 @@ def _build_parser():
     _add_data_options(w, size=True)
 
     b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
-    b.add_argument("--N", type=POSITIVE, default=128)
-    b.add_argument("--K", type=POSITIVE, default=5)
-    b.add_argument("--repeats", type=POSITIVE, default=20)
+    b.add_argument("--N", type=POSITIVE, default=128, help="windows per call (default 128)")
+    b.add_argument("--K", type=POSITIVE, default=5, help="the model's horizon, ms-E2C(K) "
+                   "(default 5)")
+    b.add_argument("--repeats", type=POSITIVE, default=20, help="timed calls; the best is "
+                   "given (default 20)")
     b.add_argument("--decode-chunk", type=POSITIVE, default=None,
                    help="images per decoder pass (default: 64 for deconv, all for mlp)")
     parser.commands = {"train": t, "evaluate": e, "control": c, "table1": r, "main": q,

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+import mse2c
 import planar
 from control import control_episode, episode_rng, latent_roadmap, planners
 from mse2c import LOSS_TERMS, decoder_forward, encode, latent_map, predict_means
@@ -228,6 +229,8 @@ def model_figure(params, cfg, data, path=None, index=0, title=None):
     frames and its predicted ones (the held mean rollout from s_0, decoded). params, cfg: any
     model of Planar's world at Z = 2; data: a split (data.test). Saved to path if given.
     -> the figure (closed)."""
+    mse2c._check_params(params, cfg)                 # one-line errors before any drawing
+    mse2c._check_split("data", data, cfg)
     pos, mu = latent_map(params, cfg)
     quality = planar.map_quality(pos, mu)
     frames = _frames(predicted_frames(params, cfg, data, index, horizon=min(6, data.u.shape[1])))

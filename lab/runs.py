@@ -75,7 +75,7 @@ TABLE1_PARTS = {
         K=K, decoder_input="mean", lambda_consistency=LAMBDA_CONSISTENCY_K1 / K)) for K in (3, 7)),
     "deconv": (Row("E2C, deconv", dict(K=1, stability="none", decoder="deconv"), seeds=1),
                Row("ms-E2C(5), deconv", dict(K=5, decoder="deconv"), seeds=1)),
-    "length": tuple(Row(f"{r.name}, long", r.options, seeds=3 if ", mean" in r.name else 1,
+    "length": tuple(Row(f"{r.name}, long", r.options, seeds=1,
                         length=5) for r in TABLE1 + _MEANS + _RECIPE
                     if r.name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)")),
     "recipe": _RECIPE,
@@ -139,7 +139,7 @@ def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data",
 
 def lab_model(K=1):
     """The lab-sized model of LAB_ROWS (E2C at K = 1, ms-E2C(K) else) -> (Config,
-    TrainSettings, steps); its data: `load_planar(side=20)`."""
+    TrainSettings, steps); its data: `planar.load_dataset(side=20)`."""
     row = LAB_ROWS[0 if K == 1 else 1]
     training = training_of({**row.options, "K": K, "steps": LAB_STEPS})
     return training.cfg, training.settings, training.steps
@@ -807,7 +807,8 @@ def _protocol_note(record):
     threads = "one BLAS thread" if n == 1 else f"{n} BLAS threads"
     how = (f"Each model's mean over the test samples, under each OpenBLAS kernel of "
            f"{record['kernels']} with {threads} a model" if "kernels" in record else
-           "Mean ± std over test samples (± std across seeds, in brackets)")
+           "Mean ± std over test samples" + (" (± std across seeds, in brackets)"
+                                              if len(record["seeds"]) > 1 else ""))
     longer = ", the length part's 5 times as many" if "length" in record.get("parts", ()) else ""
     longer += "".join(f", {name} {factor} times as many" for name, factor in
                       record.get("lengths", {}).items())
@@ -928,8 +929,11 @@ def _spread_table(records, seeds):
 def _markdown_spread(table):
     """Every model and seed, each kernel side by side, then each model's band and rate."""
     kernels = list(next(iter(table.values()))["runs"])
+    scaled = any(speed is not None for e in table.values() for times in e["seconds"].values()
+                 for _, speed in times)     # records made before `speed_ms` was kept have none
     lines = ["| method | seed | " + " | ".join(f"{k}: state / next state loss | unfolded | affine R² | "
-                                           "training s (at 65 ms)" for k in kernels) + " |",
+                                           "training s" + (" (at 65 ms)" if scaled else "")
+                                           for k in kernels) + " |",
              "|---|---|" + "---|---|---|---|" * len(kernels)]
 
     def time(seconds, speed):
@@ -962,9 +966,11 @@ def _markdown_spread(table):
               f"{sum(m[2] for m in every):.0f} min in all (" + ", ".join(
                   f"{name} {e['minutes'][0]:.1f} to {e['minutes'][1]:.1f} min a model"
                   for name, e in table.items()) + "), each beside the run's other models "
-              "(metrics.json's seconds; in brackets, scaled to a machine of "
-              f"{REFERENCE_MS:.0f} ms per {SPEED_PROBE} from the speed each worker measured as it "
-              "started, one BLAS thread)."]
+              "(metrics.json's seconds" + (
+                  "; in brackets, scaled to a machine of "
+                  f"{REFERENCE_MS:.0f} ms per {SPEED_PROBE} from the speed each worker measured as "
+                  "it started, one BLAS thread)." if scaled else
+                  "; these records name no machine speed, so none is scaled).")]
     return "\n".join(lines) + "\n"
 
 def _kernel_run(kernel):

@@ -88,8 +88,26 @@ def claim_plain_ilqr(results=RESULTS):
     return min(every)
 
 
+def claim_longer_is_lower(results=RESULTS):
+    """docs/training.md: every configuration of the length part ends with lower state and
+    next state losses (ours) than at Table 1's length, on each seed both have. -> how many
+    configurations."""
+    short = {row.name: row for row in runs.table1_rows(tuple(runs.TABLE1_PARTS))}
+    pairs = 0
+    for row in runs.TABLE1_PARTS["length"]:
+        base = short[row.name.removesuffix(", long")]
+        for _, s, long_ in _records([row], results):
+            path = results / "table1" / f"{runs._slug(base.name)}-seed{s}" / "metrics.json"
+            if path.exists():
+                m = json.loads(path.read_text())
+                assert all(_mean(long_, k) < _mean(m, k) for k in
+                           ("state_loss", "next_state_loss")), (row.name, s)
+                pairs += s == 0
+    return pairs
+
+
 @pytest.mark.parametrize("claim", [claim_next_state_above_state, claim_public_protocol,
-                                   claim_wrong_maps, claim_plain_ilqr])
+                                   claim_wrong_maps, claim_plain_ilqr, claim_longer_is_lower])
 def test_every_computed_statement_of_the_results_holds_on_the_records(claim):
     claim()
 
@@ -101,3 +119,7 @@ def test_the_page_says_the_numbers_the_records_give():
     assert f"of the {claim_public_protocol()} models with a linear transition" in PAGE
     assert "where none of the 26 of Table 1's first five parts that decode the" in PAGE
     assert f"as little as {claim_plain_ilqr():.3f}" in PAGE
+    training = " ".join((ROOT / "docs" / "training.md").read_text().split())
+    words = ("no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
+    assert (f"Of the {words[claim_longer_is_lower()]} configurations trained at five times "
+            "the length") in training

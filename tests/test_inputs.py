@@ -18,6 +18,7 @@ import pytest
 
 import mse2c
 from helpers import small_config as helpers_small_config
+from lab import figures
 
 N = 3
 
@@ -370,6 +371,14 @@ BAD_EVALUATIONS = [   # (id, the call on (params, cfg, data), the message it mus
      r"^z: expected finite values, got 6 non-finite entries$"),
     ("latent_map_another_configs_params", lambda p, c, d: mse2c.latent_map(
         p, mse2c.Config(K=2)), r"^params: expected the dict of init_params\(cfg\)"),
+    ("latent_map_arguments_swapped", lambda p, c, d: mse2c.latent_map(c, p),
+     r"^params: expected the parameter dict, got a Config: the arguments are \(params, cfg"),
+    ("model_figure_arguments_swapped", lambda p, c, d: figures.model_figure(c, p, d),
+     r"^params: expected the parameter dict, got a Config"),
+    ("model_figure_a_whole_data_set", lambda p, c, d: figures.model_figure(
+        p, c, SimpleNamespace(train=d, test=d)), r"^data: expected one split, such as data\.test"),
+    ("model_figure_not_a_split", lambda p, c, d: figures.model_figure(p, c, d.x),
+     r"^data: expected a split with x \(N, T\+1, 16\) and u"),
 ]
 
 

@@ -417,7 +417,8 @@ def test_the_held_out_rates_are_made_from_their_records_and_the_readme_gives_the
 def test_the_readme_says_which_records_name_their_machine():
     """The README's count of results/table1's model records that name their machine, and of
     those that name none, is the records' own; every record that names one names the same
-    CPU, numpy and OpenBLAS as the README, and a kernel it names."""
+    CPU, numpy and OpenBLAS as the README, and a kernel it names; and every model record of
+    the five folders the README says name their machine does."""
     readme = " ".join((ROOT / "README.md").read_text().split())
     records = [json.loads(p.read_text()) for p in sorted((ROOT / "results").glob("*/*/metrics.json"))
                + sorted((ROOT / "results").glob("*/*/*/metrics.json"))]
@@ -431,3 +432,10 @@ def test_the_readme_says_which_records_name_their_machine():
     assert {m[:3] for m in machines} == {("AMD EPYC", "2.4.6", "0.3.31")}
     assert "AMD EPYC" in readme and "numpy 2.4.6" in readme and "OpenBLAS 0.3.31" in readme
     assert {m[3] for m in machines} == {"Haswell", "Sandybridge"}
+    named_folders = ["main", "spread", "heldout", "lab", "kernels"]
+    assert f"Every model record of {', '.join(f'`results/{d}`' for d in named_folders[:-1])} and " \
+           f"`results/{named_folders[-1]}` names its machine" in readme
+    for folder in named_folders:
+        models = [p for p in (ROOT / "results" / folder).rglob("metrics.json")
+                  if (p.parent / "command.txt").exists()]
+        assert models and all("machine" in json.loads(p.read_text()) for p in models), folder

@@ -266,6 +266,8 @@ def test_protocol_note_names_the_command_the_machine_and_where_the_columns_are_e
     note = runs._protocol_note(record(tmp_path / "all", ["main"], 90, plan))
     assert note.endswith("C. It trained 0 of its 2 models and read the records of 2; their "
                          "training times sum to 1.0 h (run.json, per model).\n")
+    one_seed = runs._protocol_note({**record(tmp_path / "all", ["main"], 90, plan), "seeds": [0]})
+    assert one_seed.startswith("\nMean ± std over test samples; seeds [0], 5 steps each.")
 
 
 def recorded_process(out, code_inside):
@@ -772,13 +774,12 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
         assert row.options == dict(base[row.name.split(",")[0]], decoder_input="marginal")
     for part, rows in parts.items():
         for row in rows:
-            seeds = (3 if ", mean" in row.name else 1) if part == "length" else \
-                1 if part in ("deconv", "recipe", "marginal") else None
+            seeds = 1 if part in ("length", "deconv", "recipe", "marginal") else None
             assert (row.seeds, row.length) == (seeds, 5 if part == "length" else 1.0), row.name
     long_mean = next(row for row in parts["length"] if row.name == "E2C, mean, long")
     assert runs._row_seeds(parts["deconv"][0], [0, 1, 2]) == [0]
     assert runs._row_seeds(parts["mean"][0], [0, 1, 2]) == [0, 1, 2]
-    assert runs._row_seeds(long_mean, [0, 1, 2, 3]) == [0, 1, 2]
+    assert runs._row_seeds(long_mean, [0, 1, 2, 3]) == [0]
     assert runs._row_seeds(parts["length"][0], [0, 1, 2]) == [0]
     assert [runs._row_steps(row, 9000) for row in (runs.TABLE1[2], long_mean, parts["recipe"][0],
                                                    runs.Row("mine", {}))] == [9000, 45000, 9000, 9000]

@@ -21,6 +21,7 @@ whose heading names a unit of time is held row by row (TIMED_COLUMNS). Reads tex
 only."""
 
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +30,8 @@ from typing import Callable
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PAGES = ["results/README.md", *sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))]
+PAGES = ["README.md", "results/README.md", "tutorial.ipynb",
+         *sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md"))]
 REFERENCE_MS = 65      # the reference speed budgets are scaled to: a slow 2-core machine
 
 
@@ -45,10 +47,18 @@ def mask(text):
     return re.sub(r"`[^`]*`", lambda m: "\x01" * len(m.group()), text)
 
 
+def source(name):
+    """A page's Markdown: a .md file's text; of the notebook, its Markdown cells'."""
+    if name.endswith(".ipynb"):
+        cells = json.loads((ROOT / name).read_text())["cells"]
+        return "\n\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
+    return (ROOT / name).read_text()
+
+
 def page(name):
     """A page as one line (whitespace runs made one space, code blocks dropped) -> (text,
     mask(text))."""
-    text = " ".join(CODE_BLOCK.sub(" ", (ROOT / name).read_text()).split())
+    text = " ".join(CODE_BLOCK.sub(" ", source(name)).split())
     return text, mask(text)
 
 
@@ -118,6 +128,11 @@ def min_s(seconds):
     return f"{whole // 60} min {whole % 60} s"
 
 
+def at_reference(seconds, speed):
+    """A time at `speed` ms per loss_and_grads as at the reference speed: "6.6 min"."""
+    return f"{seconds * REFERENCE_MS / speed / 60:.1f} min"
+
+
 def span(values, digits=0):
     """[23.8, ..., 44.0] -> "24 to 44": the least and the largest."""
     return f"{min(values):.{digits}f} to {max(values):.{digits}f}"
@@ -180,7 +195,7 @@ class Quoted:
 
 def _main_wall():
     wall, cores, speed = run("results/main")
-    return f"the wall time ({wall:.1f} s; {min_s(wall)}"
+    return f"({wall:.1f} s; {min_s(wall)})"
 
 
 def _main_speed():
@@ -198,6 +213,11 @@ def _spread_models_sum():
     total = sum(m["seconds"] for m in models("spread/*/*-seed*").values())   # not two-threads/
     return (f"`spread.md` sums every model's own `seconds` (its `metrics.json`): {total / 60:.0f}"
             " min, beside other jobs")
+
+
+def _heldout_models_sum():
+    total = sum(m["seconds"] for m in models("heldout/Haswell/*-seed*").values())
+    return f"models' own `seconds` sum to {total / 60:.0f} min, two at a time beside other jobs"
 
 
 def _spread_from_nothing():
@@ -267,14 +287,6 @@ def _tuning_sum(script):
     return f"its {n} runs' `seconds` summing to {seconds / 60:.1f} min"
 
 
-def _main_budget():
-    wall, cores, speed = run("results/main")
-    return (f"the committed run takes {wall:.1f} s on {cores} cores at {speed:.1f} ms per "
-            f"`loss_and_grads` of ms-E2C(5) (`results/main/run.json`), "
-            f"{wall * REFERENCE_MS / speed / 60:.1f} min at {REFERENCE_MS} ms "
-            f"({wall:.1f} s x {REFERENCE_MS} / {speed:.1f})")
-
-
 def _main_models():
     e2c, ms = (record(f"results/main/{k}-seed0/metrics.json")["seconds"]
                for k in ("e2c", "ms-e2c-5"))
@@ -311,16 +323,32 @@ def _lab_train():
             f"seconds x {REFERENCE_MS} / that speed: the twenty models of `results/lab/run.json`)")
 
 
+def _of_run(folder, phrase):
+    """A phrase of a command's run record, `folder`/run.json: {time} (min and s), {wall}
+    (s), {cores}, {speed} (ms) and {reference} (that time at the reference speed)."""
+    def made():
+        wall, cores, speed = run(folder)
+        return phrase.format(time=min_s(wall), wall=wall, cores=cores, speed=speed,
+                             reference=at_reference(wall, speed))
+    return made
+
+
+def _main_more(phrase):
+    return _of_run("results/main", phrase)
+
+
 QUOTED = [
-    Quoted("results/README.md", "the wall time (258.7 s; 4 min 19 s", _main_wall),
-    Quoted("results/README.md", "(42.6 ms per `loss_and_grads` of ms-E2C(5) at N = 128, "
+    Quoted("results/README.md", "(385.9 s; 6 min 26 s)", _main_wall),
+    Quoted("results/README.md", "(62.9 ms per `loss_and_grads` of ms-E2C(5) at N = 128, "
            "measured at the start)", _main_speed),
     Quoted("results/README.md", "(4215.5 s on 2 cores at 125.9 ms per `loss_and_grads`, "
            "measured at its start beside other jobs;", _spread_wall),
     Quoted("results/README.md", "`spread.md` sums every model's own `seconds` (its "
            "`metrics.json`): 248 min, beside other jobs", _spread_models_sum),
+    Quoted("results/README.md", "models' own `seconds` sum to 259 min, two at a time beside "
+           "other jobs", _heldout_models_sum),
     Quoted("results/README.md", "it takes about 20 times the main job, which trains the same "
-           "two models at once: 86 min on 2 cores at 42.6 ms (20 x the main job's 258.7 s, "
+           "two models at once: 129 min on 2 cores at 62.9 ms (20 x the main job's 385.9 s, "
            "`results/main/run.json`)", _spread_from_nothing),
     Quoted("results/README.md", "in 21 s on 2 cores at 160.0 ms per `loss_and_grads`, "
            "measured at its start", _table1_wall),
@@ -339,10 +367,13 @@ QUOTED = [
            lambda: _tuning_sum("run.sh")),
     Quoted("docs/training.md", "its 7 runs' `seconds` summing to 18.8 min",
            lambda: _tuning_sum("k1.sh")),
-    Quoted("docs/training.md", "the committed run takes 258.7 s on 2 cores at 42.6 ms per "
+    Quoted("docs/training.md", "the committed run takes 385.9 s on 2 cores at 62.9 ms per "
            "`loss_and_grads` of ms-E2C(5) (`results/main/run.json`), 6.6 min at 65 ms "
-           "(258.7 s x 65 / 42.6)", _main_budget),
-    Quoted("docs/training.md", "(252 s against 220 in the committed run", _main_models),
+           "(385.9 s x 65 / 62.9)", _main_more(
+               "the committed run takes {wall:.1f} s on {cores} cores at {speed:.1f} ms per "
+               "`loss_and_grads` of ms-E2C(5) (`results/main/run.json`), {reference} at 65 ms "
+               "({wall:.1f} s x 65 / {speed:.1f})")),
+    Quoted("docs/training.md", "(374 s against 313 in the committed run", _main_models),
     Quoted("docs/training.md", "78 times Table 1's 9000 steps of 128, about a day per model at "
            "the pace of Table 1's ms-E2C(5) runs (78 times their 16 to 20 min, beside other "
            "models)", _author_length),
@@ -361,11 +392,73 @@ def _notebook():
     return f"{min_s(wall)} on {cores} cores at {speed:.0f} ms per `loss_and_grads`"
 
 
+def notebook_run():
+    """results/notebook/run.json, which the notebook's last cell writes in lesson mode."""
+    return record("results/notebook/run.json")
+
+
+def _notebook_part(part, phrase):
+    """A training part's seconds in the notebook's record, at its speed."""
+    def made():
+        r = notebook_run()
+        return phrase.format(seconds=r["parts_seconds"][part],
+                             speed=r["speed"]["loss_and_grads_ms"])
+    return made
+
+
+NOTEBOOK_QUOTED = [
+    Quoted("tutorial.ipynb", "Its last run took 4 min 15 s on 2 cores at 63.2 ms per "
+           "`loss_and_grads` of ms-E2C(5) at N = 128 (its record, `results/notebook/run.json`; "
+           "4.4 min at 65 ms, that time x 65 / 63.2;", _of_run("results/notebook",
+               "Its last run took {time} on {cores} cores at {speed:.1f} ms per `loss_and_grads` "
+               "of ms-E2C(5) at N = 128 (its record, `results/notebook/run.json`; {reference} at "
+               "65 ms, that time x 65 / {speed:.1f};")),
+    Quoted("tutorial.ipynb", "(6 min 26 s more at 62.9 ms, `results/main/run.json`)",
+           _main_more("({time} more at {speed:.1f} ms, `results/main/run.json`)")),
+    Quoted("tutorial.ipynb", "6 min 26 s** on 2 cores at 62.9 ms per `loss_and_grads` "
+           "(`results/main/run.json`)", _main_more(
+               "{time}** on {cores} cores at {speed:.1f} ms per `loss_and_grads` "
+               "(`results/main/run.json`)")),
+    Quoted("tutorial.ipynb", "**30 s here** (at 63.2 ms per `loss_and_grads`)", _notebook_part(
+        "part 6, the lab-sized model", "**{seconds:.0f} s here** (at {speed:.1f} ms per "
+        "`loss_and_grads`)")),
+    Quoted("tutorial.ipynb", "**170 s in the last run** on 2 cores at 63.2 ms per "
+           "`loss_and_grads`", _notebook_part(
+               "part 8", "**{seconds:.0f} s in the last run** on 2 cores at {speed:.1f} ms per "
+               "`loss_and_grads`")),
+]
+QUOTED += NOTEBOOK_QUOTED
+
+
+# The suite's own time: a run with MSE2C_RECORD_TESTS=1 rewrites results/tests/run.json as it
+# ends, so that run cannot hold the README to it; every other run does (SUITE_QUOTED's test).
+SUITE_QUOTED = [Quoted("README.md", "the whole suite 2 min 33 s on 2 cores at 86.0 ms "
+                       "(`results/tests/run.json`", _of_run("results/tests",
+                           "the whole suite {time} on {cores} cores at {speed:.1f} ms "
+                           "(`results/tests/run.json`"))]
+QUOTED += [
+    Quoted("README.md", "took 6 min 26 s on 2 cores at 62.9 ms per `loss_and_grads` of "
+           "ms-E2C(5) at N = 128 (`results/main/run.json`; 6.6 min at the reference 65 ms, "
+           "that time x 65 / 62.9;", _main_more(
+               "took {time} on {cores} cores at {speed:.1f} ms per `loss_and_grads` of ms-E2C(5) "
+               "at N = 128 (`results/main/run.json`; {reference} at the reference 65 ms, that "
+               "time x 65 / {speed:.1f};")),
+    Quoted("README.md", "its last run, 4 min 15 s after the main job on 2 cores at 63.2 ms per "
+           "`loss_and_grads` (`results/notebook/run.json`; 4.4 min at 65 ms, that time x 65 / "
+           "63.2)", _of_run("results/notebook",
+               "its last run, {time} after the main job on {cores} cores at {speed:.1f} ms per "
+               "`loss_and_grads` (`results/notebook/run.json`; {reference} at 65 ms, that time x "
+               "65 / {speed:.1f})")),
+    Quoted("README.md", "A lab-sized model that trains to a right map within a minute",
+           _lab_within_a_minute("A lab-sized model that trains to a right map within a minute")),
+]
+
+
 # The notebook's lesson-mode time, the notebook's own record's: results/notebook/run.json,
 # written by the notebook's run. Where that file is absent the phrase is listed here; where it
 # is present, the phrase is held to it.
 PENDING = [
-    (Quoted("docs/tests.md", "3 min 50 s on 2 cores at 53 ms per `loss_and_grads`", _notebook),
+    (Quoted("docs/tests.md", "4 min 15 s on 2 cores at 63 ms per `loss_and_grads`", _notebook),
      "results/notebook/run.json"),
 ]
 
@@ -390,6 +483,8 @@ PRINTED_SAYS_SO = {"docs/speed.md": [
     "It prints the wall seconds of each round and keeps no record"]}
 
 NOT_MEASURED = {
+    ("tutorial.ipynb", "a line every 30 seconds"):
+        "how often part 8's runs print their progress: a setting, not a measurement",
     ("docs/training.md", "a line every 5 seconds"):
         "how often `train` prints its progress: a setting of the loop, not a measurement",
     ("docs/teaching.md", "that time scaled to 65 ms per `loss_and_grads`"):
@@ -407,7 +502,7 @@ NOT_MEASURED = {
 
 def tables(name):
     """-> [(heading cells, [row cells])] of a page's Markdown tables, code spans masked."""
-    lines = CODE_BLOCK.sub("", (ROOT / name).read_text()).splitlines()
+    lines = CODE_BLOCK.sub("", source(name)).splitlines()
     found = []
     for i, line in enumerate(lines[:-1]):
         if line.startswith("|") and re.match(r"^\|(\s*:?-+:?\s*\|)+\s*$", lines[i + 1]):
@@ -455,7 +550,7 @@ def test_every_table_column_of_times_is_its_records():
 
 def registered(name):
     """Every phrase registered for a page, of every kind."""
-    return ([q.phrase for q in QUOTED if q.page == name] +
+    return ([q.phrase for q in QUOTED + SUITE_QUOTED if q.page == name] +
             [q.phrase for q, _ in PENDING if q.page == name] +
             [p for n, p in PRINTED if n == name] + [p for n, p in NOT_MEASURED if n == name])
 
@@ -483,6 +578,13 @@ def test_every_registered_phrase_is_on_its_page():
 
 @pytest.mark.parametrize("quoted", QUOTED, ids=lambda q: f"{q.page}: {q.phrase[:40]}")
 def test_every_quoted_time_is_its_records_at_the_printed_precision(quoted):
+    assert quoted.made() == quoted.phrase
+
+
+@pytest.mark.parametrize("quoted", SUITE_QUOTED, ids=lambda q: f"{q.page}: {q.phrase[:40]}")
+def test_the_suites_time_is_its_record(quoted):
+    if os.environ.get("MSE2C_RECORD_TESTS") == "1":
+        pytest.skip("this run rewrites results/tests/run.json as it ends")
     assert quoted.made() == quoted.phrase
 
 

@@ -75,8 +75,8 @@ CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 
 @dataclass(frozen=True)
 class Config:
-    """Everything that defines a model; its floats are Python floats, so float32 stays float32.
-    A field whose comment names a table of section 5 chooses its entry (lab/variants.py adds)."""
+    """Everything that defines a model. A field whose comment names a table of section 5 picks
+    its entry there; the paper's own entry is None, built in, and lab/variants.py adds others."""
     K: int = 5                              # prediction horizon; K = 1 (no stability) is E2C
     transition: str = "locally_linear"      # TRANSITIONS: "locally_linear" (E2C), "global"
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
@@ -583,7 +583,7 @@ def _loss_terms(cfg, out, nll, weight):
         out["mu_hat"], out["Sigma_hat"], mu[:, 1:], logvar[:, 1:])   # (N, K)
     stab, dstab = np.zeros(nll.shape[0], dtype=nll.dtype), {}
     if cfg.stability != "none" and out["A"] is not None:
-        for name in ("A", "B") if cfg.u_dim == cfg.z_dim else ("A",):
+        for name in ("A", "B") if cfg.u_dim == cfg.z_dim else ("A",):   # (8) needs X_ii
             loss_X, dstab[name] = stability_loss(out[name], cfg.stability, cfg.gersh_eps)
             stab = stab + loss_X
     per_sample = {"reconstruction": nll[:, 0], "prediction": nll[:, 1:].sum(axis=1),
@@ -1036,7 +1036,7 @@ def predict_means(params, cfg, z, u, hold=True):
     _check_params(params, cfg)
     z = _as_finite("z", z, ("N", cfg.z_dim), cfg.dtype)
     u = _as_finite("u", u, (z.shape[0], "J", cfg.u_dim), cfg.dtype)
-    start, means = z if hold and TRANSITIONS[cfg.transition] is None else None, []
+    start, means = (z if hold and TRANSITIONS[cfg.transition] is None else None), []
     with np.errstate(invalid="ignore", over="ignore"):
         for j in range(u.shape[1]):
             z = mean_step(params, cfg, z, u[:, j], at=start)

@@ -32,11 +32,10 @@ import control
 from control import TASKS, curvature
 from lab.bench import bench, machine, speed_ms
 from lab.figures import _figure_control, control_episodes
-from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, MAIN_STEPS, PLANNER_NAMES, SPREAD_KERNELS,
-                      TABLE1_PARTS, _analysis, _figures_record, _model_metrics,
-                      _remove_record, _write_json, command_line, command_main, command_spread,
-                      command_table1, held_against, load_planar, locked, table1_rows,
-                      training_of)
+from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, MAIN_STEPS, SPREAD_KERNELS, TABLE1_PARTS,
+                      _analysis, _figures_record, _model_metrics, _remove_record, _write_json,
+                      command_line, command_main, command_spread, command_table1, held_against,
+                      load_planar, locked, table1_rows, training_of)
 from mse2c import Config, TrainSettings, latent_map, load, train
 
 def command_train(args, argv):
@@ -120,6 +119,9 @@ def command_evaluate(args):
                                          f"{metrics[k]!r:.40})" for k in differ))
         print(f"{args.check}: its {len(set(metrics) & set(stored))} metrics are the checkpoint's")
     return metrics
+
+PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
+                 "roadmap_plain": "roadmap + iLQR, plain"}
 
 def command_control(args):
     """Both control protocols on a checkpoint with every planner, beside the oracle on the

@@ -119,10 +119,6 @@ def table1_rows(parts=DEFAULT_PARTS):
     """The rows of these parts of Table 1 (TABLE1_PARTS' order) -> (Row,)."""
     return tuple(row for part in TABLE1_PARTS if part in parts for row in TABLE1_PARTS[part])
 
-def _part_of(name):
-    """The part of Table 1 a row of this name belongs to; None for another row."""
-    return next((p for p, rows in TABLE1_PARTS.items() if name in [r.name for r in rows]), None)
-
 def _row_seeds(row, seeds):
     """The seeds of a row: all of `seeds`, or its first row.seeds."""
     return list(seeds)[:row.seeds or len(seeds)]
@@ -347,8 +343,6 @@ def run_parallel(runs, jobs, stream=None, every=30.0, threads=None):
 RECORD_FILES = ("metrics.json", "figures.json")
 OWN_FILES = RECORD_FILES + ("analysis.json", "command.txt", "checkpoint.npz")   # not train.log
 ANALYSIS_PARTS = {"corner", "anywhere", "diagnosis", "curvature", "episodes"}
-PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
-                 "roadmap_plain": "roadmap + iLQR, plain"}
 
 @dataclasses.dataclass
 class Plan:
@@ -384,18 +378,12 @@ def _made_under(folder):
 
 def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, stream=None,
           kernel=None, threads=1, plan=None):
-    """Decide, for every (row, seed) in out/<slug>-seed<s>, what the run does with what the
-    folder holds, against the Training asked for (the row's options, args.train_options, the
-    seed, the row's steps, args.data_n):
-    - a checkpoint of that training goes on; a finished one with its whole record (`_record`)
-      is left as it is;
-    - a checkpoint of another training, or of one it does not name, is removed with the record;
-    - a whole record of that training alone is kept when records_suffice and, given a kernel,
-      it was made under it with `threads` BLAS threads;
-    - the rest is trained from the start, each model trained again saying why on `stream`.
-    tasks: the control tasks of each model's analysis (protocol -> count), None for none;
-    kernel: OPENBLAS_CORETYPE for the workers; plan: a Plan to add to (none: a new one).
-    -> the Plan."""
+    """Decide what the run does with each (row, seed)'s folder out/<slug>-seed<s> against the
+    Training asked for (the row's options, args.train_options, the seed, the row's steps,
+    args.data_n), as docs/cli.md says; a record alone suffices if records_suffice. Each model
+    trained again says why on `stream`. tasks: the control tasks of each model's analysis
+    (protocol -> count), None for none; kernel: OPENBLAS_CORETYPE for the workers, whose
+    records must name it and `threads`; plan: a Plan to add to (none: a new one)."""
     stream = sys.stdout if stream is None else stream
     passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir, *args.train_args]
     if tasks is not None:
@@ -449,26 +437,10 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
                     _train_argv(row.options, s, row_steps, folder, passed_on)), env))
     return plan
 
-def _compare(rows, plan, jobs, tasks=None, stream=None, threads=None):
-    """Run the workers of a Plan, `jobs` at a time with `threads` BLAS threads each, the
-    largest K first for the load balance, and read every model's record, which must now be
-    whole and of the training asked for. -> (table of `_aggregate`, name -> [records])."""
-    horizon = {folder: t.cfg.K for folder, t in plan.training.items()}
-    run_parallel(sorted(plan.runs, key=lambda run: -horizon[run[1]]) if jobs > 1 else plan.runs,
-                 jobs, stream, threads=threads)
-    records = {row.name: [_record(f, tasks, plan.training[f]) for f in plan.folders[row.name]]
-               for row in rows}
-    for row in rows:
-        for folder, record in zip(plan.folders[row.name], records[row.name]):
-            if record is None:
-                raise RuntimeError(f"a model's record is incomplete after its training: {folder}")
-    return _aggregate(rows, plan.folders), records
-
 def _record(folder, tasks=None, training=None):
-    """A trained model's record in its folder (docs/evaluation.md), what the tables and
-    figures need: metrics.json, figures.json and, with tasks, analysis.json of those task
-    counts, all of one model and, given a Training, of that training. -> {"metrics",
-    "figures", "analysis" (or None)}, or None if a part is missing or of another model."""
+    """A trained model's record in its folder (docs/evaluation.md): metrics.json, figures.json
+    and, with tasks, analysis.json of those task counts, all of one model and, given a
+    Training, of that training. -> {"metrics", "figures", "analysis" (or None)}, or None."""
     try:
         record = {name.split(".")[0]: json.loads((Path(folder) / name).read_text())
                   for name in RECORD_FILES + (("analysis.json",) if tasks is not None else ())}
@@ -489,12 +461,11 @@ def _record(folder, tasks=None, training=None):
 @contextlib.contextmanager
 def _recorded(out, argv, plan_of, settings):
     """Around a multi-model run: the machine measured before any worker runs, and run.json
-    written however the run ends (SIGTERM included): `_run_record`. plan_of: a callable that
-    gives the run's Plan once it is made (None before)."""
+    (`_run_record`) written however the run ends, SIGTERM included, once plan_of() is a Plan."""
     started, machine_now = time.perf_counter(), _machine()
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        yield machine_now
+        yield
     finally:
         signal.signal(signal.SIGTERM, previous)
         if plan_of() is not None:
@@ -502,16 +473,26 @@ def _recorded(out, argv, plan_of, settings):
 
 def _run(rows, seeds, steps, out, args, jobs, tasks=None, records_suffice=True,
          kernels=(None,), threads=1, stream=None):
-    """Plan, train and read the models of every row for each seed (`_plan`, `_compare`) under
-    each BLAS kernel of `kernels` (None: this machine's, in out; a name: OPENBLAS_CORETYPE, in
-    out/<kernel>). -> (Plan, table, records), the records kernel by kernel for each name."""
+    """Plan the models of every row for each seed (`_plan`) under each BLAS kernel of
+    `kernels` (None: this machine's, in out; a name: OPENBLAS_CORETYPE, in out/<kernel>), run
+    the workers `jobs` at a time with `threads` BLAS threads each, the largest K first for the
+    load balance, and read every model's record, which must now be whole and of the training
+    asked for. -> (Plan, table of `_aggregate`, name -> [records] kernel by kernel)."""
     plan = Plan([], {}, {}, {})
     for k in kernels:
         _plan(rows, seeds, steps, out if k is None else Path(out) / k, args, tasks,
               records_suffice, stream, k, threads, plan)
     args.plan = plan
-    table, records = _compare(rows, plan, jobs, tasks, stream, threads)
-    return plan, table, records
+    horizon = {folder: t.cfg.K for folder, t in plan.training.items()}
+    run_parallel(sorted(plan.runs, key=lambda run: -horizon[run[1]]) if jobs > 1 else plan.runs,
+                 jobs, stream, threads=threads)
+    records = {row.name: [_record(f, tasks, plan.training[f]) for f in plan.folders[row.name]]
+               for row in rows}
+    for row in rows:
+        for folder, record in zip(plan.folders[row.name], records[row.name]):
+            if record is None:
+                raise RuntimeError(f"a model's record is incomplete after its training: {folder}")
+    return plan, _aggregate(rows, plan.folders), records
 
 
 # --- the tables --------------------------------------------------------------------
@@ -610,9 +591,7 @@ def _markdown_times(parts, table):
 # --- a model's figures and analysis ----------------------------------------------------
 
 def _figures_record(ckpt, data, latent=None):
-    """What the figures draw of a trained model, written to its figures.json: its
-    fingerprint, its latent map, its curves (`lab.figures.curve_record`) and test
-    evaluations, and its predicted frames of the first test trajectory."""
+    """What the figures draw of a trained model, its figures.json (docs/evaluation.md)."""
     params, cfg, state = ckpt.state.params, ckpt.cfg, ckpt.state
     pos, mu = latent or latent_map(params, cfg)
     return {"model": _fingerprint(params),
@@ -643,9 +622,8 @@ def _cached_json(path, key):
     return cached if isinstance(cached, dict) and cached.get("of") == key else None
 
 def _analysis(folder, ckpt, data, tasks=None):
-    """Control on both protocols with every planner, the diagnosis, the curvature and the
-    control figure's episodes of a trained model, cached in folder/analysis.json under
-    `_analysis_key`: made again when it differs, a missing part made alone."""
+    """A trained model's analysis.json (docs/evaluation.md), cached under `_analysis_key`:
+    made again when it differs, a missing part made alone."""
     params, cfg = ckpt.state.params, ckpt.cfg
     tasks = dict(TASKS, **(tasks or {}))
     path, key = Path(folder) / "analysis.json", _analysis_key(_fingerprint(params), tasks)
@@ -752,15 +730,13 @@ def _control_sections(rows, analyses, exact, tasks):
         "coverage, Taylor error, A_t spread): docs/control.md.\n"]
 
 def _write_figures(out, table, records, data):
-    """latent_maps.png (seed 0 of each method), curves.png, jstep.png, predictions.png, with
-    the records' analyses control.png, and with long rows length.png (their evaluations along
-    the way): from the models' records alone."""
+    """The figures of docs/evaluation.md, from the models' records alone (seed 0's)."""
     firsts = {name: rs[0]["figures"] for name, rs in records.items()}
     maps = {name: (np.asarray(firsts[name]["map"]["pos"]), np.asarray(firsts[name]["map"]["mu"]),
                    {key: rs[0]["metrics"][key] for key in ("unfolded", "affine_r2")})
             for name, rs in records.items()}
     _figure_latent_maps(maps, out / "latent_maps.png")
-    long = {name for name in firsts if _part_of(name) == "length"}
+    long = firsts.keys() & {row.name for row in TABLE1_PARTS["length"]}
     _figure_curves({name: (f["curves"], f["evals"]) for name, f in firsts.items()
                     if name not in long}, out / "curves.png")
     if long:
@@ -783,9 +759,7 @@ def _machine():
             "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}, **machine()}
 
 def _run_record(out, argv, started, plan, machine, **settings):
-    """Write out/run.json (docs/cli.md): the command, its settings (data_n with the data set's
-    T and seed), the run's machine (`_machine`), its wall time since `started`, and per model
-    folder what this run did, its record's machine and training time. -> the record."""
+    """Write out/run.json (docs/cli.md), its wall time since `started`. -> the record."""
     data_n = settings.pop("data_n")
     models = {}
     for folder, did in plan.did.items():
@@ -829,10 +803,9 @@ def _protocol_note(record):
             f"{record['numpy']}, {record['blas']['library']} {record['blas']['version']}, "
             f"{record['cpu']}. {made}.\n")
 
-def _report(out, name, title, sections, table, record=None, figures=True):
-    """Write out/<name>.md and .json, and print the tables; record: the run's run.json
-    (default: out's)."""
-    record = record or json.loads((out / "run.json").read_text())
+def _report(out, name, title, sections, table, figures=True):
+    """Write out/<name>.md and .json, and print the tables, over the note of out/run.json."""
+    record = json.loads((out / "run.json").read_text())
     text = [f"# {title}\n"] + sections + [_protocol_note(record)]
     (out / f"{name}.md").write_text("\n".join(text))
     _write_json(out / f"{name}.json", table)
@@ -985,11 +958,8 @@ def _kernel_run(kernel):
     return done.stdout.strip() if done.returncode == 0 else None
 
 def command_spread(args, argv):
-    """The main job's two models at its settings for args.seeds under each OpenBLAS kernel of
-    args.kernels with args.threads BLAS threads a model, each in out/<kernel>/<model>-seed<s>
-    with its record; spread.md and spread.json: every model's metrics and map measures, the
-    band of each, the rate of right maps with its interval; wrong_maps.png. A whole record of
-    its training, kernel and threads is kept; one that names no machine is trained again."""
+    """The main job's (or the lab-sized) two models for args.seeds under each OpenBLAS kernel
+    of args.kernels, and spread.md, spread.json, wrong_maps.png (docs/cli.md)."""
     out = Path(args.out)
     for k in args.kernels:
         ran = _kernel_run(k)
@@ -1017,5 +987,5 @@ def command_spread(args, argv):
             if not _right(r["metrics"])}
         if wrong:
             _figure_latent_maps(wrong, out / "wrong_maps.png")
-    _report(out, "spread", f"The {args.model} job's models over seeds and BLAS kernels", [_markdown_spread(table)],
-            table, json.loads((out / "run.json").read_text()), figures=False)
+    _report(out, "spread", f"The {args.model} job's models over seeds and BLAS kernels",
+            [_markdown_spread(table)], table, figures=False)

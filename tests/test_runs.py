@@ -663,16 +663,15 @@ def test_under_a_kernel_a_record_of_another_machine_or_of_none_is_trained_again_
     assert (made.runs, printed) == ([], "")
 
 
-def test_compare_runs_the_largest_horizon_first_and_refuses_a_worker_that_left_no_record(
+def test_a_run_trains_the_largest_horizon_first_and_refuses_a_worker_that_left_no_record(
         tmp_path, monkeypatch):
     seen = []
     monkeypatch.setattr(runs, "run_parallel",
                         lambda todo, jobs, stream, threads: seen.extend(todo))
     rows = (runs.Row("E2C", dict(K=1, stability="none")), runs.Row("ms-E2C(7)", dict(K=7)))
     args = SimpleNamespace(data_n=40, data_dir="cache", train_args=[], train_options={})
-    made = runs._plan(rows, [0], 5, tmp_path, args, stream=io.StringIO())
     with pytest.raises(RuntimeError, match="incomplete after its training: .*seed0"):
-        runs._compare(rows, made, 2)
+        runs._run(rows, [0], 5, tmp_path, args, 2, stream=io.StringIO())
     assert [name for name, *_ in seen] == ["ms-E2C(7), seed 0", "E2C, seed 0"]
 
 
@@ -783,8 +782,6 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
     assert runs._row_seeds(parts["length"][0], [0, 1, 2]) == [0]
     assert [runs._row_steps(row, 9000) for row in (runs.TABLE1[2], long_mean, parts["recipe"][0],
                                                    runs.Row("mine", {}))] == [9000, 45000, 9000, 9000]
-    assert [runs._part_of(name) for name in ("E2C", "E2C, mean, long", "mine")] == \
-        ["table1", "length", None]
 
 
 def test_the_main_jobs_rows_are_e2c_longer_and_ms_e2c_5_with_the_boost():

@@ -64,9 +64,11 @@ def bench(N=128, K=5, repeats=20, seed=0, decode_chunk=None):
     decoders; prints a table. decode_chunk: Config.decode_chunk (None: its default)."""
     rng = np.random.default_rng(seed)
     chunk = "default" if decode_chunk is None else decode_chunk
-    blas = machine()["blas"]
+    here = machine()
+    blas = here["blas"]
     print(f"loss_and_grads, N={N}, K={K}, float32, decode_chunk={chunk}, best of {repeats} "
-          f"calls; {blas['library']} {blas['kernel']}, BLAS threads: {blas['threads']}")
+          f"calls; {blas['library']} {blas['kernel']}, BLAS threads: {blas['threads']}, "
+          f"numpy's SIMD: {here['simd']}")
     print(f"{'decoder':>8} {'ms/call':>9} {'GFLOP/s':>9} {'+Adam ms':>9}")
     for decoder in DECODERS:
         cfg = Config(K=K, decoder=decoder, decode_chunk=decode_chunk)
@@ -97,14 +99,28 @@ def _numpy_blas(libraries):
     return next((i for i in blas if str(Path(i.get("filepath", "")).resolve()).startswith(home)),
                 blas[0] if blas else {})
 
+def numpy_simd():
+    """The widest of numpy's own SIMD kernels (its ufuncs: exp, log, sums) that it runs here,
+    as numpy names it: "X86_V3" (AVX2), "X86_V4" or "AVX512_ICL" (AVX-512), ... It is picked
+    at import by the CPU, and NPY_DISABLE_CPU_FEATURES narrows it; float32 results differ in
+    their last digits between two of them as between two BLAS kernels. None if unknown."""
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:                                   # numpy 1
+        from numpy.core import _multiarray_umath as umath
+    features = getattr(umath, "__cpu_features__", {})
+    runs = [t for t in getattr(umath, "__cpu_dispatch__", ()) if features.get(t)]
+    return runs[-1] if runs else None
+
 def machine():
     """What a run's float32 numbers depend on besides the code and its settings: numpy's
-    version, the BLAS library numpy calls, its version, the kernel it runs (OpenBLAS picks
-    it by CPU, or takes OPENBLAS_CORETYPE) and its threads, read by threadpoolctl; and the
-    CPU's model. Two runs that differ on another machine differ here too, or not."""
+    version and its SIMD kernels (`numpy_simd`), the BLAS library numpy calls, its version,
+    the kernel it runs (OpenBLAS picks it by CPU, or takes OPENBLAS_CORETYPE) and its threads,
+    read by threadpoolctl; and the CPU's model. Two runs that differ on another machine
+    differ here too, or not."""
     import threadpoolctl
     blas = _numpy_blas(threadpoolctl.threadpool_info())
-    return {"numpy": np.__version__,
+    return {"numpy": np.__version__, "simd": numpy_simd(),
             "blas": {"library": blas.get("internal_api"), "version": blas.get("version"),
                      "kernel": blas.get("architecture"), "threads": blas.get("num_threads")},
             "cpu": _cpu_model()}

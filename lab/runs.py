@@ -281,9 +281,12 @@ def _train_command(argv):
 
 def command_line(argv):
     """The shell line that makes a result again: the BLAS kernel and threads this process
-    runs under, then `python mse2c.py` and argv."""
+    runs under (and the numpy SIMD kernels it was held to, if it was), then `python mse2c.py`
+    and argv."""
     blas = machine()["blas"]
     env = {"OPENBLAS_CORETYPE": blas["kernel"], "OPENBLAS_NUM_THREADS": blas["threads"]}
+    if os.environ.get("NPY_DISABLE_CPU_FEATURES"):
+        env["NPY_DISABLE_CPU_FEATURES"] = os.environ["NPY_DISABLE_CPU_FEATURES"]
     return " ".join(f"{k}={shlex.quote(str(v))}" for k, v in env.items()) + " " + shlex.join(
         ["python", "mse2c.py"] + list(argv))
 
@@ -795,12 +798,13 @@ def _protocol_note(record):
             f"records of {len(reused)}" + (f" ({unknown} of which name no machine)" if unknown
                                            else "")
             + f"; their training times sum to {hours:.1f} h (run.json, per model)")
+    simd = f" ({record['simd']})" if record.get("simd") else ""
     return (f"\n{how}; seeds {record['seeds']}, {record['steps']} steps each{longer}. Map "
             f"columns: see docs/evaluation.md, \"How the maps are judged\"; a map is right when "
             f"both are above 0.95. Made by `{record['command']}` in "
             f"{record['wall_seconds'] / 60:.1f} min on {record['cores']} cores, at "
             f"{record['speed']['loss_and_grads_ms']:.1f} ms per {record['speed']['of']}; numpy "
-            f"{record['numpy']}, {record['blas']['library']} {record['blas']['version']}, "
+            f"{record['numpy']}{simd}, {record['blas']['library']} {record['blas']['version']}, "
             f"{record['cpu']}. {made}.\n")
 
 def _report(out, name, title, sections, table, figures=True):

@@ -4,11 +4,13 @@ holds (each option, each transition, both decoders, both dtypes), the outputs of
 the curves, the evaluations along the way), then `evaluate`, the latent map and control's
 one-step linearisation of the trained model. Each array is kept as the SHA-256 of its
 bytes, so that "identical" means np.array_equal, bit for bit, with its sum and its sum of
-absolute values for a machine whose BLAS kernel has no fixture of its own.
+absolute values for a machine with no fixture of its own. A fixture is of a BLAS kernel
+and of numpy's SIMD kernels (`lab.bench.numpy_simd`): both change float32's last digits.
 
-    python tests/fingerprints.py            writes tests/fixtures/fingerprints-<kernel>.json
+    python tests/fingerprints.py     writes tests/fixtures/fingerprints-<kernel>-<simd>.json
 
-(under OPENBLAS_CORETYPE=<kernel> for another kernel; one BLAS thread either way); tests/test_fingerprints.py compares.
+under OPENBLAS_CORETYPE=<kernel> for another BLAS kernel and NPY_DISABLE_CPU_FEATURES for
+narrower SIMD (docs/tests.md); one BLAS thread either way. tests/test_fingerprints.py compares.
 """
 
 from __future__ import annotations
@@ -123,14 +125,18 @@ def _fingerprint(name):
 
 
 def kernel():
-    return machine()["blas"]["kernel"]
+    """This machine's fixture name: the BLAS kernel and numpy's SIMD kernels."""
+    here = machine()
+    return f"{here['blas']['kernel']}-{here['simd']}"
 
 
 def main():
     FIXTURES.mkdir(exist_ok=True)
     prints = {name: fingerprint(name) for name in VARIANTS}
     path = FIXTURES / f"fingerprints-{kernel()}.json"
-    path.write_text(json.dumps({"kernel": kernel(), "variants": prints}, indent=0) + "\n")
+    here = machine()
+    path.write_text(json.dumps({"kernel": here["blas"]["kernel"], "simd": here["simd"],
+                                "variants": prints}, indent=0) + "\n")
     print(f"wrote {path}: {len(prints)} variants, "
           f"{sum(len(v) for v in prints.values())} arrays")
 

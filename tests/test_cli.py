@@ -514,7 +514,7 @@ def test_tiny_table1_writes_its_tables_figures_and_records_and_trains_only_what_
     assert "\n| E2C | 0 | " in text and "## Stability ablation" not in text
     record = json.loads((out_dir / "run.json").read_text())
     assert set(record) == {"command", "seeds", "steps", "jobs", "threads", "train_args", "parts",
-                           "data", "cores", "speed", "numpy", "blas", "cpu", "wall_seconds",
+                           "data", "cores", "speed", "numpy", "simd", "blas", "cpu", "wall_seconds",
                            "models"}
     assert record["command"] == shlex.join(["python", "mse2c.py"] + args)
     assert (record["seeds"], record["steps"], record["jobs"], record["threads"]) == ([0], 3, 2, 1)

@@ -1,8 +1,9 @@
 """The model's numbers, bit for bit: every variant of tests/fingerprints.py (each option,
 each transition, both decoders, both dtypes) against the fixture made for this BLAS kernel
-(tests/fixtures/fingerprints-<kernel>.json, one BLAS thread). On a kernel with no fixture
-of its own, float32 sums differ in their last digits: there the losses, the evaluations and
-the trained parameters are held to 1e-4 of their size instead."""
+and numpy's SIMD kernels (tests/fixtures/fingerprints-<kernel>-<simd>.json, one BLAS
+thread). On a machine with no fixture of its own, float32 sums differ in their last digits:
+there the losses, the evaluations and the trained parameters are held to 1e-4 of their size
+instead."""
 
 import json
 
@@ -17,7 +18,7 @@ STEADY = ("loss", "terms/", "evaluate/", "train/params/", "train/curves/", "late
 
 
 def _fixture():
-    path = FIXTURE if FIXTURE.exists() else fingerprints.FIXTURES / "fingerprints-Haswell.json"
+    path = FIXTURE if FIXTURE.exists() else fingerprints.FIXTURES / "fingerprints-Haswell-X86_V3.json"
     return json.loads(path.read_text())["variants"]
 
 

@@ -349,6 +349,21 @@ def test_the_machine_is_read_as_the_process_runs_it():
     assert read["blas"] == {"library": blas["internal_api"], "version": blas["version"],
                             "kernel": blas.get("architecture"), "threads": 1}
     assert isinstance(read["cpu"], str)
+    assert read["simd"] == bench.numpy_simd()
+
+
+def test_numpys_simd_is_the_widest_kernel_it_runs_and_narrows_as_it_is_told():
+    """NPY_DISABLE_CPU_FEATURES takes AVX-512 away: numpy then runs no AVX-512 kernel."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    assert bench.numpy_simd() in list(__cpu_dispatch__) + [None]
+    code = "import lab.bench; print(lab.bench.numpy_simd())"
+    off = " ".join(t for t, has in __cpu_features__.items()
+                   if has and t.startswith(("AVX512", "X86_V4")))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=Path(runs.__file__).parent.parent,
+                          env=dict(os.environ, NPY_DISABLE_CPU_FEATURES=off))
+    narrowed = done.stdout.strip()
+    assert not narrowed.startswith(("AVX512", "X86_V4")), (narrowed, done.stderr[-300:])
 
 
 def spread_metrics(state, r2, unfolded=1.0):

@@ -528,13 +528,17 @@ def _right(metrics):
     """Whether a model's map is right: unfolded and affine R² both above 0.95."""
     return metrics["unfolded"] > 0.95 and metrics["affine_r2"] > 0.95
 
+def _md(head, rows):
+    """A Markdown table: its header's cells, then each row's."""
+    return "\n".join(["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+                     + ["| " + " | ".join(map(str, cells)) + " |" for cells in rows]) + "\n"
+
 def _markdown_table(table, paper=True):
     """The table of `_aggregate` as Markdown, beside the paper's numbers; the spread across
     seeds, in brackets, where a method has more than one seed."""
-    lines = ["| method | state loss | next state loss | public code's protocol: state loss | "
-             "next state loss | map unfolded | map affine R² | right maps |"
-             + (" paper: state loss | paper: next state loss |" if paper else ""),
-             "|---|---|---|---|---|---|---|---|" + ("---|---|" if paper else "")]
+    head = ["method", "state loss", "next state loss", "public code's protocol: state loss",
+            "next state loss", "map unfolded", "map affine R²", "right maps"]
+    lines = []
     for name, e in table.items():
         def seeds(key, digits):                # the spread across seeds, if there are seeds
             return f" (± {e[key]['seed_std']:.{digits}f})" if e["runs"] > 1 else ""
@@ -547,21 +551,17 @@ def _markdown_table(table, paper=True):
         if paper:
             theirs = PAPER_TABLE1.get(name.split(",")[0])
             cells += [f"{m} ± {sd}" for m, sd in theirs] if theirs else ["-", "-"]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        lines.append(cells)
+    return _md(head + ["paper: state loss", "paper: next state loss"] * paper, lines)
 
 def _markdown_runs(table):
     """Every model of `_aggregate`, one row each."""
-    lines = ["| method | seed | state loss | next state loss | public: state loss | "
-             "next state loss | unfolded | affine R² | diverged | training, min |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, e in table.items():
-        for seed, r in enumerate(e["seeds"]):
-            losses = " | ".join(f"{r[key]['mean']:.2f}" for key in EVAL_NAMES)
-            minutes = "-" if r["seconds"] is None else f"{r['seconds'] / 60:.1f}"
-            lines.append(f"| {name} | {seed} | {losses} | {r['unfolded']:.3f} | "
-                         f"{r['affine_r2']:.3f} | {r['diverged'] or '-'} | {minutes} |")
-    return "\n".join(lines) + "\n"
+    return _md(["method", "seed", "state loss", "next state loss", "public: state loss",
+                "next state loss", "unfolded", "affine R²", "diverged", "training, min"],
+               [[name, seed, *(f"{r[key]['mean']:.2f}" for key in EVAL_NAMES),
+                 f"{r['unfolded']:.3f}", f"{r['affine_r2']:.3f}", r["diverged"] or "-",
+                 "-" if r["seconds"] is None else f"{r['seconds'] / 60:.1f}"]
+                for name, e in table.items() for seed, r in enumerate(e["seeds"])])
 
 def _part_sections(parts, table):
     """The Markdown tables of the parts of Table 1 that were run, each row after the rows it
@@ -581,14 +581,14 @@ def _markdown_times(parts, table):
     """Per part of Table 1 that was run: its models and the sum of their training times
     (each model's `seconds`, on the cores it shared with the others); models whose record
     holds no time are counted, not taken as zero."""
-    lines = ["| part | models | training time, summed over its models |", "|---|---|---|"]
+    lines = []
     for part in (p for p in TABLE1_PARTS if p in parts):
         seconds = [r["seconds"] for row in TABLE1_PARTS[part] for r in table[row.name]["seeds"]]
         known = [t for t in seconds if t is not None]
         unknown = len(seconds) - len(known)
-        lines.append(f"| {part} | {len(seconds)} | {sum(known) / 60:.0f} min"
-                     + (f", and {unknown} without a recorded time" if unknown else "") + " |")
-    return "\n".join(lines) + "\n"
+        lines.append([part, len(seconds), f"{sum(known) / 60:.0f} min" + (
+            f", and {unknown} without a recorded time" if unknown else "")])
+    return _md(["part", "models", "training time, summed over its models"], lines)
 
 
 # --- a model's figures and analysis ----------------------------------------------------
@@ -661,9 +661,6 @@ def _exact_analysis(out, data, tasks):
 def _markdown_control(rows, analyses, exact, protocol):
     """Control on one protocol, every planner, mean ± std across each method's models, then
     the exact model, the oracle and, on the corner protocol, the papers."""
-    lines = ["| method | iLQR: score | ends in goal | roadmap + iLQR: score | of the oracle | "
-             "final distance | ends in goal | blocked moves | repeated | plain roadmap: score "
-             "| ends in goal |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     oracle = exact[protocol]["oracle"]["score"]
 
     def stat(values, digits=3):
@@ -678,27 +675,22 @@ def _markdown_control(rows, analyses, exact, protocol):
                 stat(get("roadmap", "blocked"), 2), stat(get("roadmap", "repeated"), 2),
                 stat(get("roadmap_plain", "score")), stat(get("roadmap_plain", "ends_in_goal"), 2)]
 
-    for row in rows:
-        lines.append(f"| {row.name} | " + " | ".join(cells(analyses[row.name])) + " |")
-    lines.append("| exact model (`exact_planar_model`) | " + " | ".join(
-        c.split(" ±")[0] for c in cells([exact])) + " |")
     o = exact[protocol]["oracle"]
-    lines.append(f"| oracle (shortest path on the true grid) | - | - | {o['score']:.3f} | 100 % | "
-                 f"{o['final_distance']:.2f} | {o['ends_in_goal']:.2f} | 0 | 0 | - | - |")
+    lines = [[row.name, *cells(analyses[row.name])] for row in rows] + [
+        ["exact model (`exact_planar_model`)", *(c.split(" ±")[0] for c in cells([exact]))],
+        ["oracle (shortest path on the true grid)", "-", "-", f"{o['score']:.3f}", "100 %",
+         f"{o['final_distance']:.2f}", f"{o['ends_in_goal']:.2f}", 0, 0, "-", "-"]]
     if protocol == "corner":
-        lines += ["| PCC, as PC3 reports it | 0.566 ± 0.032 |" + " - |" * 9,
-                  "| PC3, as it reports itself | 0.744 ± 0.008 |" + " - |" * 9]
-    return "\n".join(lines) + "\n"
+        lines += [["PCC, as PC3 reports it", "0.566 ± 0.032"] + ["-"] * 9,
+                  ["PC3, as it reports itself", "0.744 ± 0.008"] + ["-"] * 9]
+    return _md(["method", "iLQR: score", "ends in goal", "roadmap + iLQR: score",
+                "of the oracle", "final distance", "ends in goal", "blocked moves", "repeated",
+                "plain roadmap: score", "ends in goal"], lines)
 
 def _markdown_diagnosis(rows, analyses, exact):
     """The diagnosis (`control.diagnosis`) and curvature per method, mean across its models."""
-    lines = ["| method | passages: one-step error | wrong move | blocked choice | grid step | "
-             "rooms: one-step error | wrong move | blocked choice | grid step | "
-             "coverage, passages / rooms | Taylor error | A_t spread |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-
     def row(name, entries):
-        cells = []
+        cells = [name]
         for region in ("passages", "rooms"):
             d = [e["diagnosis"][region] for e in entries]
             cells += [f"{np.mean([x['prediction_error'] for x in d]):.3f}",
@@ -710,11 +702,13 @@ def _markdown_diagnosis(rows, analyses, exact):
         for key in ("taylor_error", "A_spread"):
             values = [e["curvature"][key] for e in entries]
             cells.append("-" if any(v is None for v in values) else f"{np.mean(values):.4f}")
-        return f"| {name} | " + " | ".join(cells) + " |"
+        return cells
 
-    lines += [row(r.name, analyses[r.name]) for r in rows]
-    lines.append(row("exact model (`exact_planar_model`)", [exact]))
-    return "\n".join(lines) + "\n"
+    measures = ["wrong move", "blocked choice", "grid step"]
+    return _md(["method", "passages: one-step error", *measures, "rooms: one-step error",
+                *measures, "coverage, passages / rooms", "Taylor error", "A_t spread"],
+               [row(r.name, analyses[r.name]) for r in rows]
+               + [row("exact model (`exact_planar_model`)", [exact])])
 
 def _control_sections(rows, analyses, exact, tasks):
     """The Markdown of control: a table per protocol, then the diagnosis."""

@@ -10,12 +10,10 @@ extension points (mse2c.py, section 5) when this module is imported.
     Non-linear E2C, z' = f(z, a) + noise        transition="nonlinear"       TRANSITIONS
     a convolutional encoder                     encoder="conv"               ENCODERS
 
-The first five are the public code's choices (docs/reference.md), the means and draws the
-two other readings of the paper's (4); each is explained beside its code below. Every name
-here is the option's own: mse2c's paper path carries none of them.
+The first five are the public code's choices (docs/reference.md), the last two the two other
+readings of the paper's (4) (docs/choices.md); each is explained and put in its table below.
+Every name here is the option's own: mse2c's paper path carries none of them.
 """
-
-from __future__ import annotations
 
 import math
 from types import SimpleNamespace
@@ -27,34 +25,35 @@ from mse2c import (CONV_KERNEL, CONV_PADDING, CONV_STRIDE, _add_gradients, _im2c
                    _map_side, _outer, cholesky, mlp_backward, mlp_forward, relu_backward,
                    relu_forward)
 
-def _refuse(field, value, why):
-    raise ValueError(f"{field}: {value!r} {why}")
+def _refusing(field, *rules):
+    """An entry's .check(cfg) from rules (refused, why): the first whose refused(cfg) holds
+    raises ValueError("<field>: <cfg's value> <why>"), why formatted with cfg."""
+    def check(cfg):
+        for refused, why in rules:
+            if refused(cfg):
+                raise ValueError(f"{field}: {getattr(cfg, field)!r} {why.format(cfg=cfg)}")
+    return check
 
-def _dense_only(field, value, cfg):
-    if cfg.encoder == "conv" or cfg.decoder == "deconv":
-        _refuse(field, value, f"applies to the dense networks, the public code's, got "
-                f"encoder={cfg.encoder!r}, decoder={cfg.decoder!r}")
+_DENSE_ONLY = (lambda cfg: cfg.encoder == "conv" or cfg.decoder == "deconv",
+               "applies to the dense networks, the public code's, got encoder={cfg.encoder!r}, "
+               "decoder={cfg.decoder!r}")
 
 
 # --- BatchNorm (norm="batch"), the public code's ------------------------------------
 #
 # y = gamma x^ + beta, x^ = (x - m) / sqrt(v + BN_EPS) per feature, before every hidden ReLU
-# of the dense networks. In a training pass (mse2c.training_notes() is a dict) m and v are the
-# batch's mean and biased variance, noted for `train`, which moves the running statistics a
-# BN_MOMENTUM of the way to them after the step (the variance unbiased, as PyTorch's); in
-# evaluation m and v are the running statistics, kept in params as buffers.
+# of the dense networks. In a training pass m, v are the batch's, noted in training_notes()
+# for `train` to move the running statistics towards after the step; in evaluation they are
+# the running ones, kept in params as buffers (docs/training.md).
 
 BN_EPS, BN_MOMENTUM = 1e-5, 0.1             # PyTorch's BatchNorm1d defaults
 
 def batchnorm_forward(x, gamma, beta, running=None):
     """x (M, F), gamma, beta (F,); running: (mean, var) in evaluation, None in training (the
     batch's). -> y, cache; the cache's last entry, in training, is (m, v M / (M - 1))."""
-    batch = None
-    if running is None:
-        m, v = x.mean(axis=0), x.var(axis=0)
-        batch = (m, v * (x.shape[0] / max(1, x.shape[0] - 1)))      # the variance unbiased
-    else:
-        m, v = running
+    M = x.shape[0]
+    m, v = (x.mean(axis=0), x.var(axis=0)) if running is None else running
+    batch = (m, v * (M / max(1, M - 1))) if running is None else None   # the variance unbiased
     inv_std = 1.0 / np.sqrt(v + BN_EPS)
     x_hat = (x - m) * inv_std
     return gamma * x_hat + beta, (x_hat, inv_std, gamma, batch)
@@ -84,35 +83,29 @@ def _bn_backward(dh, cache, layer, grads):
     return dh
 
 def update_running_statistics(params, notes):
-    """After a training step, in place: each running mean and variance moves a BN_MOMENTUM
-    of the way to the step's (notes: layer -> (m, v), from the step's training pass)."""
+    """After a step, in place: each running m, v moves BN_MOMENTUM of the way to notes[layer]."""
     for layer, (mean, var) in notes.items():
         for name, value in ((".bn_mean", mean), (".bn_var", var)):
             params[layer + name] *= 1.0 - BN_MOMENTUM
             params[layer + name] += BN_MOMENTUM * value
 
-def _bn_check(cfg):
-    _dense_only("norm", "batch", cfg)
-    if cfg.transition == "nonlinear" or cfg.decode_chunk is not None:
-        _refuse("norm", "batch", "takes its statistics over one pass of each network, got "
-                f"transition={cfg.transition!r} (nonlinear: K passes), decode_chunk="
-                f"{cfg.decode_chunk!r} (expected None)")
-
-
-BATCHNORM = SimpleNamespace(
-    specs=lambda layer, width: {f"{layer}.{part}": ((width,), 0.0)
-                                for part in ("bn_gamma", "bn_beta", "bn_mean", "bn_var")},
+mse2c.BUFFERS.update({".bn_mean", ".bn_var"})
+mse2c.NORMALISERS["batch"] = SimpleNamespace(
+    specs=lambda layer, width: {f"{layer}.bn_{part}": ((width,), 0.0)
+                                for part in ("gamma", "beta", "mean", "var")},
     means=lambda specs: {name: 1.0 for name in specs if name.endswith((".bn_gamma", ".bn_var"))},
     forward=_bn_forward, backward=_bn_backward, after_step=update_running_statistics,
-    check=_bn_check)
+    check=_refusing("norm", _DENSE_ONLY, (
+        lambda cfg: cfg.transition == "nonlinear" or cfg.decode_chunk is not None,
+        "takes its statistics over one pass of each network, got transition={cfg.transition!r}"
+        " (nonlinear: K passes), decode_chunk={cfg.decode_chunk!r} (expected None)")))
 
 
 # --- orthogonal weights (weight_init="orthogonal"), the public code's -----------------
 
 def orthogonal(a):
-    """The orthogonal factor Q of a Gaussian matrix a (I, O) (Q's columns orthonormal, or
-    its rows when I < O), signs fixed by R's diagonal so that Q is uniform (Haar), as
-    torch.nn.init.orthogonal_ (gain 1)."""
+    """The orthogonal factor Q of a Gaussian a (I, O) (columns orthonormal, or rows if I < O),
+    signs fixed by R's diagonal so Q is uniform (Haar), as torch.nn.init.orthogonal_ (gain 1)."""
     wide = a.shape[0] < a.shape[1]
     q, r = np.linalg.qr(a.T if wide else a)
     q = q * np.sign(np.diagonal(r))
@@ -127,58 +120,44 @@ def _orthogonal_draw(name, shape, std, rng, params):
         return rng.uniform(-1.0, 1.0, shape) / math.sqrt(params[name[:-1] + "W"].shape[0])
     return rng.standard_normal(shape) * std
 
-def _orthogonal_check(cfg):
-    _dense_only("weight_init", "orthogonal", cfg)
-    if cfg.transition_init == "identity":
-        _refuse("weight_init", "orthogonal", "starts the transition where the public code "
-                "does, with no small heads: it takes transition_init='small', got 'identity'")
-
-
-ORTHOGONAL = _orthogonal_draw
-ORTHOGONAL.check = _orthogonal_check
+_orthogonal_draw.check = _refusing("weight_init", _DENSE_ONLY, (
+    lambda cfg: cfg.transition_init == "identity", "starts the transition where the public "
+    "code does, with no small heads: it takes transition_init='small', got 'identity'"))
+mse2c.INITIALISERS["orthogonal"] = _orthogonal_draw
 
 
 # --- A_t = I + v r^T (A_form="rank1"), the public code's -------------------------------
 #
 # Two heads v, r (Z each) instead of A's Z x Z: A_t starts near I whatever the heads' start.
 
-def _rank1_backward(dA, heads):
-    return {"v": np.einsum("nij,nj->ni", dA, heads["r"]),          # undoes v r^T
-            "r": np.einsum("nij,ni->nj", dA, heads["v"])}
-
-def _rank1_check(cfg):
-    if cfg.transition != "locally_linear":
-        _refuse("A_form", "rank1", f"applies to transition='locally_linear' only, got "
-                f"transition={cfg.transition!r}")
-
-
-RANK1 = SimpleNamespace(
-    heads=lambda Z: {"v": Z, "r": Z},
+mse2c.A_FORMS["rank1"] = SimpleNamespace(
+    heads=lambda Z: {"v": Z, "r": Z}, start=lambda Z: {},
     matrix=lambda heads, N, Z: np.eye(Z, dtype=heads["v"].dtype)
     + heads["v"][:, :, None] * heads["r"][:, None, :],              # A = I + v r^T
-    backward=_rank1_backward, start=lambda Z: {}, check=_rank1_check)
+    backward=lambda dA, heads: {"v": np.einsum("nij,nj->ni", dA, heads["r"]),  # undoes v r^T
+                                "r": np.einsum("nij,ni->nj", dA, heads["v"])},
+    check=_refusing("A_form", (lambda cfg: cfg.transition != "locally_linear",
+                               "applies to transition='locally_linear' only, got "
+                               "transition={cfg.transition!r}")))
 
 
 # --- the decoder inputs (decoder_input="mean", "marginal") ---------------------------
 #
-# The paper's bound decodes s_{t+j} at the sample z^_{t+j} of (4). Given z_t, (4)'s law is
-# Q^j only where A, B, o are constants (the global transition); two other readings:
-# "mean": at Q^j's mean mu^j (2) (nonlinear: f(z^_{t+j-1}, a_{t+j-1})), as the public code
-#     decodes its noise-free rollout;
-# "marginal": at a draw mu^j + L_j w_j of Q^j itself, L_j L_j^T = Sigma^j (3), whose
-#     gradient reaches Sigma^j through the Cholesky factor (`cholesky_backward`).
+# The paper's bound decodes the samples z^_{t+j} of (4), whose law given z_t is Q^j only for
+# the global transition. Two other readings (docs/choices.md): "mean" decodes Q^j's mean mu^j
+# (2) (nonlinear: f(z^_{t+j-1}, a_{t+j-1})), as the public code does; "marginal" a draw
+# mu^j + L_j w_j of Q^j itself, L_j L_j^T = Sigma^j (3), a linear transition's, its gradient
+# reaching Sigma^j through L_j (`cholesky_backward`).
 
 def cholesky_backward(L, dL):
-    """dS from dL through S = L L^T (Murray 2016, "Differentiation of the Cholesky
-    decomposition"): P = the lower triangle of L^T dL, its diagonal halved; dS = L^-T P L^-1,
-    symmetrised (S is symmetric, so only dS's symmetric part counts). dL's upper triangle,
-    where L holds zeros, is ignored."""
+    """dS (..., Z, Z) from dL through S = L L^T (Murray 2016, "Differentiation of the Cholesky
+    decomposition"): P = tril(L^T dL), its diagonal halved; dS = L^-T P L^-1, symmetrised (S
+    is symmetric). dL's upper triangle, where L holds zeros, is ignored."""
     P = np.tril(np.swapaxes(L, -1, -2) @ np.tril(dL))
     P = P - 0.5 * P * np.eye(L.shape[-1], dtype=L.dtype)
     L_inv = np.linalg.inv(L)
     dS = np.swapaxes(L_inv, -1, -2) @ P @ L_inv
     return 0.5 * (dS + np.swapaxes(dS, -1, -2))
-
 
 MEAN = SimpleNamespace(
     forward=lambda out, noise: out["mu_hat"],
@@ -195,22 +174,18 @@ def _marginal_backward(dz_pred, dmu_hat, dSigma_hat, out, noise):
     dSigma_hat = dSigma_hat + cholesky_backward(out["L_hat"], _outer(dz_pred, noise["w"]))
     return MEAN.backward(dz_pred, dmu_hat, dSigma_hat, out, noise)
 
-def _marginal_check(cfg):
-    if cfg.transition == "nonlinear":
-        _refuse("decoder_input", "marginal", "needs a linear transition's Sigma^j (3), got "
-                "transition='nonlinear'")
-
-
-MARGINAL = SimpleNamespace(forward=_marginal_forward, backward=_marginal_backward,
-                           check=_marginal_check)
+mse2c.DECODER_INPUTS.update(mean=MEAN, marginal=SimpleNamespace(
+    forward=_marginal_forward, backward=_marginal_backward,
+    check=_refusing("decoder_input", (lambda cfg: cfg.transition == "nonlinear", "needs a linear "
+                                      "transition's Sigma^j (3), got transition='nonlinear'"))))
 
 
 # --- Non-linear E2C (transition="nonlinear") ------------------------------------------
 #
-# Table 1's first row: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, f an MLP on [z, a];
-# Q^j = N(f(z^_{t+j-1}, a_{t+j-1}), Sigma_W), the exact law of each sample given the one
-# before it. transition_init="identity": f = z + B_init I a + g([z, a]), g with a small last
-# layer: the skip moves where f starts, not what f can be; "small": f = g, E2C's.
+# Table 1's first row: z^_{t+j} = f(z^_{t+j-1}, a_{t+j-1}) + sigma_w w_j, f an MLP on [z, a],
+# Q^j = N(f(...), Sigma_W) the exact law of each sample given the one before it (docs/choices.md).
+# transition_init="identity": f = z + B_init I a + g([z, a]), g with a small last layer (the
+# skip moves where f starts, not what f can be); "small": f = g, E2C's.
 
 def _skip_B(cfg, dtype):
     """B_init I (Z, U), the fixed skip from a: zero-padded or cut when U != Z."""
@@ -219,14 +194,13 @@ def _skip_B(cfg, dtype):
 def nonlinear_specs(cfg):
     """The parameters of g: dense layers "trans.<i>", (Z + U) -> hidden -> Z."""
     sizes = (cfg.z_dim + cfg.u_dim,) + cfg.transition_hidden + (cfg.z_dim,)
-    specs = {}
-    for i in range(len(sizes) - 1):
-        last = i == len(sizes) - 2
-        std = math.sqrt((1.0 if last else 2.0) / sizes[i])
-        if last and cfg.transition_init == "identity":
-            std = 0.1 / math.sqrt(sizes[i])          # g small: f starts near z + B_init a
-        specs[f"trans.{i}.W"] = ((sizes[i], sizes[i + 1]), std)
-        specs[f"trans.{i}.b"] = ((sizes[i + 1],), 0.0)
+    specs, last = {}, len(sizes) - 2
+    for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:])):
+        std = math.sqrt((1.0 if i == last else 2.0) / n_in)
+        if i == last and cfg.transition_init == "identity":
+            std = 0.1 / math.sqrt(n_in)              # g small: f starts near z + B_init a
+        specs[f"trans.{i}.W"] = ((n_in, n_out), std)
+        specs[f"trans.{i}.b"] = ((n_out,), 0.0)
     return specs
 
 def nonlinear_step_forward(params, cfg, z, a):
@@ -274,34 +248,25 @@ def nonlinear_jacobians(params, cfg, z, a):
     """f(z, a) and its Jacobians, one backward pass of f per output: z (P, Z), a (P, U) ->
     f (P, Z), F_z (P, Z, Z), F_a (P, Z, U)."""
     out, cache = nonlinear_step_forward(params, cfg, z, a)
-    Fz, Fa = [], []
-    for i in range(cfg.z_dim):
-        unit = np.zeros_like(out)
-        unit[:, i] = 1.0
-        dz, da = nonlinear_step_backward(unit, cache, cfg, {})          # d f_i / d z, d a
-        Fz.append(dz)
-        Fa.append(da)
-    return out, np.stack(Fz, axis=1), np.stack(Fa, axis=1)
+    rows = [nonlinear_step_backward(np.tile(unit, (len(out), 1)), cache, cfg, {})
+            for unit in np.eye(cfg.z_dim, dtype=out.dtype)]           # d f_i / d z, d a
+    return out, np.stack([dz for dz, _ in rows], axis=1), np.stack([da for _, da in rows], axis=1)
 
-
-NONLINEAR = SimpleNamespace(
+mse2c.TRANSITIONS["nonlinear"] = SimpleNamespace(
     specs=nonlinear_specs, rollout_forward=nonlinear_rollout_forward,
-    rollout_backward=nonlinear_rollout_backward,
-    step=lambda params, cfg, z, u: nonlinear_step_forward(params, cfg, z, u)[0],
-    jacobians=nonlinear_jacobians, calls=lambda cfg: cfg.K)
+    rollout_backward=nonlinear_rollout_backward, jacobians=nonlinear_jacobians,
+    step=lambda params, cfg, z, u: nonlinear_step_forward(params, cfg, z, u)[0])
 
 
 # --- the convolutional encoder (encoder="conv") ---------------------------------------
 #
 # Stride-2 convolutions (kernel 4, padding 1) with ReLUs, conv_channels wide, then the dense
-# stack on the flattened map. The convolution is the transposed one's adjoint: its forward
-# is mse2c.conv_transpose2d_backward's product in x, its backward in x the transposed
-# convolution's forward (mse2c's `_im2col` and `_col2im`).
+# stack on the flattened map. The convolution is the deconv decoder's adjoint: in x, its
+# forward is mse2c.conv_transpose2d_backward's product, its backward conv_transpose2d_forward's.
 
 def conv2d_forward(x, W, b, stride=1, padding=0):
-    """Cross-correlation, as deep-learning libraries define convolution.
-    x (C_in, H, W, M), W (C_out, C_in, k, k), b (C_out,)
-    -> y (C_out, (H + 2p - k) // s + 1, (W + 2p - k) // s + 1, M)."""
+    """Cross-correlation, as deep-learning libraries define convolution: x (C_in, H, W, M),
+    W (C_out, C_in, k, k), b (C_out,) -> y (C_out, (H+2p-k) // s + 1, (W+2p-k) // s + 1, M)."""
     C_in, H, Wd, M = x.shape
     C_out, _, k, _ = W.shape
     H_out, W_out = (H + 2 * padding - k) // stride + 1, (Wd + 2 * padding - k) // stride + 1
@@ -315,23 +280,21 @@ def conv2d_backward(dy, cache, need_dx=True):
     db (C_out,)."""
     cols, W, x_shape, stride, padding = cache
     C_out, C_in, k, _ = W.shape
-    _, H_out, W_out, M = dy.shape
     dy_flat = dy.reshape(C_out, -1)
     dW = (cols @ dy_flat.T).T.reshape(W.shape)                       # undoes W @ cols
     dx = None
     if need_dx:
         dcols = W.transpose(2, 3, 1, 0).reshape(-1, C_out) @ dy_flat   # rows (k, k, C_in)
-        dx = mse2c._col2im(dcols.reshape(k, k, C_in, H_out, W_out, M), stride, padding,
-                     x_shape[1], x_shape[2], 0)                  # undoes _im2col
+        dx = mse2c._col2im(dcols.reshape((k, k, C_in) + dy.shape[1:]), stride, padding,
+                           x_shape[1], x_shape[2], 0)                 # undoes _im2col
     return dx, dW, dy.sum(axis=(1, 2, 3))
 
 def conv_specs(cfg):
-    k, channels = CONV_KERNEL, (1,) + cfg.conv_channels
-    specs = {}
-    for i in range(len(cfg.conv_channels)):
-        specs[f"enc.conv{i}.W"] = ((channels[i + 1], channels[i], k, k),
-                                   math.sqrt(2.0 / (channels[i] * k * k)))
-        specs[f"enc.conv{i}.b"] = ((channels[i + 1],), 0.0)
+    """The convolutions "enc.conv<i>", 1 -> conv_channels, He's std."""
+    k, specs = CONV_KERNEL, {}
+    for i, (c_in, c_out) in enumerate(zip((1,) + cfg.conv_channels, cfg.conv_channels)):
+        specs[f"enc.conv{i}.W"] = ((c_out, c_in, k, k), math.sqrt(2.0 / (c_in * k * k)))
+        specs[f"enc.conv{i}.b"] = ((c_out,), 0.0)
     return specs
 
 def conv_encoder_forward(params, cfg, x):
@@ -355,21 +318,20 @@ def conv_encoder_backward(dh, caches, grads):
 
 def _conv_check(cfg):
     if not cfg.conv_channels:
-        _refuse("encoder", "conv", "needs at least one width in conv_channels, got ()")
+        raise ValueError("encoder: 'conv' needs at least one width in conv_channels, got ()")
     _map_side(cfg.x_dim, len(cfg.conv_channels), "encoder='conv'")
 
-
-CONV = SimpleNamespace(
+mse2c.ENCODERS["conv"] = SimpleNamespace(
     width=lambda cfg: cfg.conv_channels[-1] * _map_side(cfg.x_dim, len(cfg.conv_channels)) ** 2,
     specs=conv_specs, forward=conv_encoder_forward, backward=conv_encoder_backward,
     check=_conv_check)
 
 
-# --- the public code's optimiser (`train --reference`) --------------------------------
+# --- the public code's recipe whole, as train's options (docs/reference.md) ----------
+#
+# Its networks (BatchNorm, orthogonal weights, A = I + v r^T from no identity start), float64,
+# its optimiser (--reference), lambda_1 = 0.25 on the summed terms, the means decoded.
 
-# The public code's recipe whole (docs/reference.md), as train's options: its networks
-# (BatchNorm, orthogonal weights, A = I + v r^T from no identity start), float64, its
-# optimiser (--reference), lambda_1 = 0.25 on the summed terms, the means decoded.
 PUBLIC_RECIPE = dict(norm="batch", weight_init="orthogonal", A_form="rank1",
                      transition_init="small", dtype="float64", reference=True,
                      lambda_consistency=0.25, decoder_input="mean")
@@ -378,14 +340,3 @@ def reference_settings():
     """The public ms-E2C code's optimiser: Adam, lr 1e-4, weight decay 1e-3, batch 128."""
     return mse2c.TrainSettings(batch=128, lr=1e-4, schedule="constant", weight_decay=1e-3,
                                freeze_transition=0)
-
-
-# --- plugged in ----------------------------------------------------------------------
-
-mse2c.NORMALISERS["batch"] = BATCHNORM
-mse2c.BUFFERS.update({".bn_mean", ".bn_var"})
-mse2c.INITIALISERS["orthogonal"] = ORTHOGONAL
-mse2c.A_FORMS["rank1"] = RANK1
-mse2c.DECODER_INPUTS.update({"mean": MEAN, "marginal": MARGINAL})
-mse2c.TRANSITIONS["nonlinear"] = NONLINEAR
-mse2c.ENCODERS["conv"] = CONV

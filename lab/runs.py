@@ -902,29 +902,28 @@ def _markdown_spread(table):
     kernels = list(next(iter(table.values()))["runs"])
     scaled = any(speed is not None for e in table.values() for times in e["seconds"].values()
                  for _, speed in times)     # records made before `speed_ms` was kept have none
-    lines = ["| method | seed | " + " | ".join(f"{k}: state / next state loss | unfolded | affine R² | "
-                                           "training s" + (" (at 65 ms)" if scaled else "")
-                                           for k in kernels) + " |",
-             "|---|---|" + "---|---|---|---|" * len(kernels)]
-
     def time(seconds, speed):
         return f"{seconds:.0f}" + ("" if speed is None else f" ({seconds * REFERENCE_MS / speed:.0f})")
 
-    for name, entry in table.items():
-        for i, seed in enumerate(entry["seeds"]):
-            cells = [f"{r['state_loss']:.2f} / {r['next_state_loss']:.2f} | {r['unfolded']:.3f} | "
-                     f"{r['affine_r2']:.3f} | {time(*entry['seconds'][k][i])}"
-                     for k, r in ((k, entry["runs"][k][i]) for k in kernels)]
-            lines.append(f"| {name} | {seed} | " + " | ".join(cells) + " |")
-    lines += ["", "| method | right maps | rate, Wilson's 95 % interval | state loss | next state "
-              "loss | map unfolded | map affine R² |", "|---|---|---|---|---|---|---|"]
-    for name, e in table.items():
-        b = e["band"]
-        cells = [f"{b[k][0]:.{d}f} to {b[k][1]:.{d}f}" for k, d in
-                 (("state_loss", 2), ("next_state_loss", 2), ("unfolded", 3), ("affine_r2", 3))]
-        lines.append(f"| {name} | {e['right_maps']} of {e['of']} | {100 * e['rate']:.0f} % "
-                     f"({100 * e['interval'][0]:.0f} to {100 * e['interval'][1]:.0f} %) | "
-                     + " | ".join(cells) + " |")
+    def model(entry, k, i):
+        r = entry["runs"][k][i]
+        return [f"{r['state_loss']:.2f} / {r['next_state_loss']:.2f}", f"{r['unfolded']:.3f}",
+                f"{r['affine_r2']:.3f}", time(*entry["seconds"][k][i])]
+
+    def band(b):
+        return [f"{b[k][0]:.{d}f} to {b[k][1]:.{d}f}" for k, d in
+                (("state_loss", 2), ("next_state_loss", 2), ("unfolded", 3), ("affine_r2", 3))]
+
+    lines = [_md(["method", "seed"] + [c for k in kernels for c in (
+        f"{k}: state / next state loss", "unfolded", "affine R²",
+        "training s" + (" (at 65 ms)" if scaled else ""))],
+        [[name, seed] + [c for k in kernels for c in model(entry, k, i)]
+         for name, entry in table.items() for i, seed in enumerate(entry["seeds"])]),
+        _md(["method", "right maps", "rate, Wilson's 95 % interval", "state loss",
+             "next state loss", "map unfolded", "map affine R²"],
+            [[name, f"{e['right_maps']} of {e['of']}", f"{100 * e['rate']:.0f} % ("
+              f"{100 * e['interval'][0]:.0f} to {100 * e['interval'][1]:.0f} %)", *band(e["band"])]
+             for name, e in table.items()]).rstrip("\n")]
     lines.append("\nBands over every model; " + "; ".join(
         f"{name}'s right maps alone: affine R² {e['band_right']['affine_r2'][0]:.3f} to "
         f"{e['band_right']['affine_r2'][1]:.3f}, state loss {e['band_right']['state_loss'][0]:.2f}"

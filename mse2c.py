@@ -67,9 +67,9 @@ DECODERS, STABILITIES = ("mlp", "deconv"), ("gershgorin", "discrete", "none")
 DTYPES, TRANSITION_INITS = ("float32", "float64"), ("identity", "small")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
 # lambda_1 by default: 8 per rollout step for K > 1; 40 (ms-E2C(5)'s K lambda_1) at K = 1,
-# where one consistency term must hold the map's pieces against the prior KL's pull. Global
-# E2C's row of Table 1 uses 100: at 40 its map tears for some seeds (docs/training.md).
-LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1, LAMBDA_CONSISTENCY_GLOBAL = 8.0, 40.0, 100.0
+# where one consistency term must hold the map's pieces against the prior KL's pull
+# (docs/choices.md).
+LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
 # Every transposed convolution doubles the side: kernel 4, stride 2, padding 1.
 CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 

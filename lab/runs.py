@@ -33,7 +33,7 @@ from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure
                          _figure_length, _figure_predictions, control_episodes, curve_record,
                          predicted_frames)
 from lab.variants import PUBLIC_RECIPE, reference_settings
-from mse2c import (EVAL_NAMES, LAMBDA_CONSISTENCY_GLOBAL, LAMBDA_CONSISTENCY_K1, Config,
+from mse2c import (EVAL_NAMES, LAMBDA_CONSISTENCY_K1, Config,
                    TrainSettings, evaluate, latent_map)
 
 class Row(NamedTuple):
@@ -47,6 +47,9 @@ class Row(NamedTuple):
 
 
 # --- the rows --------------------------------------------------------------------------
+
+# Global E2C's lambda_1: at E2C's 40 its map tears for some seeds (docs/training.md).
+LAMBDA_CONSISTENCY_GLOBAL = 100.0
 
 TABLE1 = (Row("Non-linear E2C", dict(K=1, transition="nonlinear", stability="none")),
           Row("Global E2C", dict(K=1, transition="global", stability="none",

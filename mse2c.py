@@ -80,7 +80,7 @@ class Config:
     K: int = 5                              # prediction horizon; K = 1 (no stability) is E2C
     transition: str = "locally_linear"      # TRANSITIONS: "locally_linear" (E2C), "global"
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
-    stability: str = "discrete"             # "discrete" (radius < 1), "gershgorin" (8), "none"
+    stability: str = "discrete"             # paper's "gershgorin" (8); "discrete" (radius < 1)
     z_dim: int = 2                          # Z
     u_dim: int = 2                          # U
     x_dim: int = 1600                       # D; deconv needs a square image, D = side^2
@@ -503,7 +503,7 @@ def linear_rollout_forward(A, B, o, mu, var, z, u, w, sigma_w):
     means, Sigmas, samples = [mu], [var[:, :, None] * np.eye(A.shape[-1], dtype=A.dtype)], [z]
     At = np.swapaxes(A, 1, 2)
     for j in range(K):
-        drive = _matvec(B, u[:, j]) + o                             # B a_{t+j-1} + o
+        drive = _matvec(B, u[:, j]) + o                             # B a_{t+j} + o, j from 0
         means.append(_matvec(A, means[-1]) + drive)                 # (2)
         Sigmas.append(A @ Sigmas[-1] @ At + Sigma_W)                # (3)
         samples.append(_matvec(A, samples[-1]) + drive + sigma_w * w[:, j])  # (4)
@@ -524,7 +524,7 @@ def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
         ddrive = dmean + dsample                     # (2) and (4) share B a + o
         dB = dB + _outer(ddrive, u[:, j])
         do = do + ddrive
-        # (3): d tr(G^T A S A^T) / dA = (G + G^T) A S, S = Sigma^{j-1} symmetric
+        # (3), S = Sigma^{j-1} = S^T: tr(G^T d(A S A^T)) = <G A S, dA> + <G^T A S, dA>
         dA = (dA + _outer(dmean, means[j])                          # (2)
               + _outer(dsample, samples[j])                         # (4)
               + (dSigma + np.swapaxes(dSigma, 1, 2)) @ A @ Sigmas[j])  # (3)
@@ -605,9 +605,9 @@ def loss(params, cfg, x, u, noise, weights=None):
 def loss_and_grads(params, cfg, x, u, noise, weights=None):
     """L = L_upper + lambda_1 L_consistency + lambda_2 L_stability, batch means, and its gradient.
     L_upper = NLL(s_t | z_t) + sum_j NLL(s_{t+j} | z^_{t+j}) + KL(Q_phi(s_t) || N(0, I)), NLL (5);
-    L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})) (7); L_stability = Gersh(A_t) + Gersh(B_t) (8).
-    x (N, K+1, D) in [0, 1], u (N, K, U), noise (`sample_noise`, held fixed); weights: overrides of
-    `default_weights`. -> loss, grads (but the buffers'), terms (unweighted, "upper", "total")."""
+    L_consistency = sum_j KL(Q^j || Q_phi(s_{t+j})) (7); L_stability = Gersh(A_t) + Gersh(B_t) (8),
+    B's term at U = Z only. x (N, K+1, D) in [0, 1], u (N, K, U), noise (`sample_noise`, held
+    fixed); weights: overrides of `default_weights`. -> loss, grads (but the buffers'), terms."""
     x, u, noise = _check_inputs(params, cfg, x, u, noise)
     with _training_pass():
         return _loss_and_grads(params, cfg, x, u, noise, _check_weights(cfg, weights))
@@ -789,9 +789,9 @@ class TrainSettings:
     schedule: str = "cosine"            # "constant"; "cosine" to lr_final; "step" halves each 3rd
     lr_final: float = 1e-5              # where "cosine" ends
     warmup: int = 0                     # steps of linear warm-up from 0 to lr
-    weight_decay: float = 0.0           # L2 added to the gradient, as PyTorch's Adam (1e-3)
+    weight_decay: float = 0.0           # L2 added to the gradient, as PyTorch's Adam does
     clip_norm: float = 0.0              # clip the global gradient norm to this; 0: off
-    freeze_transition: int = 2000       # steps the transition holds its start (docs/training.md)
+    freeze_transition: int = 2000       # steps the transition holds its start; not the paper's
     consistency_boost: float = 1.0      # lambda_1 x this in the freeze (consistency_factor)
     eval_every: int = 1000              # steps between test-set evaluations (0: none)
 

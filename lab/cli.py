@@ -1,12 +1,5 @@
-"""lab.cli: the command line, `python mse2c.py [command]`.
-
-    python mse2c.py              the main job: E2C and ms-E2C(5) on Planar (`main`)
-    python mse2c.py train ...    one model: checkpoint, metrics, command
-    python mse2c.py evaluate CHECKPOINT [--check METRICS]
-    python mse2c.py control CHECKPOINT
-    python mse2c.py table1 ...   Table 1, its experiments, control, figures
-    python mse2c.py spread ...   the main job over seeds and BLAS kernels, the rate of right maps
-    python mse2c.py bench        the speed of loss_and_grads
+"""lab.cli: the command line, `python mse2c.py [command]`: main (the default), train,
+evaluate, control, table1, spread and bench, each explained by its --help (docs/cli.md).
 
 Every folder a command writes holds the command that made it. Exit status: 0 done; 2 the
 command is wrong (found before any work); 1 the work failed (see `main`).
@@ -16,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import inspect
 import json
-import re
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -32,18 +24,21 @@ import control
 from control import TASKS, curvature
 from lab.bench import bench, machine, speed_ms
 from lab.figures import _figure_control, control_episodes
-from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, MAIN_STEPS, SPREAD_KERNELS, TABLE1_PARTS,
-                      _analysis, _figures_record, _model_metrics, _remove_record, _write_json,
-                      command_line, command_main, command_spread, command_table1, held_against,
-                      load_planar, locked, table1_rows, training_of)
+from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, LAB_STEPS, MAIN_ROWS, MAIN_STEPS,
+                      PART_TITLES, SPREAD_KERNELS, TABLE1_PARTS, _analysis, _figures_record,
+                      _model_metrics, _remove_record, _write_json, command_line, command_main,
+                      command_spread, command_table1, held_against, load_planar, locked,
+                      table1_rows, training_of)
+from lab.variants import reference_settings
 from mse2c import Config, TrainSettings, latent_map, load, train
 
 def command_train(args, argv):
-    """Train one model into args.out, which it holds while it runs: checkpoint.npz, then its
-    record (figures.json, with --analysis analysis.json, then metrics.json, which names the
-    model, the Training it stands for and its machine) and command.txt. A fresh run removes
-    the folder's old checkpoint and record first; with --resume, an existing checkpoint must
-    hold the training asked for."""
+    """Train one model on the Planar data set into OUT, held while it runs, and evaluate it:
+    OUT/checkpoint.npz, then its record (figures.json, with --analysis analysis.json, last
+    metrics.json: docs/evaluation.md) and command.txt. A fresh run removes OUT's old record
+    first; --resume goes on from a checkpoint, which must hold the training asked for.
+
+    -> the metrics."""
     out = Path(args.out)
     path, asked = out / "checkpoint.npz", training_of(vars(args))
     with locked(out):
@@ -94,21 +89,25 @@ def _metrics_line(metrics):
         line += f"   map: unfolded {metrics['unfolded']:.3f}, affine R² {metrics['affine_r2']:.3f}"
     return line + (f"   DIVERGED at {metrics['diverged']}" if metrics.get("diverged") else "")
 
-def _checkpoint_data(ckpt, path, data_dir):
-    """The data set a checkpoint was trained on; for one that does not name it (written by
-    mse2c.save, not by train), the default one, said on stderr."""
+def _checkpoint_and_data(args):
+    """The checkpoint args.checkpoint and the data set it was trained on; for one that does
+    not name it (written by mse2c.save, not by train), the default one, said on stderr."""
+    ckpt = load(args.checkpoint)
     info = ckpt.info
     if not {"data_n", "data_seed"} <= set(info):
-        print(f"{path} does not name its data set: using the default one (--data-n "
+        print(f"{args.checkpoint} does not name its data set: using the default one (--data-n "
               f"{planar.DATA_N}, data seed {planar.DATA_SEED})", file=sys.stderr, flush=True)
-    return load_planar(info.get("data_n", planar.DATA_N), info.get("data_seed", planar.DATA_SEED),
-                       data_dir, info.get("data_side", planar.IMAGE_SIZE))
+    return ckpt, load_planar(info.get("data_n", planar.DATA_N),
+                             info.get("data_seed", planar.DATA_SEED), args.data_dir,
+                             info.get("data_side", planar.IMAGE_SIZE))
 
-def command_evaluate(args):
-    """Evaluate a checkpoint on the test split of the data it was trained on; with --check,
-    hold a record's metrics.json to it: every metric it names must be the same."""
-    ckpt = load(args.checkpoint)
-    metrics = _model_metrics(ckpt, _checkpoint_data(ckpt, args.checkpoint, args.data_dir))
+def command_evaluate(args, argv=None):
+    """Evaluate a checkpoint on the test split of the data it was trained on: both losses,
+    the j-step losses and the latent map's quality. --check holds a record's metrics.json to
+    it: every metric the record names must be the checkpoint's.
+
+    -> the metrics."""
+    metrics = _model_metrics(*_checkpoint_and_data(args))
     print(json.dumps(metrics, indent=1) if args.json else _metrics_line(metrics))
     if args.check:
         stored = json.loads(Path(args.check).read_text())
@@ -121,14 +120,16 @@ def command_evaluate(args):
     return metrics
 
 PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
-                 "roadmap_plain": "roadmap + iLQR, plain"}
+                 "roadmap_plain": "roadmap + iLQR, plain", "oracle": "oracle"}
 
-def command_control(args):
-    """Both control protocols on a checkpoint with every planner, beside the oracle on the
-    same tasks; the diagnosis and the curvature."""
-    ckpt = load(args.checkpoint)
+def command_control(args, argv=None):
+    """Receding-horizon iLQR in a checkpoint's latent space on both protocols (docs/control.md),
+    the corner tasks and tasks anywhere, with every planner, beside the oracle; the diagnosis
+    of the one-step predictions and the curvature.
+
+    -> the report: `control.analysis` and "curvature"."""
+    ckpt, data = _checkpoint_and_data(args)
     params, cfg = ckpt.state.params, ckpt.cfg
-    data = _checkpoint_data(ckpt, args.checkpoint, args.data_dir)
     tasks = {"corner": args.tasks, "anywhere": args.anywhere_tasks}
     report = {**control.analysis(params, cfg, data, tasks, seed=args.seed),
               "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
@@ -137,12 +138,10 @@ def command_control(args):
     else:
         for protocol, n in tasks.items():
             print(f"{protocol} tasks ({n}):")
-            for who in ("ilqr", "roadmap", "roadmap_plain", "oracle"):
-                r = report[protocol][who]
-                print(f"  {PLANNER_NAMES.get(who, who):>22}: score {r['score']:.3f}, final "
-                      f"distance {r['final_distance']:.2f}, ends in the goal "
-                      f"{r['ends_in_goal']:.2f}, blocked moves {r['blocked']:.2f} "
-                      f"(repeated {r['repeated']:.2f})")
+            for who, name in PLANNER_NAMES.items():
+                print("  {:>22}: score {score:.3f}, final distance {final_distance:.2f}, ends in "
+                      "the goal {ends_in_goal:.2f}, blocked moves {blocked:.2f} (repeated "
+                      "{repeated:.2f})".format(name, **report[protocol][who]))
         for region, d in report["diagnosis"].items():
             print(f"{region}: one-step error {d['prediction_error']:.3f} grid steps, wrong move "
                   f"{d['wrong_move']:.3f}, blocked choice {d['blocked_choice']:.3f}, grid step "
@@ -166,6 +165,16 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"mse2c: error: {message}\n")
 
+def _seeds(text):
+    """Seeds as "N" (0 .. N-1) or "A-B" (A to B, both in): "held-out" is HELD_OUT_SEEDS."""
+    if text == "held-out":
+        return list(HELD_OUT_SEEDS)
+    low, _, high = text.partition("-")
+    seeds = list(range(int(low))) if not high else list(range(int(low), int(high) + 1))
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"expected N, A-B or held-out, got {text}")
+    return seeds
+
 def _typed(name, cast, least=None):
     """An argparse type whose error names what it expects: "invalid positive integer value"."""
     def parse(text):
@@ -179,64 +188,65 @@ def _typed(name, cast, least=None):
 
 POSITIVE, INTEGER, NUMBER = _typed("positive integer", int, 1), _typed("integer", int), \
     _typed("number", float)
+SEEDS = _typed("seeds (N, A-B or held-out)", _seeds)
 
-def _seed_list(text):
-    """Seeds as "N" (0 .. N-1) or "A-B" (A to B, both in): "held-out" is HELD_OUT_SEEDS."""
-    if text == "held-out":
-        return list(HELD_OUT_SEEDS)
-    low, _, high = text.partition("-")
-    seeds = list(range(int(low))) if not high else list(range(int(low), int(high) + 1))
-    if not seeds:
-        raise argparse.ArgumentTypeError(f"expected N, A-B or held-out, got {text}")
-    return seeds
+def _option(p, option, help, default=None, shown=None, **kwargs):
+    """p's option, its default said once, at the end of its help: "(default X)", X `shown` if
+    given, else the default itself (a list's words); nothing if neither is."""
+    if shown is None and default is not None:
+        shown = " ".join(map(str, default)) if isinstance(default, (tuple, list)) else default
+    p.add_argument(option, default=default, **kwargs,
+                   help=help if shown is None else f"{help} (default {shown})")
 
-
-_seed_list.__name__ = "seeds (N, A-B or held-out)"
-
-# train's options are Config's and TrainSettings' fields: each option's type, default and
-# choices (section 5's tables with lab/variants.py's entries) are its field's, its help the
-# field's comment in mse2c.py.
+# The fields whose option is a choice: mse2c's lists, section 5's tables (lab/variants.py's too).
 CHOICES = {"transition": mse2c.TRANSITIONS, "encoder": mse2c.ENCODERS,
            "decoder": mse2c.DECODERS, "stability": mse2c.STABILITIES, "dtype": mse2c.DTYPES,
            "A_form": mse2c.A_FORMS, "transition_init": mse2c.TRANSITION_INITS,
            "decoder_input": mse2c.DECODER_INPUTS, "norm": mse2c.NORMALISERS,
            "weight_init": mse2c.INITIALISERS, "schedule": mse2c.SCHEDULES}
 
-@functools.cache
-def _field_comments(cls):
-    """name -> the comment beside each field of the dataclass cls in mse2c.py (read once)."""
-    return dict(re.findall(r"^    (\w+): [^#\n]*# (.*)$", inspect.getsource(cls), re.M))
-
 def _add_fields(group, cls):
-    """An option --<field> for every field of the dataclass cls: its type, its default (cls()'s),
-    its choices, and as its help the field's comment in mse2c.py."""
-    defaults, comments = cls(), _field_comments(cls)
+    """An option --<field> for every field of the dataclass cls: its type, its choices, its
+    declared default (lambda_consistency's None, the rule of K, not cls()'s resolved value)
+    and as its help the field's comment in mse2c.py."""
+    comments = dict(re.findall(r"^    (\w+): [^#\n]*# (.*)$", inspect.getsource(cls), re.M))
     for f in dataclasses.fields(cls):
-        default, kind = getattr(defaults, f.name), f.type.split(" |")[0]
-        comment = comments.get(f.name)
-        extra = ({"choices": tuple(CHOICES[f.name])} if f.name in CHOICES else
+        kind = f.type.split(" |")[0]
+        typed = ({"choices": tuple(CHOICES[f.name])} if f.name in CHOICES else
                  {"type": POSITIVE, "nargs": "+"} if kind == "tuple" else
                  {"type": {"int": INTEGER, "float": NUMBER}.get(kind, str)})
-        default = None if f.name == "lambda_consistency" else default
-        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
-        group.add_argument(f"--{f.name.replace('_', '-')}", default=default, **extra,
-                           help=f"{comment or f.name} (default {shown})"
-                           .replace("%", "%%"))
+        _option(group, f"--{f.name.replace('_', '-')}",
+                comments.get(f.name, f.name).replace("%", "%%"), f.default, **typed)
 
-def _add_data_options(p, size=False):
-    p.add_argument("--data-dir", default="data",
-                   help="folder of the Planar data cache (default: data)")
+def _add_data_options(p, size=True):
+    """--data-dir, and with size --data-n: where the Planar data set is cached, and its size."""
+    _option(p, "--data-dir", "folder of the Planar data cache", "data")
     if size:
-        p.add_argument("--data-n", type=POSITIVE, default=planar.DATA_N, help="trajectories in "
-                       f"the data set, 75%% for training (default {planar.DATA_N})")
+        _option(p, "--data-n", "trajectories in the data set, 75%% for training", planar.DATA_N,
+                type=POSITIVE)
+
+def _add_run_options(p, out, steps, steps_help="steps per model", shown=None):
+    """What every command that trains takes: --steps, --out and the data set's options."""
+    _option(p, "--steps", steps_help, steps, shown, type=POSITIVE)
+    _option(p, "--out", "output folder", out)
+    _add_data_options(p)
+
+def _add_checkpoint(p, printed):
+    """What a command on a checkpoint of train takes: CHECKPOINT, --json, --data-dir."""
+    p.add_argument("checkpoint", help="a checkpoint.npz written by train")
+    p.add_argument("--json", action="store_true", help=f"print {printed} as JSON")
+    _add_data_options(p, size=False)
 
 def _add_tasks(p, corner_option, corner, anywhere):
-    """corner_option and --anywhere-tasks, the control tasks of each protocol (default
-    control.TASKS); corner, anywhere: their help, before the default it names."""
-    p.add_argument(corner_option, type=POSITIVE, default=TASKS["corner"],
-                   help=f"{corner} (default {TASKS['corner']})")
-    p.add_argument("--anywhere-tasks", type=POSITIVE, default=TASKS["anywhere"],
-                   help=f"{anywhere} (default {TASKS['anywhere']})")
+    """corner_option and --anywhere-tasks: the control tasks of each protocol, their helps."""
+    _option(p, corner_option, corner, TASKS["corner"], type=POSITIVE)
+    _option(p, "--anywhere-tasks", anywhere, TASKS["anywhere"], type=POSITIVE)
+
+def _part_help(part):
+    """A part of Table 1 as --parts names it: its rows, and what it tries (PART_TITLES)."""
+    rows = TABLE1_PARTS[part]
+    seeds = ", one seed" if all(row.seeds == 1 for row in rows) else ""
+    return f"{part} ({len(rows)} rows{seeds}): {PART_TITLES.get(part, 'Table 1')}"
 
 def _row_options(parts=tuple(TABLE1_PARTS)):
     """The train options the rows of these parts of Table 1 set, each for its models."""
@@ -252,132 +262,104 @@ EXIT_STATUS = ("Exit status: 0 done; 2 the command is wrong (an unknown command 
                "training failed, a file that cannot be written). Errors are one line on stderr.")
 
 def _build_parser():
-    """-> the parser; parser.commands holds each command's parser by name."""
+    """-> the parser; parser.commands holds each command's parser by name, its args.run the
+    command's function of (args, argv)."""
     parser = _Parser(prog="python mse2c.py", description=mse2c.__doc__.split("\n")[0] + " With no "
                      "command: the main job (train E2C and ms-E2C(5), write results/main/).",
                      epilog=EXIT_STATUS)
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
-    t = sub.add_parser("train", help="train one model; write OUT/checkpoint.npz, metrics.json",
-                       description="Train one model on the Planar data set and evaluate it. "
-                       "Writes OUT/checkpoint.npz (model, Adam, generator, curves), "
-                       "OUT/metrics.json (both evaluation protocols), OUT/figures.json (what "
-                       "the figures draw of it) and OUT/command.txt.")
-    _add_fields(t.add_argument_group("model (mse2c.Config)"), Config)
-    o = t.add_argument_group("training (mse2c.TrainSettings)")
-    o.add_argument("--steps", type=POSITIVE, default=20000, help="Adam steps (default 20000)")
-    o.add_argument("--seed", type=INTEGER, default=0,
-                   help="seed of the run's generator (default 0)")
-    _add_fields(o, TrainSettings)
-    o.add_argument("--reference", action="store_true",
-                   help="the public code's optimiser: lr 1e-4, weight decay 1e-3, constant")
-    t.add_argument("--data-seed", type=INTEGER, default=planar.DATA_SEED,
-                   help="seed of the data set")
-    t.add_argument("--side", type=int, choices=planar.SIDES, default=planar.IMAGE_SIZE,
-                   help="the images' side: 40, or 20 (the lab-sized world, --x-dim 400)")
-    _add_data_options(t, size=True)
-    t.add_argument("--out", default="runs/train", help="output folder (default runs/train)")
-    t.add_argument("--resume", action="store_true",
-                   help="go on from OUT/checkpoint.npz if it exists; it must hold the training "
-                   "these options ask for (a finished run is only re-evaluated)")
+    parser.commands = sub.choices
+
+    def command(name, run, help, description=None):    # by default, run's first paragraph
+        p = sub.add_parser(name, help=help, description=description or run.__doc__.split("\n\n")[0])
+        p.set_defaults(run=run)
+        return p
+
+    t = command("train", command_train, "train one model; write OUT/checkpoint.npz, metrics.json")
+    asked = training_of({})                    # train's defaults: the Training of no options
+    _add_run_options(t, "runs/train", asked.steps, "Adam steps")
+    _option(t, "--seed", "seed of the run's generator", asked.seed, type=INTEGER)
+    _option(t, "--data-seed", "seed of the data set", asked.data_seed, type=INTEGER)
+    _option(t, "--side", "the images' side; 20 is the lab-sized world's (--x-dim 400)",
+            asked.data_side, type=int, choices=planar.SIDES)
+    t.add_argument("--resume", action="store_true", help="go on from OUT/checkpoint.npz if it "
+                   "exists, which must hold the training asked for (a finished run is only "
+                   "re-evaluated)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
-    t.add_argument("--analysis", action="store_true",
-                   help="also write OUT/analysis.json: control on both protocols, the "
-                   "diagnosis, the curvature (what table1 reports of every model)")
+    t.add_argument("--analysis", action="store_true", help="also write OUT/analysis.json: "
+                   "control, the diagnosis, the curvature (what table1 reports of every model)")
     _add_tasks(t, "--control-tasks", "with --analysis: corner tasks",
                "with --analysis: tasks anywhere")
+    _add_fields(t.add_argument_group("model (mse2c.Config)"), Config)
+    o = t.add_argument_group("training (mse2c.TrainSettings)")
+    _add_fields(o, TrainSettings)
+    public, own = dataclasses.asdict(reference_settings()), dataclasses.asdict(TrainSettings())
+    o.add_argument("--reference", action="store_true", help="the public code's optimiser "
+                   "(lab.variants.reference_settings) in place of these options: "
+                   + ", ".join(f"{k} {v}" for k, v in public.items() if v != own[k]))
 
-    e = sub.add_parser("evaluate", help="evaluate a checkpoint on its test split",
-                       description="State loss, next state loss, j-step losses and the latent "
-                       "map's quality of a checkpoint, on the test split of its data.")
-    e.add_argument("checkpoint", help="a checkpoint.npz written by train")
-    e.add_argument("--json", action="store_true", help="print every metric as JSON")
+    e = command("evaluate", command_evaluate, "evaluate a checkpoint on its test split")
+    _add_checkpoint(e, "every metric")
     e.add_argument("--check", metavar="METRICS", help="a metrics.json that must hold these numbers")
-    _add_data_options(e)
 
-    c = sub.add_parser("control", help="control with a checkpoint's latent model",
-                       description="Receding-horizon iLQR in the latent space of a checkpoint on "
-                       "two protocols of 40 steps (docs/control.md): the corner tasks and tasks "
-                       "anywhere, with iLQR towards the goal, along the roadmap of the training "
-                       "data's moves, and the same without whole moves and memory; beside the "
-                       "oracle, the diagnosis of the one-step predictions and the curvature.")
-    c.add_argument("checkpoint", help="a checkpoint.npz written by train")
+    c = command("control", command_control, "control with a checkpoint's latent model")
+    _add_checkpoint(c, "the numbers")
     _add_tasks(c, "--tasks", "corner tasks", "tasks anywhere")
-    c.add_argument("--seed", type=int, default=0, help="seed of the tasks (default 0)")
+    _option(c, "--seed", "seed of the tasks", 0, type=INTEGER)
     c.add_argument("--figure", help="also draw, into this PNG, the tasks anywhere that the plain "
                    "roadmap planner fails, before and after")
-    c.add_argument("--json", action="store_true", help="print the numbers as JSON")
-    _add_data_options(c)
 
-    r = sub.add_parser("table1", help="reproduce Table 1 and its experiments",
-                       description="Train every row of the parts of Table 1 for each seed, in "
-                       "parallel processes, and write OUT/table1.md and the figures. Resumable: "
-                       "models whose whole record is in OUT are read, not trained. Options of "
-                       "train, such as --lr 3e-4, are passed on to every model's train, but for "
-                       "those table1 sets itself (--seed, --resume, --data-seed and what the "
-                       "rows set: " + ", ".join(sorted(_row_options())) + ").")
-    r.add_argument("--seeds", type=POSITIVE, default=3, help="seeds per method (default 3)")
-    r.add_argument("--steps", type=POSITIVE, default=9000, help="steps per model (default 9000)")
-    r.add_argument("--out", default="results/table1", help="output folder (default results/table1)")
-    r.add_argument("--jobs", type=POSITIVE, default=os.cpu_count() or 1,
-                   help="models trained at once, one BLAS thread each (default: the cores)")
-    r.add_argument("--parts", nargs="+", choices=tuple(TABLE1_PARTS), default=list(DEFAULT_PARTS),
-                   help="which parts to run (default the first five): table1, Table 1's six "
-                   "rows; ablation, ms-E2C(7) with the Gershgorin term and with none; mean, E2C "
-                   "and ms-E2C(3, 5, 7) decoding the rollout's means; consistency, ms-E2C(3, 7) "
-                   "with lambda_1 = 40 / K; deconv, E2C and ms-E2C(5) with the deconv decoder, "
-                   "one seed; and by name: recipe, E2C and ms-E2C(5, 7) with the public code's "
-                   "recipe whole, one seed; length, the three with the samples decoded, the means "
-                   "decoded (all seeds) and the recipe (one seed each), at five times --steps; "
-                   "marginal, ms-E2C(3, 5, 7) decoding draws of Q^j, one seed")
-    r.add_argument("--models", default=None, help="folder of the models' folders (default: OUT)")
+    r = command("table1", command_table1, "reproduce Table 1 and its experiments", (
+        "Train every row of the parts of Table 1 for each seed, in parallel processes, and "
+        "write OUT/table1.md and the figures; models whose whole record is in OUT are read, not "
+        "trained. Options of train, such as --lr 3e-4, are passed on to every model's train, "
+        "but for those table1 sets itself (--seed, --resume, --data-seed and what the rows "
+        "set: " + ", ".join(sorted(_row_options())) + ")."))
+    _option(r, "--seeds", "seeds per method", 3, type=POSITIVE)
+    _add_run_options(r, "results/table1", 9000)
+    _option(r, "--jobs", "models trained at once, one BLAS thread each", os.cpu_count() or 1,
+            "the cores", type=POSITIVE)
+    _option(r, "--parts", "which parts to run: " + "; ".join(map(_part_help, TABLE1_PARTS)),
+            list(DEFAULT_PARTS), nargs="+", choices=tuple(TABLE1_PARTS))
+    _option(r, "--models", "folder of the models' folders", shown="OUT")
     _add_tasks(r, "--control-tasks", "corner control tasks per model",
                "control tasks anywhere per model")
-    _add_data_options(r, size=True)
 
-    q = sub.add_parser("main", help="the main job (what `python mse2c.py` runs)",
-                       description="Train E2C and ms-E2C(5), print the two metrics, write "
-                       "metrics, curves, latent maps and predicted frames.")
-    q.add_argument("--steps", type=POSITIVE, default=MAIN_STEPS,
-                   help=f"ms-E2C(5)'s steps; E2C's are 1.6 times as many (default {MAIN_STEPS})")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--out", default="results/main", help="output folder (default results/main)")
-    _add_data_options(q, size=True)
+    q = command("main", command_main, "the main job (what `python mse2c.py` runs)",
+                "Train E2C and ms-E2C(5), print the two metrics, write metrics, curves, latent "
+                "maps and predicted frames.")
+    _add_run_options(q, "results/main", MAIN_STEPS, "ms-E2C(5)'s steps; E2C's are "
+                     f"{MAIN_ROWS[0].length} times as many")
+    _option(q, "--seed", "seed of both models", 0, type=INTEGER)
 
-    w = sub.add_parser("spread", help="the main job's models over seeds and BLAS kernels",
-                       description="Train the main job's two models at its settings for each "
-                       "seed under each OpenBLAS kernel of --kernels (OPENBLAS_CORETYPE, "
-                       "--threads BLAS threads a model), each with its record in OUT/<kernel>/, "
-                       "and write OUT/spread.md and spread.json: every model's metrics and map "
-                       "measures, the band of each, the rate of right maps with Wilson's 95 %% "
-                       "interval, and OUT/wrong_maps.png. Resumable: a whole record of its "
-                       "training, kernel and threads is kept.")
-    w.add_argument("--seeds", type=_seed_list, default=list(range(10)),
-                   help="seeds: N (0 to N-1), A-B (both in) or held-out (100-119, the seeds no "
-                   "setting was chosen on) (default 10)")
-    w.add_argument("--kernels", nargs="+", default=list(SPREAD_KERNELS),
-                   help="OpenBLAS kernels (default: " + " ".join(SPREAD_KERNELS) + ")")
-    w.add_argument("--model", choices=("main", "lab"), default="main",
-                   help="main: the main job's two models; lab: the lab-sized E2C and ms-E2C(3) "
-                   "(docs/teaching.md) (default main)")
-    w.add_argument("--steps", type=POSITIVE, default=None,
-                   help=f"steps per model (default the model's: main {MAIN_STEPS}, lab 4000)")
-    w.add_argument("--out", default="results/spread", help="output folder (default results/spread)")
-    w.add_argument("--jobs", type=POSITIVE, default=os.cpu_count() or 1,
-                   help="models trained at once (default: the cores)")
-    w.add_argument("--threads", type=POSITIVE, default=1,
-                   help="BLAS threads a model (default 1, as the main job runs them on 2 cores)")
-    _add_data_options(w, size=True)
+    w = command("spread", command_spread, "the main job's models over seeds and BLAS kernels", (
+        "Train the main job's two models for each seed under each OpenBLAS kernel, each with "
+        "its record in OUT/<kernel>/, and write OUT/spread.md, spread.json (each measure's band, "
+        "the rate of right maps with Wilson's 95 % interval) and wrong_maps.png. A whole record "
+        "of its training, kernel and threads is kept."))
+    _option(w, "--seeds", "seeds: N (0 to N-1), A-B (both in) or held-out "
+            f"({HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}, the seeds no setting was chosen on)",
+            list(range(10)), "10", type=SEEDS)
+    _option(w, "--kernels", "OpenBLAS kernels (OPENBLAS_CORETYPE)", list(SPREAD_KERNELS),
+            nargs="+")
+    _option(w, "--model", "main: the main job's two models; lab: the lab-sized E2C and "
+            "ms-E2C(3) (docs/teaching.md)", "main", choices=("main", "lab"))
+    _add_run_options(w, "results/spread", None, shown=f"the model's: main {MAIN_STEPS}, "
+                     f"lab {LAB_STEPS}")
+    _option(w, "--jobs", "models trained at once", os.cpu_count() or 1, "the cores", type=POSITIVE)
+    _option(w, "--threads", "BLAS threads a model (1: as the main job runs them on 2 cores)", 1,
+            type=POSITIVE)
 
-    b = sub.add_parser("bench", help="time loss_and_grads for the mlp and deconv decoders")
-    b.add_argument("--N", type=POSITIVE, default=128, help="windows per call (default 128)")
-    b.add_argument("--K", type=POSITIVE, default=5, help="the model's horizon, ms-E2C(K) "
-                   "(default 5)")
-    b.add_argument("--repeats", type=POSITIVE, default=20, help="timed calls; the best is "
-                   "given (default 20)")
-    b.add_argument("--decode-chunk", type=POSITIVE, default=None,
-                   help="images per decoder pass (default: 64 for deconv, all for mlp)")
-    parser.commands = {"train": t, "evaluate": e, "control": c, "table1": r, "main": q,
-                       "spread": w, "bench": b}
+    b = command("bench", lambda args, argv: bench(args.N, args.K, args.repeats, decode_chunk=
+                args.decode_chunk), "time loss_and_grads for the mlp and deconv decoders",
+                "Time loss_and_grads and an Adam step, float32, for both decoders (docs/speed.md).")
+    given = inspect.signature(bench).parameters          # bench's own defaults
+    _option(b, "--N", "windows per call", given["N"].default, type=POSITIVE)
+    _option(b, "--K", "the model's horizon, ms-E2C(K)", given["K"].default, type=POSITIVE)
+    _option(b, "--repeats", "timed calls; the best is given", given["repeats"].default,
+            type=POSITIVE)
+    _option(b, "--decode-chunk", "images per decoder pass", shown="64 for deconv, all for mlp",
+            type=POSITIVE)
     return parser
 
 def _passed_on(train_parser, rest, parts=DEFAULT_PARTS):
@@ -429,10 +411,6 @@ def main(argv=None):
     if args.command in ("train", "table1"):
         _check_values(parser, args)
     try:
-        {"train": lambda: command_train(args, argv), "evaluate": lambda: command_evaluate(args),
-         "control": lambda: command_control(args), "table1": lambda: command_table1(args, argv),
-         "main": lambda: command_main(args, argv), "spread": lambda: command_spread(args, argv),
-         "bench": lambda: bench(args.N, args.K, args.repeats, decode_chunk=args.decode_chunk)
-         }[args.command]()
+        args.run(args, argv)
     except (ValueError, RuntimeError, OSError) as error:
         parser.exit(1, f"mse2c: error: {error}\n")

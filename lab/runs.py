@@ -78,7 +78,7 @@ TABLE1_PARTS = {
         K=K, decoder_input="mean", lambda_consistency=LAMBDA_CONSISTENCY_K1 / K)) for K in (3, 7)),
     "deconv": (Row("E2C, deconv", dict(K=1, stability="none", decoder="deconv"), seeds=1),
                Row("ms-E2C(5), deconv", dict(K=5, decoder="deconv"), seeds=1)),
-    "length": tuple(Row(f"{r.name}, long", r.options, seeds=1,
+    "length": tuple(Row(f"{r.name}, long", r.options, seeds=3 if r in _MEANS else 1,
                         length=5) for r in TABLE1 + _MEANS + _RECIPE
                     if r.name.split(", ")[0] in ("E2C", "ms-E2C(5)", "ms-E2C(7)")),
     "recipe": _RECIPE,
@@ -93,7 +93,8 @@ PART_TITLES = {
                     "means decoded"),
     "deconv": "The paper's decoder for Planar (`--decoder deconv`)",
     "length": ("Five times table1's --steps (45000 steps of 128 by default): the samples "
-               "decoded, the means decoded, the public code's recipe whole"),
+               "decoded and the public code's recipe whole (one seed), the means decoded "
+               "(three seeds)"),
     "recipe": "The public code's recipe whole, at table1's --steps (`PUBLIC_RECIPE`)",
     "marginal": ("The other reading of (4): the predictions drawn from Q^j "
                  "(`--decoder-input marginal`)"),

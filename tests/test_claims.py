@@ -106,8 +106,29 @@ def claim_longer_is_lower(results=RESULTS):
     return pairs
 
 
+LONG_MEANS = [row for row in runs.TABLE1_PARTS["length"] if ", mean, long" in row.name]
+
+
+def claim_long_means_order(results=RESULTS):
+    """README and docs/results.md: at five times the length with the means decoded, on each of
+    the three seeds, E2C's next state loss is below ms-E2C(5)'s and ms-E2C(5)'s below
+    ms-E2C(7)'s. -> (the three means over seeds, [least, largest] of each gap over seeds)."""
+    by = {}
+    for row, s, m in _records(LONG_MEANS, results):
+        by.setdefault(s, {})[row.name.split(",")[0]] = _mean(m, "next_state_loss")
+    assert sorted(by) == [0, 1, 2], by
+    gaps = {"ms-E2C(5) - E2C": [], "ms-E2C(7) - ms-E2C(5)": []}
+    for losses in by.values():
+        gaps["ms-E2C(5) - E2C"].append(losses["ms-E2C(5)"] - losses["E2C"])
+        gaps["ms-E2C(7) - ms-E2C(5)"].append(losses["ms-E2C(7)"] - losses["ms-E2C(5)"])
+    assert all(g > 0 for gs in gaps.values() for g in gs), gaps
+    means = [np.mean([by[s][name] for s in by]) for name in ("E2C", "ms-E2C(5)", "ms-E2C(7)")]
+    return means, {k: [min(v), max(v)] for k, v in gaps.items()}
+
+
 @pytest.mark.parametrize("claim", [claim_next_state_above_state, claim_public_protocol,
-                                   claim_wrong_maps, claim_plain_ilqr, claim_longer_is_lower])
+                                   claim_wrong_maps, claim_plain_ilqr, claim_longer_is_lower,
+                                   claim_long_means_order])
 def test_every_computed_statement_of_the_results_holds_on_the_records(claim):
     claim()
 
@@ -119,6 +140,14 @@ def test_the_page_says_the_numbers_the_records_give():
     assert f"of the {claim_public_protocol()} models with a linear transition" in PAGE
     assert "where none of the 26 of Table 1's first five parts that decode the" in PAGE
     assert f"as little as {claim_plain_ilqr():.3f}" in PAGE
+    means, gaps = claim_long_means_order()
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    for page in (PAGE, readme):
+        assert "next state {:.2f}, {:.2f}, {:.2f} for E2C, ms-E2C(5), (7)".format(*means) in page
+        assert "E2C ahead of ms-E2C(5) by {:.2f} to {:.2f} nats".format(
+            *gaps["ms-E2C(5) - E2C"]) in page
+        assert "ms-E2C(7) last, {:.2f} to {:.2f} behind ms-E2C(5)".format(
+            *gaps["ms-E2C(7) - ms-E2C(5)"]) in page
     training = " ".join((ROOT / "docs" / "training.md").read_text().split())
     words = ("no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
     assert (f"Of the {words[claim_longer_is_lower()]} configurations trained at five times "

@@ -265,7 +265,8 @@ def test_the_main_jobs_table_is_made_from_its_committed_records():
 def test_each_committed_models_command_makes_its_record_again():
     """The command.txt of every model of Table 1 and the main job is `train` with the very
     training its metrics.json names, and names its own folder; where it sets the BLAS kernel
-    and threads (`runs.command_line`), they are those its record names."""
+    and threads (`runs.command_line`), they are those its record names, and where it holds
+    numpy to narrower SIMD kernels, its record names those it ran, if it names any."""
     folders = sorted(p.parent for p in ROOT.glob("results/*/*/metrics.json")
                      if p.parts[-3] in ("table1", "main") and p.parent.name != "seed0")
     assert len(folders) >= 46
@@ -275,6 +276,8 @@ def test_each_committed_models_command_makes_its_record_again():
         assert words[:3] == ["python", "mse2c.py", "train"], folder
         args = parser.parse_args(words[3:])
         metrics = json.loads((folder / "metrics.json").read_text())
+        if env.pop("NPY_DISABLE_CPU_FEATURES", None):
+            assert metrics["machine"].get("simd", "X86_V3") == "X86_V3", folder
         if env:
             blas = metrics["machine"]["blas"]
             assert env == {"OPENBLAS_CORETYPE": blas["kernel"],

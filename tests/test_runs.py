@@ -788,12 +788,13 @@ def test_the_parts_rows_change_one_thing_each_against_their_method():
         assert row.options == dict(base[row.name.split(",")[0]], decoder_input="marginal")
     for part, rows in parts.items():
         for row in rows:
-            seeds = 1 if part in ("length", "deconv", "recipe", "marginal") else None
+            seeds = (3 if ", mean, long" in row.name else
+                     1 if part in ("length", "deconv", "recipe", "marginal") else None)
             assert (row.seeds, row.length) == (seeds, 5 if part == "length" else 1.0), row.name
     long_mean = next(row for row in parts["length"] if row.name == "E2C, mean, long")
     assert runs._row_seeds(parts["deconv"][0], [0, 1, 2]) == [0]
     assert runs._row_seeds(parts["mean"][0], [0, 1, 2]) == [0, 1, 2]
-    assert runs._row_seeds(long_mean, [0, 1, 2, 3]) == [0]
+    assert runs._row_seeds(long_mean, [0, 1, 2, 3]) == [0, 1, 2]
     assert runs._row_seeds(parts["length"][0], [0, 1, 2]) == [0]
     assert [runs._row_steps(row, 9000) for row in (runs.TABLE1[2], long_mean, parts["recipe"][0],
                                                    runs.Row("mine", {}))] == [9000, 45000, 9000, 9000]

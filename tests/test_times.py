@@ -240,12 +240,15 @@ def _table1_wall():
 def _table1_models():
     """The models' own seconds: Table 1's length (9000 steps) from the least (Global E2C) to
     the largest but ms-E2C(5) with the deconv decoder, that one, and the long part's (45000
-    steps), the public recipe's three among them."""
+    steps) on seed 0, the public recipe's three among them, and on seeds 1 and 2."""
     every = models("table1/*-seed[0-9]")
     short = {k: m["seconds"] / 60 for k, m in every.items() if m["steps"] == 9000}
     deconv = short.pop("table1/ms-e2c-5-deconv-seed0")
     low, high = min(short, key=short.get), max(short, key=short.get)
-    long_ = {k: m["seconds"] / 60 for k, m in every.items() if m["steps"] == 45000}
+    long_ = {k: m["seconds"] / 60 for k, m in every.items()
+             if m["steps"] == 45000 and k.endswith("seed0")}
+    later = [m["seconds"] / 60 for k, m in every.items()
+             if m["steps"] == 45000 and not k.endswith("seed0")]
     recipe = [long_[f"table1/{k}-public-recipe-long-seed0"]
               for k in ("e2c", "ms-e2c-5", "ms-e2c-7")]
     names = {"global-e2c": "Global E2C", "ms-e2c-7-mean-consistency-40":
@@ -253,9 +256,9 @@ def _table1_models():
     low_name, high_name = (names.get(re.sub(r"^table1/|-seed\d$", "", k), k) for k in (low, high))
     return (f"run from {short[low]:.0f} min ({low_name}) to {short[high]:.0f} min ({high_name}), "
             f"{deconv:.0f} min for ms-E2C(5) with the deconv decoder, and "
-            f"{span(long_.values())} min for the long part's models (the public recipe's "
-            f"{recipe[0]:.0f}, {recipe[1]:.0f} and {recipe[2]:.0f} min for E2C, ms-E2C(5) and "
-            "ms-E2C(7))")
+            f"{span(long_.values())} min for the long part's models on seed 0 (the public "
+            f"recipe's {recipe[0]:.0f}, {recipe[1]:.0f} and {recipe[2]:.0f} min for E2C, "
+            f"ms-E2C(5) and ms-E2C(7)); its means-decoded rows' seeds 1 and 2, {span(later)} min")
 
 
 def _map_over_training():
@@ -350,12 +353,13 @@ QUOTED = [
     Quoted("results/README.md", "it takes about 20 times the main job, which trains the same "
            "two models at once: 129 min on 2 cores at 62.9 ms (20 x the main job's 385.9 s, "
            "`results/main/run.json`)", _spread_from_nothing),
-    Quoted("results/README.md", "in 21 s on 2 cores at 160.0 ms per `loss_and_grads`, "
+    Quoted("results/README.md", "in 6 s on 2 cores at 15.9 ms per `loss_and_grads`, "
            "measured at its start", _table1_wall),
     Quoted("results/README.md", "run from 7 min (Global E2C) to 45 min (ms-E2C(7) with the "
            "means decoded and the consistency weight's total at 40), 71 min for ms-E2C(5) with "
-           "the deconv decoder, and 21 to 140 min for the long part's models (the public "
-           "recipe's 54, 111 and 140 min for E2C, ms-E2C(5) and ms-E2C(7))", _table1_models),
+           "the deconv decoder, and 21 to 140 min for the long part's models on seed 0 (the "
+           "public recipe's 54, 111 and 140 min for E2C, ms-E2C(5) and ms-E2C(7)); its "
+           "means-decoded rows' seeds 1 and 2, 10 to 80 min", _table1_models),
     _tuning("run.sh", "11 runs | two at a time, one BLAS thread each | 3559 s (59.3 min)"),
     _tuning("k1.sh", "7 runs | two at a time, one BLAS thread each | 1128 s (18.8 min)"),
     _tuning("global.sh", "7 runs | one at a time, one BLAS thread | 2392 s (39.9 min)"),

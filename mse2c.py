@@ -273,10 +273,10 @@ def stability_loss(X, kind, eps):
 
 # === 4. The model ======================================================================
 #
-# Parameters live in one flat dict, name -> array, prefixed by network: "enc", "dec", "trans".
-# Dense layer i is "<net>.<i>.W" (I, O) and "<net>.<i>.b" (O,); transposed convolutions
-# "dec.deconv<i>.W" and ".b"; the transition's heads "trans.A.W", "trans.A.b", likewise B and
-# o; the global transition's free matrices "trans.A" (Z, Z), "trans.B" (Z, U), "trans.o" (Z,).
+# Parameters: one flat dict, name -> array, by network "enc", "dec", "trans": dense layer i
+# "<net>.<i>.W" (I, O), ".b" (O,); transposed convolutions "dec.deconv<i>.W", ".b"; the heads
+# "trans.A.W", ".b", likewise B, o; the global "trans.A" (Z, Z), "trans.B" (Z, U), "trans.o" (Z,).
+# ENCODERS, NORMALISERS, TRANSITIONS, ...: section 5's tables, whose None is the paper's model.
 
 def param_specs(cfg):
     """name -> (shape, init std) of every parameter: He's std before a ReLU, else 1/sqrt(fan_in)."""

@@ -366,6 +366,20 @@ def test_numpys_simd_is_the_widest_kernel_it_runs_and_narrows_as_it_is_told():
     assert not narrowed.startswith(("AVX512", "X86_V4")), (narrowed, done.stderr[-300:])
 
 
+def test_a_command_line_names_the_kernels_that_decide_its_digits(monkeypatch):
+    """OPENBLAS_CORETYPE and OPENBLAS_NUM_THREADS as this process runs them, then the command;
+    NPY_DISABLE_CPU_FEATURES too, quoted, when the process was started with it."""
+    monkeypatch.setattr(runs, "machine", lambda: {"blas": {"kernel": "Haswell", "threads": 1}})
+    monkeypatch.delenv("NPY_DISABLE_CPU_FEATURES", raising=False)
+    argv = ["train", "--out", "a b"]
+    assert runs.command_line(argv) == ("OPENBLAS_CORETYPE=Haswell OPENBLAS_NUM_THREADS=1 "
+                                       "python mse2c.py train --out 'a b'")
+    monkeypatch.setenv("NPY_DISABLE_CPU_FEATURES", "AVX512F AVX512_SKX")
+    assert runs.command_line(argv) == (
+        "OPENBLAS_CORETYPE=Haswell OPENBLAS_NUM_THREADS=1 NPY_DISABLE_CPU_FEATURES='AVX512F "
+        "AVX512_SKX' python mse2c.py train --out 'a b'")
+
+
 def spread_metrics(state, r2, unfolded=1.0):
     return {"state_loss": {"mean": state, "std": 1.0}, "next_state_loss": {"mean": state + 0.5},
             "unfolded": unfolded, "affine_r2": r2, "seconds": 60.0 * state, "speed_ms": 130.0}

@@ -75,8 +75,7 @@ CONV_KERNEL, CONV_STRIDE, CONV_PADDING = 4, 2, 1
 
 @dataclass(frozen=True)
 class Config:
-    """Everything that defines a model. A field whose comment names a table of section 5 picks
-    its entry there; the paper's own entry is None, built in, and lab/variants.py adds others."""
+    """Everything that defines a model; a field naming a table of section 5 picks its entry."""
     K: int = 5                              # prediction horizon; K = 1 (no stability) is E2C
     transition: str = "locally_linear"      # TRANSITIONS: "locally_linear" (E2C), "global"
     decoder: str = "mlp"                    # "mlp", or "deconv" (linear to a map, transposed convs)
@@ -96,6 +95,7 @@ class Config:
     gersh_eps: float = 1e-3                 # the margin eps of (8)
     dtype: str = "float32"                  # "float32" or "float64"
     decode_chunk: int | None = None         # images per decoder pass, speed only (decoder_nll)
+    # The laboratory's options: keys of section 5's tables, the paper's entry None (built in)
     encoder: str = "mlp"                    # ENCODERS: "mlp", the dense stack alone
     conv_channels: tuple = (16, 32, 32)     # a conv encoder's channels (lab/variants.py)
     A_form: str = "full"                    # A_FORMS: "full", Z x Z free entries

@@ -124,7 +124,7 @@ def _fingerprint(name):
     return _leaves({k: (dict(enumerate(v)) if isinstance(v, list) else v) for k, v in out.items()})
 
 
-def kernel():
+def machine_name():
     """This machine's fixture name: the BLAS kernel and numpy's SIMD kernels."""
     here = machine()
     return f"{here['blas']['kernel']}-{here['simd']}"
@@ -133,7 +133,7 @@ def kernel():
 def main():
     FIXTURES.mkdir(exist_ok=True)
     prints = {name: fingerprint(name) for name in VARIANTS}
-    path = FIXTURES / f"fingerprints-{kernel()}.json"
+    path = FIXTURES / f"fingerprints-{machine_name()}.json"
     here = machine()
     path.write_text(json.dumps({"kernel": here["blas"]["kernel"], "simd": here["simd"],
                                 "variants": prints}, indent=0) + "\n")

@@ -11,9 +11,9 @@ import pytest
 
 import fingerprints
 
-KERNEL = fingerprints.kernel()
-FIXTURE = fingerprints.FIXTURES / f"fingerprints-{KERNEL}.json"
-ROUND_OFF = 1e-4            # on another kernel: |sum - sum'| <= this x sum of |.|
+MACHINE = fingerprints.machine_name()
+FIXTURE = fingerprints.FIXTURES / f"fingerprints-{MACHINE}.json"
+ROUND_OFF = 1e-4            # on another machine: |sum - sum'| <= this x sum of |.|
 STEADY = ("loss", "terms/", "evaluate/", "train/params/", "train/curves/", "latent_map")
 
 
@@ -26,7 +26,7 @@ def _fixture():
 def test_every_number_of_the_variant_is_the_fixtures(name):
     expected, got = _fixture()[name], fingerprints.fingerprint(name)
     assert sorted(got) == sorted(expected), "the variant's outputs are not the fixture's"
-    if FIXTURE.exists():                       # this kernel's fixture: every byte
+    if FIXTURE.exists():                       # this machine's fixture: every byte
         differ = [key for key in expected if got[key] != expected[key]]
         assert not differ, f"{len(differ)} of {len(expected)} arrays differ, first {differ[:3]}"
     else:

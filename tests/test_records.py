@@ -318,7 +318,8 @@ def test_the_kernels_table_gives_the_committed_records():
     cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
     rows = re.findall(rf"^\| ([^|]+?), seed 0 \| {cell} \| {cell} \| {cell} \|$", section, re.M)
     kernels = ("Haswell", "Sandybridge")
-    made = {p.parent.name for k in kernels for p in (ROOT / "results" / "kernels" / k).glob("*/metrics.json")}
+    made = {p.parent.name for k in kernels
+            for p in (ROOT / "results" / "kernels" / k).glob("*-seed0/metrics.json")}
     assert {f"{runs._slug(name)}-seed0" for name, *_ in rows} == made and len(made) >= 2
     for name, *printed in rows:
         folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed0"] + [
@@ -333,6 +334,43 @@ def test_the_kernels_table_gives_the_committed_records():
                 assert metrics["machine"]["blas"]["threads"] == 1
             assert runs.Training.of_record(metrics["training"]) == runs.Training.of_record(
                 json.loads((folders[0] / "metrics.json").read_text())["training"]), folder
+
+
+def test_the_long_rows_closest_order_is_made_again_under_sandybridge():
+    """docs/results.md's table of the long means-decoded rows' closest seed under Sandybridge
+    (`./results/kernels/long.sh`): a row for each of its models, the cells its Table 1 record's
+    and its Sandybridge record's state / next state loss and affine R², the Sandybridge one
+    made under that kernel with one thread, of the same training; and E2C ahead of ms-E2C(5)
+    one step ahead under both kernels, as the page says."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    section = text[text.index("## Under another BLAS kernel"):text.index("## The stability")]
+    cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
+    rows = re.findall(rf"^\| ([^|]+?), seed 2 \| {cell} \| {cell} \|$", section, re.M)
+    made = {p.parent.name for p in
+            (ROOT / "results" / "kernels" / "Sandybridge").glob("*-seed2/metrics.json")}
+    assert {f"{runs._slug(name)}-seed2" for name, *_ in rows} == made and len(made) == 2
+    next_state, moves = {}, []
+    for name, *printed in rows:
+        folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed2",
+                   ROOT / "results" / "kernels" / "Sandybridge" / f"{runs._slug(name)}-seed2"]
+        records = [json.loads((f / "metrics.json").read_text()) for f in folders]
+        for i, m in enumerate(records):
+            assert printed[3 * i:3 * i + 3] == [f"{m['state_loss']['mean']:.2f}",
+                                                f"{m['next_state_loss']['mean']:.2f}",
+                                                f"{m['affine_r2']:.3f}"], (name, folders[i])
+        assert records[1]["machine"]["blas"]["kernel"] == "Sandybridge"
+        assert records[1]["machine"]["blas"]["threads"] == 1
+        assert runs.Training.of_record(records[1]["training"]) == runs.Training.of_record(
+            records[0]["training"]), name
+        next_state[name.split(",")[0]] = [m["next_state_loss"]["mean"] for m in records]
+        moves += [abs(records[0][k]["mean"] - records[1][k]["mean"])
+                  for k in ("state_loss", "next_state_loss")]
+    gaps = [b - a for a, b in zip(next_state["E2C"], next_state["ms-E2C(5)"])]
+    assert "the kernel moves each loss by {:.2f} to {:.2f} nats".format(
+        min(moves), max(moves)) in " ".join(section.split())
+    assert all(g > 0 for g in gaps), gaps
+    assert "E2C stays ahead of ms-E2C(5) one step ahead under both kernels, by {:.2f} and " \
+           "{:.2f} nats".format(*gaps) in " ".join(section.split())
 
 
 def test_the_spreads_band_is_made_from_its_committed_records_and_the_readme_gives_it():

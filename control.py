@@ -483,8 +483,9 @@ def control_report(params, cfg, n_tasks=None, seed=0, settings=None, keep=0, roa
 
 def analysis(params, cfg, data, tasks=None, seed=0):
     """Every planner of `planners` on each protocol's tasks drawn from `seed` (the same for
-    every model; tasks: protocol -> count, default TASKS), and the diagnosis. -> {protocol:
-    {"tasks", "oracle", planner -> its numbers}, "diagnosis": `diagnosis` with data's coverage}."""
+    every model; tasks: protocol -> count, default TASKS), the diagnosis and the curvature.
+    -> {protocol: {"tasks", "oracle", planner -> its numbers}, "diagnosis": `diagnosis` with
+    data's coverage, "curvature": `curvature` drawn from `seed`}."""
     tasks = dict(TASKS, **(tasks or {}))
     roadmap = latent_roadmap(params, cfg, data.train.x)
     result = {}
@@ -496,6 +497,7 @@ def analysis(params, cfg, data, tasks=None, seed=0):
             entry[name] = report["model"]
         result[protocol] = {"tasks": report["tasks"], "oracle": report["oracle"], **entry}
     result["diagnosis"] = diagnosis(params, cfg, data)
+    result["curvature"] = curvature(params, cfg, np.random.default_rng(seed))
     return result
 
 

@@ -21,14 +21,14 @@ import numpy as np
 import mse2c
 import planar
 import control
-from control import TASKS, curvature
+from control import TASKS
 from lab.bench import bench, machine, speed_ms
 from lab.figures import _figure_control, control_episodes
 from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, LAB_STEPS, MAIN_ROWS, MAIN_STEPS,
                       PART_TITLES, SPREAD_KERNELS, TABLE1_PARTS, _analysis, _figures_record,
-                      _model_metrics, _remove_record, _write_json, command_line, command_main,
-                      command_spread, command_table1, held_against, load_planar, locked,
-                      table1_rows, training_of)
+                      _markdown_control, _markdown_diagnosis, _model_metrics, _remove_record,
+                      _write_json, command_line, command_main, command_spread, command_table1,
+                      held_against, load_planar, locked, table1_rows, training_of)
 from lab.variants import reference_settings
 from mse2c import Config, TrainSettings, latent_map, load, train
 
@@ -119,36 +119,23 @@ def command_evaluate(args, argv=None):
         print(f"{args.check}: its {len(set(metrics) & set(stored))} metrics are the checkpoint's")
     return metrics
 
-PLANNER_NAMES = {"ilqr": "iLQR", "roadmap": "roadmap + iLQR",
-                 "roadmap_plain": "roadmap + iLQR, plain", "oracle": "oracle"}
-
 def command_control(args, argv=None):
     """Receding-horizon iLQR in a checkpoint's latent space on both protocols (docs/control.md),
     the corner tasks and tasks anywhere, with every planner, beside the oracle; the diagnosis
-    of the one-step predictions and the curvature.
+    of the one-step predictions and the curvature: table1's tables, of one model.
 
-    -> the report: `control.analysis` and "curvature"."""
+    -> the report, `control.analysis`."""
     ckpt, data = _checkpoint_and_data(args)
     params, cfg = ckpt.state.params, ckpt.cfg
     tasks = {"corner": args.tasks, "anywhere": args.anywhere_tasks}
-    report = {**control.analysis(params, cfg, data, tasks, seed=args.seed),
-              "curvature": curvature(params, cfg, np.random.default_rng(args.seed))}
+    report = control.analysis(params, cfg, data, tasks, seed=args.seed)
     if args.json:
         print(json.dumps(report, indent=1))
     else:
         for protocol, n in tasks.items():
-            print(f"{protocol} tasks ({n}):")
-            for who, name in PLANNER_NAMES.items():
-                print("  {:>22}: score {score:.3f}, final distance {final_distance:.2f}, ends in "
-                      "the goal {ends_in_goal:.2f}, blocked moves {blocked:.2f} (repeated "
-                      "{repeated:.2f})".format(name, **report[protocol][who]))
-        for region, d in report["diagnosis"].items():
-            print(f"{region}: one-step error {d['prediction_error']:.3f} grid steps, wrong move "
-                  f"{d['wrong_move']:.3f}, blocked choice {d['blocked_choice']:.3f}, grid step "
-                  f"{d['grid_step']:.2f}, coverage {d['coverage']:.2f}")
-        c = report["curvature"]
-        print(f"curvature: Taylor error {c['taylor_error']:.3g}, A_t spread "
-              + ("-" if c["A_spread"] is None else f"{c['A_spread']:.3g}"))
+            print(f"{protocol} tasks ({n}, seed {args.seed}):\n"
+                  + _markdown_control({"model": [report]}, protocol))
+        print(_markdown_diagnosis({"model": [report]}), end="")
     if args.figure:
         episodes = control_episodes(params, cfg, data, report["anywhere"], seed=args.seed)
         _figure_control({"model": episodes}, {"model": latent_map(params, cfg)},

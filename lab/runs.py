@@ -27,7 +27,7 @@ import numpy as np
 import control
 import mse2c
 import planar
-from control import TASKS, curvature, exact_planar_model
+from control import TASKS, exact_planar_model
 from lab.bench import SPEED_PROBE, machine, speed_ms
 from lab.figures import (_figure_control, _figure_curves, _figure_jstep, _figure_latent_maps,
                          _figure_length, _figure_predictions, control_episodes, curve_record,
@@ -637,19 +637,16 @@ def _analysis(folder, ckpt, data, tasks=None):
     result = _cached_json(path, key) or {"of": key}
     if ANALYSIS_PARTS <= set(result):
         return result
-    if not {"corner", "anywhere", "diagnosis"} <= set(result):
+    if not ANALYSIS_PARTS - {"episodes"} <= set(result):
         result.update(control.analysis(params, cfg, data, tasks))
-    if "curvature" not in result:
-        result["curvature"] = curvature(params, cfg, np.random.default_rng(0))
     if "episodes" not in result:
         result["episodes"] = control_episodes(params, cfg, data, result["anywhere"])
     _write_json(path, result)
     return result
 
 def _exact_analysis(out, data, tasks):
-    """`control.analysis` and the curvature of `exact_planar_model` on the tasks, cached in
-    out/exact-model.json for those task counts, that training split and the planners'
-    settings."""
+    """`control.analysis` of `exact_planar_model` on the tasks, cached in out/exact-model.json
+    for those task counts, that training split and the planners' settings."""
     path = Path(out) / "exact-model.json"
     key = {"tasks": dict(TASKS, **tasks), "data": _fingerprint(vars(data.train)),
            "planners": control.settings_key()}
@@ -657,15 +654,18 @@ def _exact_analysis(out, data, tasks):
     if cached:
         return cached["analysis"]
     params, cfg = exact_planar_model()
-    analysis = {**control.analysis(params, cfg, data, tasks),
-                "curvature": curvature(params, cfg, np.random.default_rng(0))}
+    analysis = control.analysis(params, cfg, data, tasks)
     _write_json(path, {"of": key, "analysis": analysis})
     return analysis
 
-def _markdown_control(rows, analyses, exact, protocol):
-    """Control on one protocol, every planner, mean ± std across each method's models, then
-    the exact model, the oracle and, on the corner protocol, the papers."""
-    oracle = exact[protocol]["oracle"]["score"]
+EXACT = "exact model (`exact_planar_model`)"
+
+def _markdown_control(analyses, protocol, exact=None):
+    """Control on one protocol, every planner, mean ± std across each method's models
+    (analyses: name -> [`control.analysis` of each]), then the exact model's (if given), the
+    oracle's on the same tasks and, on the corner protocol, the papers'."""
+    o = (exact or next(iter(analyses.values()))[0])[protocol]["oracle"]
+    oracle = o["score"]
 
     def stat(values, digits=3):
         return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
@@ -679,11 +679,10 @@ def _markdown_control(rows, analyses, exact, protocol):
                 stat(get("roadmap", "blocked"), 2), stat(get("roadmap", "repeated"), 2),
                 stat(get("roadmap_plain", "score")), stat(get("roadmap_plain", "ends_in_goal"), 2)]
 
-    o = exact[protocol]["oracle"]
-    lines = [[row.name, *cells(analyses[row.name])] for row in rows] + [
-        ["exact model (`exact_planar_model`)", *(c.split(" ±")[0] for c in cells([exact]))],
-        ["oracle (shortest path on the true grid)", "-", "-", f"{o['score']:.3f}", "100 %",
-         f"{o['final_distance']:.2f}", f"{o['ends_in_goal']:.2f}", 0, 0, "-", "-"]]
+    lines = [[name, *cells(entries)] for name, entries in analyses.items()]
+    lines += [[EXACT, *(c.split(" ±")[0] for c in cells([exact]))]] if exact else []
+    lines.append(["oracle (shortest path on the true grid)", "-", "-", f"{oracle:.3f}", "100 %",
+                  f"{o['final_distance']:.2f}", f"{o['ends_in_goal']:.2f}", 0, 0, "-", "-"])
     if protocol == "corner":
         lines += [["PCC, as PC3 reports it", "0.566 ± 0.032"] + ["-"] * 9,
                   ["PC3, as it reports itself", "0.744 ± 0.008"] + ["-"] * 9]
@@ -691,8 +690,9 @@ def _markdown_control(rows, analyses, exact, protocol):
                 "of the oracle", "final distance", "ends in goal", "blocked moves", "repeated",
                 "plain roadmap: score", "ends in goal"], lines)
 
-def _markdown_diagnosis(rows, analyses, exact):
-    """The diagnosis (`control.diagnosis`) and curvature per method, mean across its models."""
+def _markdown_diagnosis(analyses, exact=None):
+    """The diagnosis (`control.diagnosis`) and curvature per method, mean across its models,
+    then the exact model's (if given)."""
     def row(name, entries):
         cells = [name]
         for region in ("passages", "rooms"):
@@ -711,22 +711,21 @@ def _markdown_diagnosis(rows, analyses, exact):
     measures = ["wrong move", "blocked choice", "grid step"]
     return _md(["method", "passages: one-step error", *measures, "rooms: one-step error",
                 *measures, "coverage, passages / rooms", "Taylor error", "A_t spread"],
-               [row(r.name, analyses[r.name]) for r in rows]
-               + [row("exact model (`exact_planar_model`)", [exact])])
+               [row(name, entries) for name, entries in analyses.items()]
+               + ([row(EXACT, [exact])] if exact else []))
 
-def _control_sections(rows, analyses, exact, tasks):
+def _control_sections(analyses, exact, tasks):
     """The Markdown of control: a table per protocol, then the diagnosis."""
     return [
         "\n## Control in the latent space\n",
         f"\nThe corner protocol: {tasks['corner']} tasks per model, start in [3, 7]^2, goal "
-        "(37, 37), (37, 3) or (3, 37).\n\n", _markdown_control(rows, analyses, exact, "corner"),
+        "(37, 37), (37, 3) or (3, 37).\n\n", _markdown_control(analyses, "corner", exact),
         f"\nTasks anywhere: {tasks['anywhere']} tasks per model, start and goal anywhere, at "
-        "least 8 of the oracle's moves apart.\n\n",
-        _markdown_control(rows, analyses, exact, "anywhere"),
+        "least 8 of the oracle's moves apart.\n\n", _markdown_control(analyses, "anywhere", exact),
         "\nBoth: 40 steps; score = the share of steps within 2 pixels of the goal; the same tasks "
         "(seed 0) for every model; the planners and the columns: docs/control.md.\n",
         "\n## Why a model fails a controller, and curvature\n\n",
-        _markdown_diagnosis(rows, analyses, exact),
+        _markdown_diagnosis(analyses, exact),
         "\nThe measures (one-step error in grid steps, wrong move, blocked choice, grid step, "
         "coverage, Taylor error, A_t spread): docs/control.md.\n"]
 
@@ -835,7 +834,7 @@ def command_table1(args, argv):
         _, table, records = _run(rows, seeds, args.steps, models, args, args.jobs, tasks)
         sections = _part_sections(args.parts, table)
         analyses = {row.name: [r["analysis"] for r in records[row.name]] for row in rows}
-        sections += _control_sections(rows, analyses, _exact_analysis(out, data, tasks), tasks)
+        sections += _control_sections(analyses, _exact_analysis(out, data, tasks), tasks)
         sections += ["\n## How long each part took\n", _markdown_times(args.parts, table),
                      "\n## Every model\n", _markdown_runs(table)]
         _write_figures(out, table, records, data)

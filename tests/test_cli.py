@@ -443,6 +443,13 @@ def test_control_of_the_exact_model_on_a_task_whose_answer_is_known(tmp_path, ca
         assert report["diagnosis"][region]["prediction_error"] < 1e-10
         assert report["diagnosis"][region]["wrong_move"] == 0.0
     assert report["curvature"]["taylor_error"] < 1e-20 and report["curvature"]["A_spread"] == 0.0
+    status, out, err = run(capsys, "control", str(tmp_path / "exact.npz"), "--tasks", "1",
+                           "--anywhere-tasks", "1", "--seed", "1", "--data-dir", "cache")
+    assert (status, err) == (0, "")                  # without --json: table1's tables, of one model
+    assert out == ("corner tasks (1, seed 1):\n" + runs._markdown_control({"model": [report]}, "corner")
+                   + "\nanywhere tasks (1, seed 1):\n"
+                   + runs._markdown_control({"model": [report]}, "anywhere") + "\n"
+                   + runs._markdown_diagnosis({"model": [report]}))
 
 
 # --- table1, end to end ------------------------------------------------------------------

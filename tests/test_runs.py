@@ -134,7 +134,6 @@ def analysis(score, taylor, spread):
             "curvature": {"taylor_error": taylor, "A_spread": spread}}
 
 
-ROWS = (runs.Row("E2C", {}), runs.Row("Non-linear E2C", {}))
 ANALYSES = {"E2C": [analysis(0.2, 1e-3, 0.1), analysis(0.4, 3e-3, 0.3)],
             "Non-linear E2C": [analysis(0.5, 0.01, None), analysis(0.5, 0.03, None)]}
 EXACT = {"corner": {"ilqr": planner(0.25), "roadmap": planner(0.8), "roadmap_plain": planner(0.7),
@@ -144,7 +143,7 @@ EXACT = {"corner": {"ilqr": planner(0.25), "roadmap": planner(0.8), "roadmap_pla
 
 
 def test_markdown_control_gives_mean_and_spread_across_models_then_the_references():
-    lines = runs._markdown_control(ROWS, ANALYSES, EXACT, "corner").splitlines()
+    lines = runs._markdown_control(ANALYSES, "corner", EXACT).splitlines()
     assert lines[2] == ("| E2C | 0.300 ± 0.100 | 0.00 ± 0.00 | 0.150 ± 0.050 | 19 % "
                         "| 1.50 ± 0.50 | 0.00 ± 0.00 | 1.20 ± 0.40 | 0.60 ± 0.20 "
                         "| 0.075 ± 0.025 | 0.00 ± 0.00 |")
@@ -154,12 +153,23 @@ def test_markdown_control_gives_mean_and_spread_across_models_then_the_reference
     assert lines[5] == ("| oracle (shortest path on the true grid) | - | - | 0.800 | 100 % | 8.00 "
                         "| 1.00 | 0 | 0 | - | - |")
     assert lines[6].startswith("| PCC, as PC3 reports it | 0.566 ± 0.032 |")
-    anywhere = runs._markdown_control(ROWS, ANALYSES, {"anywhere": EXACT["corner"]}, "anywhere")
+    anywhere = runs._markdown_control(ANALYSES, "anywhere", {"anywhere": EXACT["corner"]})
     assert "PCC" not in anywhere and anywhere.splitlines()[2] == lines[2]
 
 
+def test_markdown_control_of_models_alone_scores_them_against_their_own_tasks_oracle():
+    """As the control command prints one model: no exact row; the oracle of its own tasks."""
+    alone = {"model": [dict(ANALYSES["E2C"][0], corner={**ANALYSES["E2C"][0]["corner"],
+                                                        "oracle": planner(0.4)})]}
+    lines = runs._markdown_control(alone, "corner").splitlines()
+    assert lines[2].startswith("| model | 0.200 ± 0.000 | 0.00 ± 0.00 | 0.100 ± 0.000 | 25 % |")
+    assert lines[3].startswith("| oracle (shortest path on the true grid) | - | - | 0.400 |")
+    assert "exact model" not in "".join(lines) and lines[4].startswith("| PCC")
+    assert "exact model" not in runs._markdown_diagnosis(alone)
+
+
 def test_markdown_diagnosis_gives_each_region_and_the_curvature_per_method():
-    lines = runs._markdown_diagnosis(ROWS, ANALYSES, EXACT).splitlines()
+    lines = runs._markdown_diagnosis(ANALYSES, EXACT).splitlines()
     assert lines[2] == ("| E2C | 0.600 | 6.0 % | 3.0 % | 0.40 | 0.300 | 3.0 % | 1.5 % | 0.70 "
                         "| 1.60 / 1.30 | 0.0020 | 0.2000 |")
     assert lines[3].endswith("| 2.00 / 1.50 | 0.0200 | - |")          # no A_t: non-linear
@@ -168,7 +178,7 @@ def test_markdown_diagnosis_gives_each_region_and_the_curvature_per_method():
     del EXACT["curvature"]                  # never computed: not shown as a number
     try:
         with pytest.raises(KeyError):
-            runs._markdown_diagnosis(ROWS, ANALYSES, EXACT)
+            runs._markdown_diagnosis(ANALYSES, EXACT)
     finally:
         EXACT["curvature"] = {"taylor_error": 2e-4, "A_spread": 5e-4}
 
@@ -864,10 +874,9 @@ def test_an_analysis_is_cached_for_its_model_and_task_counts_and_made_again_othe
     def fake_control(params, cfg, data, tasks):
         made.append(tasks["anywhere"])
         return {"corner": {"roadmap": {"score": 0.7}}, "anywhere": {"roadmap": {"score": 0.5}},
-                "diagnosis": {"passages": {}}}
+                "diagnosis": {"passages": {}}, "curvature": {"taylor_error": 0.1, "A_spread": 0.2}}
 
     monkeypatch.setattr(control, "analysis", fake_control)
-    monkeypatch.setattr(runs, "curvature", lambda params, cfg, rng: {"taylor_error": 0.1, "A_spread": 0.2})
     ckpt = saved_model(tmp_path, 5, 5)
     monkeypatch.setattr(runs, "control_episodes", lambda params, cfg, data, anywhere:
                         {"shown": [anywhere["roadmap"]["score"]]})
@@ -937,7 +946,6 @@ def test_the_exact_models_analysis_is_cached_for_its_task_counts_and_training_sp
     made = []
     monkeypatch.setattr(control, "analysis",
                         lambda params, cfg, data, tasks: made.append(tasks) or {"n": len(made)})
-    monkeypatch.setattr(runs, "curvature", lambda params, cfg, rng: {"taylor_error": 0.0})
 
     def split(first_action):
         u = np.zeros((2, 3, 2), np.float32)
@@ -945,12 +953,12 @@ def test_the_exact_models_analysis_is_cached_for_its_task_counts_and_training_sp
         return SimpleNamespace(train=planar.Trajectories(
             x=np.zeros((2, 4, 3), np.float32), u=u, pos=np.zeros((2, 4, 2))))
 
-    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1, "curvature": {"taylor_error": 0.0}}
-    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1, "curvature": {"taylor_error": 0.0}}   # cached
-    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 4}) == {"n": 2, "curvature": {"taylor_error": 0.0}}
-    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 3, "curvature": {"taylor_error": 0.0}}  # other data
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1}
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 3}) == {"n": 1}   # cached
+    assert runs._exact_analysis(tmp_path, split(1.0), {"anywhere": 4}) == {"n": 2}
+    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 3}  # other data
     monkeypatch.setattr(control, "WHOLE_MOVES", control.WHOLE_MOVES + 1)           # other planners
-    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 4, "curvature": {"taylor_error": 0.0}}
+    assert runs._exact_analysis(tmp_path, split(-1.0), {"anywhere": 4}) == {"n": 4}
     assert len(made) == 4
 
 

@@ -375,13 +375,14 @@ def _remove_record(folder):
     for name in OWN_FILES:
         (Path(folder) / name).unlink(missing_ok=True)
 
-def _made_under(folder):
-    """(kernel, threads) of the BLAS a model folder's record names; None if it names none."""
-    try:
-        blas = json.loads((Path(folder) / "metrics.json").read_text())["machine"]["blas"]
-        return blas["kernel"], blas.get("threads")
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+def _blas(machine):
+    """(kernel, threads) of the BLAS a record's or checkpoint's "machine" names, or None."""
+    blas = (machine or {}).get("blas") or {}
+    return (blas["kernel"], blas.get("threads")) if blas.get("kernel") else None
+
+def _under(blas):
+    """(kernel, threads) in words: "the Haswell kernel with 1 BLAS thread"."""
+    return f"the {blas[0]} kernel with {blas[1]} BLAS thread{'' if blas[1] == 1 else 's'}"
 
 def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, stream=None,
           kernel=None, threads=1, plan=None):
@@ -412,21 +413,18 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
             asked = plan.training[folder] = training_of({**args.train_options, **row.options,
                                                          "seed": s, "steps": row_steps,
                                                          "data_n": args.data_n})
-            path, whole = folder / "checkpoint.npz", _record(folder, tasks, asked) is not None
-            made, did = _made_under(folder), "trains"
+            path, record, did = folder / "checkpoint.npz", _record(folder, tasks, asked), "trains"
+            whole, made = record is not None, record and _blas(record["metrics"].get("machine"))
             if whole and kernel is not None and made != (kernel, threads):
                 say(folder, ("its record names no machine" if made is None else
-                             f"its record was made under the {made[0]} kernel with {made[1]} "
-                             f"BLAS thread{'' if made[1] == 1 else 's'}") + ": trained again")
+                             f"its record was made under {_under(made)}") + ": trained again")
                 _remove_record(folder)
                 whole = False
             if path.exists():
                 ckpt = mse2c.load(path)
-                why, ran = held_against(ckpt, asked), ckpt.info.get("machine", {}).get("blas", {})
-                ran = ran.get("kernel"), ran.get("threads")
-                other = ran not in ((kernel, threads), (None, None))    # (None, None): not named
-                if why is None and kernel is not None and other:
-                    why = f"was trained under the {ran[0]} kernel with {ran[1]} BLAS threads"
+                why, ran = held_against(ckpt, asked), _blas(ckpt.info.get("machine"))
+                if why is None and kernel is not None and ran not in (None, (kernel, threads)):
+                    why = f"was trained under {_under(ran)}"
                 if why is not None:
                     say(folder, f"its checkpoint {why}: trained again from the start")
                     _remove_record(folder)
@@ -466,30 +464,38 @@ def _record(folder, tasks=None, training=None):
     return record
 
 @contextlib.contextmanager
-def _recorded(out, argv, plan_of, settings):
-    """Around a multi-model run: the machine measured before any worker runs, and run.json
-    (`_run_record`) written however the run ends, SIGTERM included, once plan_of() is a Plan."""
-    started, machine_now = time.perf_counter(), _machine()
-    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        if plan_of() is not None:
-            _run_record(out, argv, started, plan_of(), machine_now, **settings)
+def _recorded(out, argv, args, settings, held=()):
+    """Around a multi-model run: out and the folders `held` locked, the machine measured
+    before any worker runs, the data set made once for the workers, and out/run.json
+    (`_run_record`) written however the run ends, SIGTERM included, once a model is planned.
+    -> yields (run, data): run(...) is `_run`(...) with the Plan run.json reads."""
+    plan = Plan([], {}, {}, {})
+    with contextlib.ExitStack() as hold:
+        for folder in dict.fromkeys([Path(out), *map(Path, held)]):
+            hold.enter_context(locked(folder))
+        started, machine_now = time.perf_counter(), _machine()
+        previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+        try:
+            yield (lambda *given, **options: _run(*given, plan=plan, **options),
+                   load_planar(args.data_n, cache_dir=args.data_dir))
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            if plan.did:
+                _run_record(out, argv, started, plan, machine_now, data_n=args.data_n,
+                            **settings)
 
 def _run(rows, seeds, steps, out, args, jobs, tasks=None, records_suffice=True,
-         kernels=(None,), threads=1, stream=None):
+         kernels=(None,), threads=1, stream=None, plan=None):
     """Plan the models of every row for each seed (`_plan`) under each BLAS kernel of
     `kernels` (None: this machine's, in out; a name: OPENBLAS_CORETYPE, in out/<kernel>), run
     the workers `jobs` at a time with `threads` BLAS threads each, the largest K first for the
     load balance, and read every model's record, which must now be whole and of the training
-    asked for. -> (Plan, table of `_aggregate`, name -> [records] kernel by kernel)."""
-    plan = Plan([], {}, {}, {})
+    asked for; plan: the Plan to fill (none: a new one). -> (Plan, table of `_aggregate`,
+    name -> [records] kernel by kernel)."""
+    plan = Plan([], {}, {}, {}) if plan is None else plan
     for k in kernels:
         _plan(rows, seeds, steps, out if k is None else Path(out) / k, args, tasks,
               records_suffice, stream, k, threads, plan)
-    args.plan = plan
     horizon = {folder: t.cfg.K for folder, t in plan.training.items()}
     run_parallel(sorted(plan.runs, key=lambda run: -horizon[run[1]]) if jobs > 1 else plan.runs,
                  jobs, stream, threads=threads)
@@ -823,15 +829,10 @@ def command_table1(args, argv):
     out, models = Path(args.out), Path(args.models or args.out)
     rows, seeds = table1_rows(args.parts), list(range(args.seeds))
     tasks = {"corner": args.control_tasks, "anywhere": args.anywhere_tasks}
-    args.plan = None
-    with contextlib.ExitStack() as hold:
-        for folder in dict.fromkeys([out, models]):
-            hold.enter_context(locked(folder))
-        hold.enter_context(_recorded(out, argv, lambda: args.plan, dict(
-            seeds=seeds, steps=args.steps, jobs=args.jobs, threads=1, train_args=args.train_args,
-            parts=list(args.parts), data_n=args.data_n)))
-        data = load_planar(args.data_n, cache_dir=args.data_dir)   # made once, before the workers
-        _, table, records = _run(rows, seeds, args.steps, models, args, args.jobs, tasks)
+    with _recorded(out, argv, args, dict(seeds=seeds, steps=args.steps, jobs=args.jobs, threads=1,
+                                         train_args=args.train_args, parts=list(args.parts)),
+                   held=[models]) as (run, data):
+        _, table, records = run(rows, seeds, args.steps, models, args, args.jobs, tasks)
         sections = _part_sections(args.parts, table)
         analyses = {row.name: [r["analysis"] for r in records[row.name]] for row in rows}
         sections += _control_sections(analyses, _exact_analysis(out, data, tasks), tasks)
@@ -843,17 +844,15 @@ def command_table1(args, argv):
 def command_main(args, argv):
     """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
     out, jobs = Path(args.out), min(2, os.cpu_count() or 1)
-    args.plan, args.train_args, args.train_options = None, [], {}
-    with locked(out), _recorded(out, argv, lambda: args.plan, dict(
-            seeds=[args.seed], steps=args.steps, lengths={"E2C": 1.6}, jobs=jobs, threads=1,
-            train_args=[], data_n=args.data_n)):
-        data = load_planar(args.data_n, cache_dir=args.data_dir)
+    args.train_args, args.train_options = [], {}
+    with _recorded(out, argv, args, dict(seeds=[args.seed], steps=args.steps, lengths={
+            "E2C": 1.6}, jobs=jobs, threads=1, train_args=[])) as (run, data):
         print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for "
               f"{_row_steps(MAIN_ROWS[0], args.steps)} and {args.steps} steps (of "
               f"{2 * MAIN_BATCH} and {MAIN_BATCH} windows); progress every 30 s, output in "
               f"{out}/", flush=True)
-        _, table, records = _run(MAIN_ROWS, [args.seed], args.steps, out, args, jobs,
-                                 records_suffice=False)
+        _, table, records = run(MAIN_ROWS, [args.seed], args.steps, out, args, jobs,
+                                records_suffice=False)
         _write_figures(out, table, records, data)
     wrong = [name for name, e in table.items() if e["right_maps"] < e["runs"]]
     note = [f"\n**{', '.join(wrong)}: the map is wrong** (unfolded or affine R² not above "
@@ -967,16 +966,15 @@ def command_spread(args, argv):
             raise RuntimeError(f"--kernels {k}: " + (
                 f"this CPU ({machine()['cpu']}) cannot run it" if ran is None else
                 f"OpenBLAS runs its {ran} kernel when asked for it") + "; give kernels it runs")
-    seeds, args.plan, args.train_args, args.train_options = list(args.seeds), None, [], {}
+    seeds, args.train_args, args.train_options = list(args.seeds), [], {}
     steps = args.steps or (LAB_STEPS if args.model == "lab" else MAIN_STEPS)
-    with locked(out), _recorded(out, argv, lambda: args.plan, dict(
+    with _recorded(out, argv, args, dict(
             seeds=seeds, steps=steps, model=args.model, lengths={"E2C": 1.6} if
-            args.model == "main" else {}, jobs=args.jobs,
-            threads=args.threads, train_args=[], kernels=list(args.kernels), data_n=args.data_n)):
-        load_planar(args.data_n, cache_dir=args.data_dir)    # made once, before the workers
+            args.model == "main" else {}, jobs=args.jobs, threads=args.threads, train_args=[],
+            kernels=list(args.kernels))) as (run, _):
         rows = LAB_ROWS if args.model == "lab" else MAIN_ROWS
-        _, _, records = _run(rows, seeds, steps, out, args, args.jobs,
-                             kernels=tuple(args.kernels), threads=args.threads)
+        _, _, records = run(rows, seeds, steps, out, args, args.jobs,
+                            kernels=tuple(args.kernels), threads=args.threads)
         n = len(seeds)
         table = _spread_table({name: {k: [r["metrics"] for r in rs[i * n:(i + 1) * n]]
                                       for i, k in enumerate(args.kernels)}

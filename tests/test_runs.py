@@ -280,21 +280,25 @@ def test_protocol_note_names_the_command_the_machine_and_where_the_columns_are_e
     assert one_seed.startswith("\nMean ± std over test samples; seeds [0], 5 steps each.")
 
 
-def recorded_process(out, code_inside):
-    """A process that runs `code_inside` within `_recorded` over a Plan of one trained model
-    in out (its machine measured as 1.0 ms): -> the process, done."""
+def recorded_process(out, code_inside, planned=True):
+    """A process that runs `code_inside` within `_recorded`, after its run has planned one
+    trained model in out (if planned; its machine measured as 1.0 ms): -> the process, done."""
     script = f"""
 import sys, time
 from pathlib import Path
+from types import SimpleNamespace
 sys.path[:0] = [{str(Path(runs.__file__).resolve().parent.parent)!r},
                 {str(Path(__file__).resolve().parent)!r}]
 from lab import runs
 import test_runs
 runs.speed_ms = lambda: 1.0
+runs.load_planar = lambda n, cache_dir: None
 out = Path(sys.argv[1])
-plan = test_runs.run_plan(out, ["trains"])
-with runs._recorded(out, ["main", "--steps", "3"], lambda: plan, dict(
-        seeds=[0], steps=3, jobs=1, threads=1, train_args=[], data_n=40)):
+runs._run = lambda plan: vars(plan).update(vars(test_runs.run_plan(out, ["trains"])))
+args = SimpleNamespace(data_n=40, data_dir=None)
+with runs._recorded(out, ["main", "--steps", "3"], args, dict(
+        seeds=[0], steps=3, jobs=1, threads=1, train_args=[])) as (run, _):
+    {"run()" if planned else "pass"}
 {code_inside}
 """
     return subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True,
@@ -318,6 +322,8 @@ def test_a_run_stopped_by_sigterm_writes_its_record(tmp_path):
     done = recorded_process(tmp_path / "failed", "    raise RuntimeError('it broke')")
     assert done.returncode == 1 and "RuntimeError: it broke" in done.stderr
     assert json.loads((tmp_path / "failed" / "run.json").read_text())["models"] == made["models"]
+    done = recorded_process(tmp_path / "early", "    raise RuntimeError('it broke')", False)
+    assert done.returncode == 1 and not (tmp_path / "early" / "run.json").exists()  # none planned
 
 
 def test_the_machines_speed_is_the_best_of_timed_loss_and_grads_calls_of_ms_e2c_5(monkeypatch):
@@ -532,7 +538,7 @@ def asked_training(**options):
 def model_folder(folder, training, done=None, info=True, record=True, analysis=None,
                  machine=None, seconds=None):
     """A model folder as `train` leaves it: a checkpoint of `training` at step `done`
-    (default finished; None for no checkpoint) and its record (metrics.json naming the
+    (default finished; None for no checkpoint; info, a dict: more of its info) and its record (metrics.json naming the
     model and the training, and if given the machine it was made on and its training time in
     seconds; figures.json), and with `analysis` task counts analysis.json."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -542,8 +548,8 @@ def model_folder(folder, training, done=None, info=True, record=True, analysis=N
         state.step = done
         state.curves = {"total": [1.0] * done}
         state.adam["t"] = {name: done for name in state.adam["t"]}
-        said = {"seed": training.seed, "data_n": training.data_n,
-                "data_seed": training.data_seed} if info else {}
+        said = {"seed": training.seed, "data_n": training.data_n, "data_seed":
+                training.data_seed, **(info if isinstance(info, dict) else {})} if info is not False else {}
         mse2c.save(folder / "checkpoint.npz", training.cfg, state, training.settings,
                    training.steps, said)
     if record:
@@ -700,6 +706,21 @@ def test_under_a_kernel_a_record_of_another_machine_or_of_none_is_trained_again_
     assert (made.runs, made.did, printed) == ([], {folder: "reused"}, "")
     made, printed = plan(tmp_path)                     # no kernel asked for: any machine's
     assert (made.runs, printed) == ([], "")
+
+
+def test_under_a_kernel_a_checkpoint_trained_under_another_is_trained_again_and_said(tmp_path):
+    """A checkpoint to go on from, of the training asked for, goes on only under the kernel
+    and threads it was trained under; a checkpoint naming no machine goes on anywhere."""
+    folder = tmp_path / "e2c-seed0"
+    for machine, did in ((blas_machine("Haswell", 1), "resumes"), (None, "resumes"),
+                         (blas_machine("Sandybridge", 1), "trains")):
+        model_folder(folder, asked_training(), done=2, record=False,
+                     info={} if machine is None else {"machine": machine})
+        made, printed = plan(tmp_path, kernel="Haswell", threads=1)
+        assert made.did == {folder: did}
+    assert printed == (f"{folder}: its checkpoint was trained under the Sandybridge kernel with "
+                       "1 BLAS thread: trained again from the start\n")
+    assert not (folder / "checkpoint.npz").exists()
 
 
 def test_a_run_trains_the_largest_horizon_first_and_refuses_a_worker_that_left_no_record(

@@ -24,8 +24,8 @@ import control
 from control import TASKS
 from lab.bench import bench, machine, speed_ms
 from lab.figures import _figure_control, control_episodes
-from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, LAB_STEPS, MAIN_ROWS, MAIN_STEPS,
-                      PART_TITLES, SPREAD_KERNELS, TABLE1_PARTS, _analysis, _figures_record,
+from lab.runs import (DEFAULT_PARTS, HELD_OUT_SEEDS, MAIN_ROWS, MAIN_STEPS, PART_TITLES,
+                      SPREAD_KERNELS, SPREAD_MODELS, TABLE1_PARTS, _analysis, _figures_record,
                       _markdown_control, _markdown_diagnosis, _model_metrics, _remove_record,
                       _write_json, command_line, command_main, command_spread, command_table1,
                       held_against, load_planar, locked, table1_rows, training_of)
@@ -330,9 +330,9 @@ def _build_parser():
     _option(w, "--kernels", "OpenBLAS kernels (OPENBLAS_CORETYPE)", list(SPREAD_KERNELS),
             nargs="+")
     _option(w, "--model", "main: the main job's two models; lab: the lab-sized E2C and "
-            "ms-E2C(3) (docs/teaching.md)", "main", choices=("main", "lab"))
-    _add_run_options(w, "results/spread", None, shown=f"the model's: main {MAIN_STEPS}, "
-                     f"lab {LAB_STEPS}")
+            "ms-E2C(3) (docs/teaching.md)", "main", choices=tuple(SPREAD_MODELS))
+    _add_run_options(w, "results/spread", None, shown="the model's: " + ", ".join(
+        f"{name} {steps}" for name, (_, steps) in SPREAD_MODELS.items()))
     _option(w, "--jobs", "models trained at once", os.cpu_count() or 1, "the cores", type=POSITIVE)
     _option(w, "--threads", "BLAS threads a model (1: as the main job runs them on 2 cores)", 1,
             type=POSITIVE)

@@ -115,6 +115,7 @@ _LAB = dict(side=20, x_dim=400, encoder_hidden=(100, 100), decoder_hidden=(100, 
             transition_hidden=(50, 50), B_init=0.3, freeze_transition=1000)
 LAB_ROWS = (Row("E2C", dict(K=1, stability="none", batch=128, **_LAB)),
             Row("ms-E2C(3)", dict(K=3, batch=64, **_LAB)))
+SPREAD_MODELS = {"main": (MAIN_ROWS, MAIN_STEPS), "lab": (LAB_ROWS, LAB_STEPS)}  # spread's --model
 SPREAD_KERNELS = ("Haswell", "Sandybridge")   # OpenBLAS's AVX2 and AVX kernels
 REFERENCE_MS = 65.0   # a slow 2-core machine's ms per loss_and_grads of ms-E2C(5), N = 128
 HELD_OUT_SEEDS = range(100, 120)              # no setting was or will be chosen on them
@@ -130,6 +131,10 @@ def _row_seeds(row, seeds):
 def _row_steps(row, steps):
     """The steps of a row: `steps`, times its length."""
     return round(steps * row.length)
+
+def _lengths(rows):
+    """The rows' lengths other than 1, as run.json keeps them: name -> length."""
+    return {row.name: row.length for row in rows if row.length != 1}
 
 def load_planar(n=planar.DATA_N, seed=planar.DATA_SEED, cache_dir="data",
                 side=planar.IMAGE_SIZE):
@@ -306,7 +311,6 @@ def run_parallel(runs, jobs, stream=None, every=30.0, threads=None):
     out), each writing to <folder>/train.log (appended to). Every `every` seconds, a line per
     running model: "[<seconds> s] <name>: <its last line of this run>". A run that fails stops
     them all: the others are killed, and a RuntimeError of one line names it and its log."""
-    stream = sys.stdout if stream is None else stream
     threads = str(threads or max(1, (os.cpu_count() or 1) // jobs))
     env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
                MKL_NUM_THREADS=threads)
@@ -392,7 +396,6 @@ def _plan(rows, seeds, steps, out, args, tasks=None, records_suffice=True, strea
     trained again says why on `stream`. tasks: the control tasks of each model's analysis
     (protocol -> count), None for none; kernel: OPENBLAS_CORETYPE for the workers, whose
     records must name it and `threads`; plan: a Plan to add to (none: a new one)."""
-    stream = sys.stdout if stream is None else stream
     passed_on = ["--data-n", str(args.data_n), "--data-dir", args.data_dir, *args.train_args]
     if tasks is not None:
         passed_on += ["--analysis", "--control-tasks", str(tasks["corner"]),
@@ -448,7 +451,7 @@ def _record(folder, tasks=None, training=None):
     Training, of that training. -> {"metrics", "figures", "analysis" (or None)}, or None."""
     try:
         record = {name.split(".")[0]: json.loads((Path(folder) / name).read_text())
-                  for name in RECORD_FILES + (("analysis.json",) if tasks is not None else ())}
+                  for name in RECORD_FILES}
     except (OSError, ValueError):
         return None
     model = record["metrics"].get("model")
@@ -458,10 +461,8 @@ def _record(folder, tasks=None, training=None):
         return None
     if tasks is None:
         return {**record, "analysis": None}
-    if (record["analysis"].get("of") != _analysis_key(model, tasks)
-            or not ANALYSIS_PARTS <= set(record["analysis"])):
-        return None
-    return record
+    record["analysis"] = _cached_json(Path(folder) / "analysis.json", _analysis_key(model, tasks))
+    return record if record["analysis"] and ANALYSIS_PARTS <= set(record["analysis"]) else None
 
 @contextlib.contextmanager
 def _recorded(out, argv, args, settings, held=()):
@@ -490,8 +491,8 @@ def _run(rows, seeds, steps, out, args, jobs, tasks=None, records_suffice=True,
     `kernels` (None: this machine's, in out; a name: OPENBLAS_CORETYPE, in out/<kernel>), run
     the workers `jobs` at a time with `threads` BLAS threads each, the largest K first for the
     load balance, and read every model's record, which must now be whole and of the training
-    asked for; plan: the Plan to fill (none: a new one). -> (Plan, table of `_aggregate`,
-    name -> [records] kernel by kernel)."""
+    asked for; plan: the Plan to fill (none: a new one). -> (table of `_aggregate`, name ->
+    [records] kernel by kernel)."""
     plan = Plan([], {}, {}, {}) if plan is None else plan
     for k in kernels:
         _plan(rows, seeds, steps, out if k is None else Path(out) / k, args, tasks,
@@ -505,7 +506,7 @@ def _run(rows, seeds, steps, out, args, jobs, tasks=None, records_suffice=True,
         for folder, record in zip(plan.folders[row.name], records[row.name]):
             if record is None:
                 raise RuntimeError(f"a model's record is incomplete after its training: {folder}")
-    return plan, _aggregate(rows, plan.folders), records
+    return _aggregate(rows, plan.folders), records
 
 
 # --- the tables --------------------------------------------------------------------
@@ -534,9 +535,11 @@ def _aggregate(rows, folders):
         table[row.name] = entry
     return table
 
+RIGHT = 0.95       # a map is right when its unfolded share and affine R² are both above it
+
 def _right(metrics):
-    """Whether a model's map is right: unfolded and affine R² both above 0.95."""
-    return metrics["unfolded"] > 0.95 and metrics["affine_r2"] > 0.95
+    """Whether a model's map is right: unfolded and affine R² both above RIGHT."""
+    return metrics["unfolded"] > RIGHT and metrics["affine_r2"] > RIGHT
 
 def _md(head, rows):
     """A Markdown table: its header's cells, then each row's."""
@@ -638,7 +641,6 @@ def _analysis(folder, ckpt, data, tasks=None):
     """A trained model's analysis.json (docs/evaluation.md), cached under `_analysis_key`:
     made again when it differs, a missing part made alone."""
     params, cfg = ckpt.state.params, ckpt.cfg
-    tasks = dict(TASKS, **(tasks or {}))
     path, key = Path(folder) / "analysis.json", _analysis_key(_fingerprint(params), tasks)
     result = _cached_json(path, key) or {"of": key}
     if ANALYSIS_PARTS <= set(result):
@@ -764,13 +766,12 @@ def _machine():
     return {"cores": os.cpu_count(),
             "speed": {"loss_and_grads_ms": round(speed_ms(), 1), "of": SPEED_PROBE}, **machine()}
 
-def _run_record(out, argv, started, plan, machine, **settings):
+def _run_record(out, argv, started, plan, machine, data_n, **settings):
     """Write out/run.json (docs/cli.md), its wall time since `started`. -> the record."""
-    data_n = settings.pop("data_n")
     models = {}
     for folder, did in plan.did.items():
-        whole = _record(folder, None, plan.training[folder]) is not None
-        metrics = json.loads((Path(folder) / "metrics.json").read_text()) if whole else {}
+        record = _record(folder, None, plan.training[folder])
+        whole, metrics = record is not None, record["metrics"] if record else {}
         models[os.path.relpath(folder, out)] = {
             "did": {"trains": "trained", "resumes": "resumed", "re-evaluates": "re-evaluated"}.get(
                 did, did) if whole else "unfinished",
@@ -789,7 +790,8 @@ def _protocol_note(record):
            f"{record['kernels']} with {threads} a model" if "kernels" in record else
            "Mean ± std over test samples" + (" (± std across seeds, in brackets)"
                                               if len(record["seeds"]) > 1 else ""))
-    longer = ", the length part's 5 times as many" if "length" in record.get("parts", ()) else ""
+    longer = (f", the length part's {TABLE1_PARTS['length'][0].length} times as many"
+              if "length" in record.get("parts", ()) else "")
     longer += "".join(f", {name} {factor} times as many" for name, factor in
                       record.get("lengths", {}).items())
     models = record.get("models", {}).values()
@@ -804,7 +806,7 @@ def _protocol_note(record):
     simd = f" ({record['simd']})" if record.get("simd") else ""
     return (f"\n{how}; seeds {record['seeds']}, {record['steps']} steps each{longer}. Map "
             f"columns: see docs/evaluation.md, \"How the maps are judged\"; a map is right when "
-            f"both are above 0.95. Made by `{record['command']}` in "
+            f"both are above {RIGHT}. Made by `{record['command']}` in "
             f"{record['wall_seconds'] / 60:.1f} min on {record['cores']} cores, at "
             f"{record['speed']['loss_and_grads_ms']:.1f} ms per {record['speed']['of']}; numpy "
             f"{record['numpy']}{simd}, {record['blas']['library']} {record['blas']['version']}, "
@@ -832,7 +834,7 @@ def command_table1(args, argv):
     with _recorded(out, argv, args, dict(seeds=seeds, steps=args.steps, jobs=args.jobs, threads=1,
                                          train_args=args.train_args, parts=list(args.parts)),
                    held=[models]) as (run, data):
-        _, table, records = run(rows, seeds, args.steps, models, args, args.jobs, tasks)
+        table, records = run(rows, seeds, args.steps, models, args, args.jobs, tasks)
         sections = _part_sections(args.parts, table)
         analyses = {row.name: [r["analysis"] for r in records[row.name]] for row in rows}
         sections += _control_sections(analyses, _exact_analysis(out, data, tasks), tasks)
@@ -845,18 +847,18 @@ def command_main(args, argv):
     """The main job: E2C and ms-E2C(5) on Planar; metrics and figures in args.out."""
     out, jobs = Path(args.out), min(2, os.cpu_count() or 1)
     args.train_args, args.train_options = [], {}
-    with _recorded(out, argv, args, dict(seeds=[args.seed], steps=args.steps, lengths={
-            "E2C": 1.6}, jobs=jobs, threads=1, train_args=[])) as (run, data):
+    with _recorded(out, argv, args, dict(seeds=[args.seed], steps=args.steps, lengths=_lengths(
+            MAIN_ROWS), jobs=jobs, threads=1, train_args=[])) as (run, data):
         print(f"Training E2C and ms-E2C(5) on Planar, {jobs} at a time, for "
               f"{_row_steps(MAIN_ROWS[0], args.steps)} and {args.steps} steps (of "
-              f"{2 * MAIN_BATCH} and {MAIN_BATCH} windows); progress every 30 s, output in "
+              f"{MAIN_ROWS[0].options['batch']} and {MAIN_BATCH} windows); progress every 30 s, output in "
               f"{out}/", flush=True)
-        _, table, records = run(MAIN_ROWS, [args.seed], args.steps, out, args, jobs,
-                                records_suffice=False)
+        table, records = run(MAIN_ROWS, [args.seed], args.steps, out, args, jobs,
+                             records_suffice=False)
         _write_figures(out, table, records, data)
     wrong = [name for name, e in table.items() if e["right_maps"] < e["runs"]]
     note = [f"\n**{', '.join(wrong)}: the map is wrong** (unfolded or affine R² not above "
-            "0.95), as it is for some seeds nobody tuned on: results/heldout/spread.md gives "
+            f"{RIGHT}), as it is for some seeds nobody tuned on: results/heldout/spread.md gives "
             "the rate of right maps.\n"] if wrong else []
     _report(out, "metrics", "The main job: E2C and ms-E2C(5) on Planar",
             [_markdown_table(table)] + note, table)
@@ -918,7 +920,7 @@ def _markdown_spread(table):
 
     lines = [_md(["method", "seed"] + [c for k in kernels for c in (
         f"{k}: state / next state loss", "unfolded", "affine R²",
-        "training s" + (" (at 65 ms)" if scaled else ""))],
+        "training s" + (f" (at {REFERENCE_MS:.0f} ms)" if scaled else ""))],
         [[name, seed] + [c for k in kernels for c in model(entry, k, i)]
          for name, entry in table.items() for i, seed in enumerate(entry["seeds"])]),
         _md(["method", "right maps", "rate, Wilson's 95 % interval", "state loss",
@@ -967,14 +969,13 @@ def command_spread(args, argv):
                 f"this CPU ({machine()['cpu']}) cannot run it" if ran is None else
                 f"OpenBLAS runs its {ran} kernel when asked for it") + "; give kernels it runs")
     seeds, args.train_args, args.train_options = list(args.seeds), [], {}
-    steps = args.steps or (LAB_STEPS if args.model == "lab" else MAIN_STEPS)
+    rows, steps = SPREAD_MODELS[args.model]
+    steps = args.steps or steps
     with _recorded(out, argv, args, dict(
-            seeds=seeds, steps=steps, model=args.model, lengths={"E2C": 1.6} if
-            args.model == "main" else {}, jobs=args.jobs, threads=args.threads, train_args=[],
-            kernels=list(args.kernels))) as (run, _):
-        rows = LAB_ROWS if args.model == "lab" else MAIN_ROWS
-        _, _, records = run(rows, seeds, steps, out, args, args.jobs,
-                            kernels=tuple(args.kernels), threads=args.threads)
+            seeds=seeds, steps=steps, model=args.model, lengths=_lengths(rows), jobs=args.jobs,
+            threads=args.threads, train_args=[], kernels=list(args.kernels))) as (run, _):
+        _, records = run(rows, seeds, steps, out, args, args.jobs, kernels=tuple(args.kernels),
+                         threads=args.threads)
         n = len(seeds)
         table = _spread_table({name: {k: [r["metrics"] for r in rs[i * n:(i + 1) * n]]
                                       for i, k in enumerate(args.kernels)}

@@ -724,14 +724,17 @@ def _markdown_diagnosis(analyses, exact=None):
 
 def _control_sections(analyses, exact, tasks):
     """The Markdown of control: a table per protocol, then the diagnosis."""
+    task = control.ControlSettings()
     return [
         "\n## Control in the latent space\n",
         f"\nThe corner protocol: {tasks['corner']} tasks per model, start in [3, 7]^2, goal "
         "(37, 37), (37, 3) or (3, 37).\n\n", _markdown_control(analyses, "corner", exact),
         f"\nTasks anywhere: {tasks['anywhere']} tasks per model, start and goal anywhere, at "
-        "least 8 of the oracle's moves apart.\n\n", _markdown_control(analyses, "anywhere", exact),
-        "\nBoth: 40 steps; score = the share of steps within 2 pixels of the goal; the same tasks "
-        "(seed 0) for every model; the planners and the columns: docs/control.md.\n",
+        f"least {control.MIN_MOVES} of the oracle's moves apart.\n\n",
+        _markdown_control(analyses, "anywhere", exact),
+        f"\nBoth: {task.steps} steps; score = the share of steps within {task.goal_radius:g} pixels "
+        "of the goal; the same tasks (seed 0) for every model; the planners and the columns: "
+        "docs/control.md.\n",
         "\n## Why a model fails a controller, and curvature\n\n",
         _markdown_diagnosis(analyses, exact),
         "\nThe measures (one-step error in grid steps, wrong move, blocked choice, grid step, "

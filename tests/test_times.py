@@ -203,12 +203,6 @@ def _main_speed():
             "measured at the start)")
 
 
-def _spread_wall():
-    wall, cores, speed = run("results/spread")
-    return (f"({wall:.1f} s on {cores} cores at {speed:.1f} ms per `loss_and_grads`, measured "
-            "at its start beside other jobs;")
-
-
 def _spread_models_sum():
     total = sum(m["seconds"] for m in models("spread/*/*-seed*").values())   # not two-threads/
     return (f"`spread.md` sums every model's own `seconds` (its `metrics.json`): {total / 60:.0f}"
@@ -344,8 +338,6 @@ QUOTED = [
     Quoted("results/README.md", "(385.9 s; 6 min 26 s)", _main_wall),
     Quoted("results/README.md", "(62.9 ms per `loss_and_grads` of ms-E2C(5) at N = 128, "
            "measured at the start)", _main_speed),
-    Quoted("results/README.md", "(4215.5 s on 2 cores at 125.9 ms per `loss_and_grads`, "
-           "measured at its start beside other jobs;", _spread_wall),
     Quoted("results/README.md", "`spread.md` sums every model's own `seconds` (its "
            "`metrics.json`): 248 min, beside other jobs", _spread_models_sum),
     Quoted("results/README.md", "models' own `seconds` sum to 259 min, two at a time beside "

@@ -23,7 +23,7 @@ Names: x, u are the paper's s, a; `mu_hat`, `Sigma_hat`, `z_hat` its mu^j, Sigma
     C  channels, H x W  a feature map, k  kernel size; maps are stored (C, H, W, M)
 
 The equations the backward passes undo, numbered here and in the tutorial (the paper numbers
-none); (5) is the Bernoulli term (many codes' BCE); "eps" is (1)'s draw or (8)'s margin:
+none); (5) is the Bernoulli term (BCE); "eps" is (1)'s draw or (8)'s margin (Adam's its own):
 
     (1)  z_t = mu + exp(logvar / 2) * eps                      reparameterisation
     (2)  mu^j = A mu^{j-1} + B a_{t+j-1} + o,    mu^0 = mu      mean rollout
@@ -38,8 +38,8 @@ none); (5) is the Bernoulli term (many codes' BCE); "eps" is (1)'s draw or (8)'s
 
 `A, B, o` are computed once, at the sampled z_t, and reused for every step j = 1..K; (2)
 and (3) carry the encoder's Gaussian through that linear map, Q^j = N(mu^j, Sigma^j). The
-decoder scores s_t at z_t and s_{t+j} at the sample z^_{t+j} of (4), as the paper's bound
-has it. With K = 1 and stability="none" the loss is E2C's, exactly.
+decoder scores s_t at z_t and s_{t+j} at the sample z^_{t+j} of (4), the bound's z^ ~ Q^j
+read as a chain from z_t (docs/choices.md). With K = 1 and stability="none" it is E2C's loss.
 """
 
 from __future__ import annotations
@@ -222,8 +222,8 @@ def kl_gaussian_diag(m1, logvar1, m0, logvar0):
     return kl, (scaled, dlogvar1, -scaled, dlogvar0)  # d/dm of (m1 - m0)^2 / v0
 
 def kl_gaussian_full_diag(m1, S1, m0, logvar0):
-    """(7) KL(N(m1, S1) || N(m0, diag exp(logvar0))), per sample: the consistency KL. m1 (N, Z),
-    S1 (N, Z, Z) positive definite (else DivergenceError), m0, logvar0 (N, Z) -> kl (N,) and
+    """(7) KL(N(m1, S1) || N(m0, diag exp(logvar0))), per sample: the consistency KL. m1 (..., Z),
+    S1 (..., Z, Z) positive definite (else DivergenceError), m0, logvar0 (..., Z) -> kl (...) and
     the gradients (dm1, dS1, dm0, dlogvar0); log det S1 from a Cholesky factor."""
     Z = m1.shape[-1]
     L = cholesky(S1, "consistency")                              # S1 = L L^T
@@ -254,9 +254,9 @@ def cholesky(S, term):
                               "definite (A_t or the encoder's variance has run away)") from None
 
 def stability_loss(X, kind, eps):
-    """(8), zero when every Gershgorin disc (so eigenvalue) is in Re < 0; "discrete": sum_i
-    max(0, |X_ii| + sum_{j!=i} |X_ij| - 1 + eps), zero when all are in the unit circle.
-    X (N, n, n) -> loss (N,), dX (N, n, n); ties get 0."""
+    """(8), zero when every Gershgorin disc (so eigenvalue) is in Re < 0: the paper's test, a
+    continuous-time one; "discrete", for z_{t+1} = A z_t: sum_i max(0, |X_ii| + sum_{j!=i} |X_ij|
+    - 1 + eps), zero when all are in the unit circle. X (N, n, n) -> loss (N,), dX; ties get 0."""
     if kind not in ("gershgorin", "discrete"):
         raise ValueError(f"kind: expected 'gershgorin' or 'discrete', got {kind!r}")
     eps = _as_float("eps", eps)
@@ -524,7 +524,7 @@ def linear_rollout_backward(dmu_hat, dSigma_hat, dz_hat, cache):
         ddrive = dmean + dsample                     # (2) and (4) share B a + o
         dB = dB + _outer(ddrive, u[:, j])
         do = do + ddrive
-        # (3), S = Sigma^{j-1} = S^T: tr(G^T d(A S A^T)) = <G A S, dA> + <G^T A S, dA>
+        # (3), S = Sigmas[j] = Sigma^j, G = dSigma^{j+1}: tr(G^T d(A S A^T)) = <(G + G^T) A S, dA>
         dA = (dA + _outer(dmean, means[j])                          # (2)
               + _outer(dsample, samples[j])                         # (4)
               + (dSigma + np.swapaxes(dSigma, 1, 2)) @ A @ Sigmas[j])  # (3)
@@ -662,15 +662,15 @@ def _loss_and_grads(params, cfg, x, u, noise, weight):
 # === 5. Extension points ===============================================================
 #
 # The laboratory's options (lab/variants.py) are entries of these tables, keyed by a Config
-# field's value; the paper's is each first entry, the only one until `import lab.variants`
-# adds the others. An entry is called where its table is looked up above; its .check(cfg), if
-# any, refuses a Config it does not fit. A student's replacement plugs in alike (docs/teaching.md).
+# field's value; the paper's is each first entry (TRANSITIONS' second: Global E2C), the others
+# come with `import lab.variants`. An entry is called where its table is looked up above; its
+# .check(cfg), if any, refuses a Config it does not fit; a student's plugs in (docs/teaching.md).
 #   TRANSITIONS cfg.transition: None (the paper's linear rollout (2)-(4)), or another rollout
 #   ENCODERS cfg.encoder: None, or layers before the dense stack; A_FORMS cfg.A_form: A_t
 #   NORMALISERS cfg.norm: None, or a layer before each hidden ReLU; BUFFERS: its untrained
 #       parameters, which its after_step(params, training_notes()) sets after each step
 #   INITIALISERS cfg.weight_init: (name, shape, std, rng, params drawn so far) -> an array
-#   DECODER_INPUTS cfg.decoder_input: the K latents the decoder scores, and their backward
+#   DECODER_INPUTS cfg.decoder_input: the K latents decoded; backward -> (dmu, dSigma, dz_hat)
 
 TRANSITIONS = {"locally_linear": None, "global": None}
 ENCODERS = {"mlp": None}
@@ -682,7 +682,7 @@ A_FORMS = {"full": SimpleNamespace(
     start=lambda Z: {"trans.A.b": np.eye(Z).ravel()})}
 DECODER_INPUTS = {"sample": SimpleNamespace(
     forward=lambda out, noise: out["z_hat"],
-    backward=lambda dz_hat, dmu_hat, dSigma_hat, out, noise: (dmu_hat, dSigma_hat, dz_hat))}
+    backward=lambda dz_pred, dmu_hat, dSigma_hat, out, noise: (dmu_hat, dSigma_hat, dz_pred))}
 BUFFERS = set()
 _NOTES = contextvars.ContextVar("mse2c_training_notes", default=None)
 

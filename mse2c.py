@@ -66,7 +66,7 @@ import planar
 DECODERS, STABILITIES = ("mlp", "deconv"), ("gershgorin", "discrete", "none")
 DTYPES, TRANSITION_INITS = ("float32", "float64"), ("identity", "small")
 LOSS_TERMS = ("reconstruction", "prediction", "kl_prior", "consistency", "stability")
-# lambda_1 by default: 8 per rollout step for K > 1; 40 (ms-E2C(5)'s K lambda_1) at K = 1,
+# lambda_1 by default: 8 per rollout step for K > 1; at K = 1, 40 (= 5 x 8, ms-E2C(5)'s total),
 # where one consistency term must hold the map's pieces against the prior KL's pull
 # (docs/choices.md).
 LAMBDA_CONSISTENCY, LAMBDA_CONSISTENCY_K1 = 8.0, 40.0
@@ -198,7 +198,7 @@ def bernoulli_nll(logits, x):
     nll = sum(np.logaddexp(0, l) - x l), dlogits = sigmoid(l) - x (tests hold the two equal);
     written with softplus(l) = (l + |l|) / 2 + log1p(exp(-|l|)), sigmoid(l) = (1 + tanh(l / 2))
     / 2, finite for any finite l, and temporaries updated in place: the step's largest cost."""
-    abs_logits = np.abs(logits)
+    abs_logits = np.abs(logits)                         # |l|; the tail's scratch below
     nll = 0.5 * (np.sum(logits, axis=-1) + np.sum(abs_logits, axis=-1)) \
         - np.einsum("...d,...d->...", x, logits)
     tail = np.log1p(np.exp(np.negative(abs_logits, out=abs_logits), out=abs_logits), out=abs_logits)

@@ -156,9 +156,9 @@ def _im2col(x, k, stride, padding, H_out, W_out):
     return np.ascontiguousarray(windows[:, :H_out, :W_out].transpose(0, 4, 5, 1, 2, 3))
 
 def _col2im(cols, stride, padding, H, W, start):
-    """The adjoint of `_im2col`: each window of cols (k, k, C, h, w, M) added back where it came
-    from, offset (i, j) of window (r, c) on padded pixel (r s + i, c s + j), onto start (a bias
-    (C,) or 0), the padding dropped -> (C, H, W, M). lab/fast.py adds alike, faster."""
+    """The adjoint of `_im2col`, axes in the product's order: each window of cols (k, k, C, h, w,
+    M) added back where it came from, offset (i, j) of window (r, c) on padded pixel (r s + i,
+    c s + j), onto start (bias (C,) or 0), unpadded -> (C, H, W, M); faster alike: lab/fast.py."""
     k, _, C, h, w, M = cols.shape
     out = np.zeros((C, H + 2 * padding, W + 2 * padding, M), dtype=cols.dtype)  # padded
     out[:, padding:padding + H, padding:padding + W] = np.reshape(start, (-1, 1, 1, 1))

@@ -311,8 +311,9 @@ def test_the_spreads_records_are_of_the_main_jobs_training_and_right_with_margin
 def test_the_kernels_table_gives_the_committed_records():
     """docs/results.md's table of Table 1's claims with the least margin under each kernel
     (`./results/kernels/run.sh`): a row for every model of results/kernels, each cell the
-    state / next state loss and affine R² of its record, the first Table 1's seed 0; and
-    each record made under its kernel with one thread."""
+    state / next state loss and affine R² of its record, the first Table 1's seed 0; each
+    record made under its kernel with one thread; every map right, as the page says, and the
+    losses' moves between a model's three runs the page's range."""
     text = (ROOT / "docs" / "results.md").read_text()
     section = text[text.index("## Under another BLAS kernel"):]
     cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
@@ -321,6 +322,11 @@ def test_the_kernels_table_gives_the_committed_records():
     made = {p.parent.name for k in kernels
             for p in (ROOT / "results" / "kernels" / k).glob("*-seed0/metrics.json")}
     assert {f"{runs._slug(name)}-seed0" for name, *_ in rows} == made and len(made) >= 2
+    moves = {name: max(max(map(float, printed[k::3])) - min(map(float, printed[k::3]))
+                       for k in (0, 1)) for name, *printed in rows}
+    low, high = min(moves, key=moves.get), max(moves, key=moves.get)
+    assert (f"The losses move by {moves[low]:.2f} ({low}) to {moves[high]:.2f} nats ({high}) "
+            "between the three runs of a model") in " ".join(section.split())
     for name, *printed in rows:
         folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed0"] + [
             ROOT / "results" / "kernels" / k / f"{runs._slug(name)}-seed0" for k in kernels]
@@ -329,6 +335,7 @@ def test_the_kernels_table_gives_the_committed_records():
             assert printed[3 * i:3 * i + 3] == [f"{metrics['state_loss']['mean']:.2f}",
                                                 f"{metrics['next_state_loss']['mean']:.2f}",
                                                 f"{metrics['affine_r2']:.3f}"], (name, folder)
+            assert runs._right(metrics), folder
             if i:
                 assert metrics["machine"]["blas"]["kernel"] == kernels[i - 1]
                 assert metrics["machine"]["blas"]["threads"] == 1

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Table 1's claims with the least margin, made again under each of OpenBLAS's Haswell and
 # Sandybridge kernels (docs/results.md, "Under another BLAS kernel"): seed 0 of E2C and
-# ms-E2C(3) with the means decoded, and of ms-E2C(5) with the deconv decoder, at Table 1's
-# settings (9000 steps of 128), one BLAS thread a model, two at once: about 80 minutes on
-# 2 cores at 45 ms per loss_and_grads.
+# ms-E2C(3) with the means decoded, and of E2C and ms-E2C(5) with the deconv decoder, at
+# Table 1's settings (9000 steps of 128), one BLAS thread a model, two at once: about 85
+# minutes on 2 cores at 45 ms per loss_and_grads (the E2C deconv pair 187 s at 34 ms).
 # Each model's record in results/kernels/<kernel>/.
 # Run from anywhere: ./results/kernels/run.sh
 set -euo pipefail
@@ -23,5 +23,9 @@ for kernel in Haswell Sandybridge; do
 done
 for kernel in Haswell Sandybridge; do
     train "$kernel" ms-e2c-5-deconv-seed0 --K 5 --decoder deconv &
+done
+wait
+for kernel in Haswell Sandybridge; do
+    train "$kernel" e2c-deconv-seed0 --K 1 --stability none --decoder deconv &
 done
 wait

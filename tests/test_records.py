@@ -343,6 +343,48 @@ def test_the_kernels_table_gives_the_committed_records():
                 json.loads((folders[0] / "metrics.json").read_text())["training"]), folder
 
 
+def test_the_samples_order_is_made_again_under_both_kernels():
+    """docs/results.md's table of Table 1's order with the samples decoded, ms-E2C(3) ahead of
+    E2C (`./results/kernels/order.sh`): a row per model and seed 0, 1, 2, the cells its Table
+    1 record's and its Haswell and Sandybridge records' state / next state loss and affine
+    R², those made under their kernel with one thread, of the same training; and ms-E2C(3)
+    ahead on both losses on every seed under every kernel, by the margins the page gives."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    section = text[text.index("## Under another BLAS kernel"):text.index("## The stability")]
+    cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
+    rows = re.findall(rf"^\| (E2C|ms-E2C\(3\)) \| (\d) \| {cell} \| {cell} \| {cell} \|$",
+                      section, re.M)
+    kernels = ("Haswell", "Sandybridge")
+    order = ROOT / "results" / "kernels" / "order"
+    made = {(k, p.parent.name) for k in kernels for p in (order / k).glob("*/metrics.json")}
+    assert {(k, f"{runs._slug(name)}-seed{s}") for name, s, *_ in rows for k in kernels} == made
+    assert len(rows) == 6
+    losses = {}
+    for name, seed, *printed in rows:
+        folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed{seed}"] + [
+            order / k / f"{runs._slug(name)}-seed{seed}" for k in kernels]
+        records = [json.loads((f / "metrics.json").read_text()) for f in folders]
+        for i, m in enumerate(records):
+            assert printed[3 * i:3 * i + 3] == [f"{m['state_loss']['mean']:.2f}",
+                                                f"{m['next_state_loss']['mean']:.2f}",
+                                                f"{m['affine_r2']:.3f}"], (name, folders[i])
+            assert runs._right(m) and m["unfolded"] == 1.0, folders[i]    # "every map unfolded"
+            assert runs.Training.of_record(m["training"]) == runs.Training.of_record(
+                records[0]["training"]), folders[i]
+            if i:
+                assert m["machine"]["blas"]["kernel"] == kernels[i - 1]
+                assert m["machine"]["blas"]["threads"] == 1
+            losses[name, seed, i] = [m[k]["mean"] for k in ("state_loss", "next_state_loss")]
+    leads = [losses["E2C", seed, i][k] - losses["ms-E2C(3)", seed, i][k]
+             for (name, seed, i) in losses if name == "E2C" for k in (0, 1)]
+    moves = [abs(losses[name, seed, 1][k] - losses[name, seed, 2][k])
+             for (name, seed, i) in losses if i == 1 for k in (0, 1)]
+    assert min(leads) > 0, leads
+    assert "ms-E2C(3) stays ahead of E2C on both losses on every seed under every kernel, by " \
+           "{:.2f} to {:.2f} nats (Table 1's records counted); the kernel moves each loss by at " \
+           "most {:.2f}".format(min(leads), max(leads), max(moves)) in " ".join(section.split())
+
+
 def test_the_long_rows_closest_order_is_made_again_under_sandybridge():
     """docs/results.md's table of the long means-decoded rows' closest seed under Sandybridge
     (`./results/kernels/long.sh`): a row for each of its models, the cells its Table 1 record's

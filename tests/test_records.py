@@ -385,6 +385,41 @@ def test_the_samples_order_is_made_again_under_both_kernels():
            "most {:.2f}".format(min(leads), max(leads), max(moves)) in " ".join(section.split())
 
 
+def test_the_consistency_parts_torn_map_is_made_again_under_both_kernels():
+    """docs/results.md's table of seed 2 of ms-E2C(7) with the means decoded at lambda_1 =
+    40 / 7 and at 8 (`./results/kernels/consistency.sh`): a row for each, the cells its Table 1
+    record's and its Haswell and Sandybridge records', those made under their kernel with one
+    thread, of the same training; and which of them tear, as the page says."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    section = text[text.index("## Under another BLAS kernel"):text.index("## The stability")]
+    cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
+    rows = re.findall(rf"^\| (ms-E2C\(7\), mean[^|]*?) \| {cell} \| {cell} \| {cell} \|$",
+                      section, re.M)
+    kernels, part = ("Haswell", "Sandybridge"), ROOT / "results" / "kernels" / "consistency"
+    made = {(k, p.parent.name) for k in kernels for p in (part / k).glob("*/metrics.json")}
+    assert {(k, f"{runs._slug(name)}-seed2") for name, *_ in rows for k in kernels} == made
+    right = {}
+    for name, *printed in rows:
+        folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed2"] + [
+            part / k / f"{runs._slug(name)}-seed2" for k in kernels]
+        records = [json.loads((f / "metrics.json").read_text()) for f in folders]
+        for i, m in enumerate(records):
+            assert printed[3 * i:3 * i + 3] == [f"{m['state_loss']['mean']:.2f}",
+                                                f"{m['next_state_loss']['mean']:.2f}",
+                                                f"{m['affine_r2']:.3f}"], (name, folders[i])
+            assert runs.Training.of_record(m["training"]) == runs.Training.of_record(
+                records[0]["training"]), folders[i]
+            if i:
+                assert m["machine"]["blas"]["kernel"] == kernels[i - 1]
+                assert m["machine"]["blas"]["threads"] == 1
+        right[name] = [runs._right(m) for m in records]
+    assert right == {"ms-E2C(7), mean, consistency 40": [False, False, False],
+                     "ms-E2C(7), mean": [True, False, True]}
+    assert ("At lambda_1 = 40 / 7 the map tears under every kernel; at 8 it is right under "
+            "Sandybridge and in Table 1's record but torn under Haswell") in " ".join(
+                section.split())
+
+
 def test_the_long_rows_closest_order_is_made_again_under_sandybridge():
     """docs/results.md's table of the long means-decoded rows' closest seed under Sandybridge
     (`./results/kernels/long.sh`): a row for each of its models, the cells its Table 1 record's

@@ -209,12 +209,14 @@ def _spread_models_sum():
             " min, beside other jobs")
 
 
-def _order_models():
-    """results/kernels/order's twelve models: their own seconds summed, their speeds' span."""
-    found = models("kernels/order/*/*-seed*").values()
-    return (f"the 12 models' own `seconds` sum to {sum(m['seconds'] for m in found) / 60:.0f} "
-            f"min, two at a time on 2 cores at {span([m['speed_ms'] for m in found])} ms per "
-            "`loss_and_grads`") if len(found) == 12 else f"{len(found)} models, not 12"
+def _kernel_models(part, n):
+    """results/kernels/<part>'s n models: their own seconds summed, their speeds' span."""
+    def made():
+        found = models(f"kernels/{part}/*/*-seed*").values()
+        return (f"the {n} models' own `seconds` sum to {sum(m['seconds'] for m in found) / 60:.0f}"
+                f" min, two at a time on 2 cores at {span([m['speed_ms'] for m in found])} ms "
+                "per `loss_and_grads`") if len(found) == n else f"{len(found)} models, not {n}"
+    return made
 
 
 def _heldout_models_sum():
@@ -351,8 +353,10 @@ QUOTED = [
     Quoted("results/README.md", "models' own `seconds` sum to 259 min, two at a time beside "
            "other jobs", _heldout_models_sum),
     *(Quoted(page, "the 12 models' own `seconds` sum to 32 min, two at a time on 2 cores at 32 "
-             "to 38 ms per `loss_and_grads`", _order_models)
+             "to 38 ms per `loss_and_grads`", _kernel_models("order", 12))
       for page in ("results/README.md", "docs/results.md")),
+    Quoted("docs/results.md", "the 4 models' own `seconds` sum to 27 min, two at a time on 2 "
+           "cores at 33 to 36 ms per `loss_and_grads`", _kernel_models("consistency", 4)),
     Quoted("results/README.md", "it takes about 20 times the main job, which trains the same "
            "two models at once: 129 min on 2 cores at 62.9 ms (20 x the main job's 385.9 s, "
            "`results/main/run.json`)", _spread_from_nothing),

@@ -343,37 +343,51 @@ def test_the_kernels_table_gives_the_committed_records():
                 json.loads((folders[0] / "metrics.json").read_text())["training"]), folder
 
 
+KERNELS_SECTION = ("## Under another BLAS kernel", "## The stability")
+CELL = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"      # state / next state loss, affine R²
+
+
+def kernel_runs(part, name, seed, printed):
+    """The Table 1 record of a model and seed and its records in results/kernels/<part>/ under
+    Haswell and Sandybridge, checked against a row's printed cells (three a record), each
+    of the Table 1 record's training, those made under their kernel with one thread."""
+    folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed{seed}"] + [
+        ROOT / "results" / "kernels" / part / k / f"{runs._slug(name)}-seed{seed}"
+        for k in ("Haswell", "Sandybridge")]
+    records = [json.loads((f / "metrics.json").read_text()) for f in folders]
+    for i, m in enumerate(records):
+        assert printed[3 * i:3 * i + 3] == [f"{m['state_loss']['mean']:.2f}",
+                                            f"{m['next_state_loss']['mean']:.2f}",
+                                            f"{m['affine_r2']:.3f}"], folders[i]
+        assert runs.Training.of_record(m["training"]) == runs.Training.of_record(
+            records[0]["training"]), folders[i]
+        if i:
+            assert m["machine"]["blas"] == {**m["machine"]["blas"], "threads": 1,
+                                            "kernel": folders[i].parent.name}, folders[i]
+    return records
+
+
+def kernels_section():
+    text = (ROOT / "docs" / "results.md").read_text()
+    return text[text.index(KERNELS_SECTION[0]):text.index(KERNELS_SECTION[1])]
+
+
 def test_the_samples_order_is_made_again_under_both_kernels():
     """docs/results.md's table of Table 1's order with the samples decoded, ms-E2C(3) ahead of
     E2C (`./results/kernels/order.sh`): a row per model and seed 0, 1, 2, the cells its Table
     1 record's and its Haswell and Sandybridge records' state / next state loss and affine
     R², those made under their kernel with one thread, of the same training; and ms-E2C(3)
     ahead on both losses on every seed under every kernel, by the margins the page gives."""
-    text = (ROOT / "docs" / "results.md").read_text()
-    section = text[text.index("## Under another BLAS kernel"):text.index("## The stability")]
-    cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
-    rows = re.findall(rf"^\| (E2C|ms-E2C\(3\)) \| (\d) \| {cell} \| {cell} \| {cell} \|$",
+    section, order = kernels_section(), ROOT / "results" / "kernels" / "order"
+    rows = re.findall(rf"^\| (E2C|ms-E2C\(3\)) \| (\d) \| {CELL} \| {CELL} \| {CELL} \|$",
                       section, re.M)
-    kernels = ("Haswell", "Sandybridge")
-    order = ROOT / "results" / "kernels" / "order"
-    made = {(k, p.parent.name) for k in kernels for p in (order / k).glob("*/metrics.json")}
-    assert {(k, f"{runs._slug(name)}-seed{s}") for name, s, *_ in rows for k in kernels} == made
-    assert len(rows) == 6
+    made = {(p.parent.parent.name, p.parent.name) for p in order.glob("*/*/metrics.json")}
+    assert {(k, f"{runs._slug(name)}-seed{s}") for name, s, *_ in rows
+            for k in ("Haswell", "Sandybridge")} == made and len(rows) == 6
     losses = {}
     for name, seed, *printed in rows:
-        folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed{seed}"] + [
-            order / k / f"{runs._slug(name)}-seed{seed}" for k in kernels]
-        records = [json.loads((f / "metrics.json").read_text()) for f in folders]
-        for i, m in enumerate(records):
-            assert printed[3 * i:3 * i + 3] == [f"{m['state_loss']['mean']:.2f}",
-                                                f"{m['next_state_loss']['mean']:.2f}",
-                                                f"{m['affine_r2']:.3f}"], (name, folders[i])
-            assert runs._right(m) and m["unfolded"] == 1.0, folders[i]    # "every map unfolded"
-            assert runs.Training.of_record(m["training"]) == runs.Training.of_record(
-                records[0]["training"]), folders[i]
-            if i:
-                assert m["machine"]["blas"]["kernel"] == kernels[i - 1]
-                assert m["machine"]["blas"]["threads"] == 1
+        for i, m in enumerate(kernel_runs("order", name, seed, printed)):
+            assert runs._right(m) and m["unfolded"] == 1.0, (name, seed)   # "every map unfolded"
             losses[name, seed, i] = [m[k]["mean"] for k in ("state_loss", "next_state_loss")]
     leads = [losses["E2C", seed, i][k] - losses["ms-E2C(3)", seed, i][k]
              for (name, seed, i) in losses if name == "E2C" for k in (0, 1)]
@@ -390,29 +404,14 @@ def test_the_consistency_parts_torn_map_is_made_again_under_both_kernels():
     40 / 7 and at 8 (`./results/kernels/consistency.sh`): a row for each, the cells its Table 1
     record's and its Haswell and Sandybridge records', those made under their kernel with one
     thread, of the same training; and which of them tear, as the page says."""
-    text = (ROOT / "docs" / "results.md").read_text()
-    section = text[text.index("## Under another BLAS kernel"):text.index("## The stability")]
-    cell = r"(\d+\.\d\d) / (\d+\.\d\d), (\d\.\d{3})"
-    rows = re.findall(rf"^\| (ms-E2C\(7\), mean[^|]*?) \| {cell} \| {cell} \| {cell} \|$",
+    section, part = kernels_section(), ROOT / "results" / "kernels" / "consistency"
+    rows = re.findall(rf"^\| (ms-E2C\(7\), mean[^|]*?) \| {CELL} \| {CELL} \| {CELL} \|$",
                       section, re.M)
-    kernels, part = ("Haswell", "Sandybridge"), ROOT / "results" / "kernels" / "consistency"
-    made = {(k, p.parent.name) for k in kernels for p in (part / k).glob("*/metrics.json")}
-    assert {(k, f"{runs._slug(name)}-seed2") for name, *_ in rows for k in kernels} == made
-    right = {}
-    for name, *printed in rows:
-        folders = [ROOT / "results" / "table1" / f"{runs._slug(name)}-seed2"] + [
-            part / k / f"{runs._slug(name)}-seed2" for k in kernels]
-        records = [json.loads((f / "metrics.json").read_text()) for f in folders]
-        for i, m in enumerate(records):
-            assert printed[3 * i:3 * i + 3] == [f"{m['state_loss']['mean']:.2f}",
-                                                f"{m['next_state_loss']['mean']:.2f}",
-                                                f"{m['affine_r2']:.3f}"], (name, folders[i])
-            assert runs.Training.of_record(m["training"]) == runs.Training.of_record(
-                records[0]["training"]), folders[i]
-            if i:
-                assert m["machine"]["blas"]["kernel"] == kernels[i - 1]
-                assert m["machine"]["blas"]["threads"] == 1
-        right[name] = [runs._right(m) for m in records]
+    made = {(p.parent.parent.name, p.parent.name) for p in part.glob("*/*/metrics.json")}
+    assert {(k, f"{runs._slug(name)}-seed2") for name, *_ in rows
+            for k in ("Haswell", "Sandybridge")} == made
+    right = {name: [runs._right(m) for m in kernel_runs("consistency", name, 2, printed)]
+             for name, *printed in rows}
     assert right == {"ms-E2C(7), mean, consistency 40": [False, False, False],
                      "ms-E2C(7), mean": [True, False, True]}
     assert ("At lambda_1 = 40 / 7 the map tears under every kernel; at 8 it is right under "

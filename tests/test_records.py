@@ -399,24 +399,32 @@ def test_the_samples_order_is_made_again_under_both_kernels():
            "most {:.2f}".format(min(leads), max(leads), max(moves)) in " ".join(section.split())
 
 
-def test_the_consistency_parts_torn_map_is_made_again_under_both_kernels():
-    """docs/results.md's table of seed 2 of ms-E2C(7) with the means decoded at lambda_1 =
-    40 / 7 and at 8 (`./results/kernels/consistency.sh`): a row for each, the cells its Table 1
-    record's and its Haswell and Sandybridge records', those made under their kernel with one
-    thread, of the same training; and which of them tear, as the page says."""
+def test_the_consistency_parts_maps_are_made_again_under_both_kernels():
+    """docs/results.md's table of the consistency part's maps (`./results/kernels/consistency.sh`):
+    ms-E2C(7) and ms-E2C(3) with the means decoded at lambda_1 = 40 / K and at 8, a row per
+    model and seed, the cells its Table 1 record's and its Haswell and Sandybridge records',
+    those made under their kernel with one thread, of the same training; and which maps tear,
+    as the page says."""
     section, part = kernels_section(), ROOT / "results" / "kernels" / "consistency"
-    rows = re.findall(rf"^\| (ms-E2C\(7\), mean[^|]*?) \| {CELL} \| {CELL} \| {CELL} \|$",
-                      section, re.M)
+    rows = re.findall(rf"^\| (ms-E2C\([37]\), mean[^|]*?) \| (\d) \| {CELL} \| {CELL} \| "
+                      rf"{CELL} \|$", section, re.M)
     made = {(p.parent.parent.name, p.parent.name) for p in part.glob("*/*/metrics.json")}
-    assert {(k, f"{runs._slug(name)}-seed2") for name, *_ in rows
-            for k in ("Haswell", "Sandybridge")} == made
-    right = {name: [runs._right(m) for m in kernel_runs("consistency", name, 2, printed)]
-             for name, *printed in rows}
-    assert right == {"ms-E2C(7), mean, consistency 40": [False, False, False],
-                     "ms-E2C(7), mean": [True, False, True]}
-    assert ("At lambda_1 = 40 / 7 the map tears under every kernel; at 8 it is right under "
-            "Sandybridge and in Table 1's record but torn under Haswell") in " ".join(
-                section.split())
+    assert {(k, f"{runs._slug(name)}-seed{s}") for name, s, *_ in rows
+            for k in ("Haswell", "Sandybridge")} == made and len(rows) == 7
+    right = {(name, int(seed)): [runs._right(m) for m in kernel_runs("consistency", name, seed,
+                                                                     printed)]
+             for name, seed, *printed in rows}
+    c7, c3 = "ms-E2C(7), mean, consistency 40", "ms-E2C(3), mean, consistency 40"
+    assert right[c7, 2] == [False] * 3 and right["ms-E2C(7), mean", 2] == [True, False, True]
+    assert right[c3, 0] == [True, False, True] and right[c3, 1] == right[c3, 2] == [True] * 3
+    assert right["ms-E2C(3), mean", 1] == right["ms-E2C(3), mean", 2] == [False] * 3
+    said = " ".join(section.split())
+    assert ("At K = 7, lambda_1 = 40 / 7 tears seed 2's map under every kernel; at 8 it is "
+            "right under Sandybridge and in Table 1's record but torn under Haswell") in said
+    torn = json.loads((part / "Haswell" / f"{runs._slug(c3)}-seed0/metrics.json").read_text())
+    assert ("At K = 3, 8 tears seeds 1 and 2 under every kernel, and 40 / 3 keeps them right "
+            "under every kernel, but tears seed 0 under Haswell "
+            f"(R² {torn['affine_r2']:.3f})") in said
 
 
 def test_the_long_rows_closest_order_is_made_again_under_sandybridge():

@@ -355,8 +355,8 @@ QUOTED = [
     *(Quoted(page, "the 12 models' own `seconds` sum to 32 min, two at a time on 2 cores at 32 "
              "to 38 ms per `loss_and_grads`", _kernel_models("order", 12))
       for page in ("results/README.md", "docs/results.md")),
-    Quoted("docs/results.md", "the 4 models' own `seconds` sum to 27 min, two at a time on 2 "
-           "cores at 33 to 36 ms per `loss_and_grads`", _kernel_models("consistency", 4)),
+    Quoted("docs/results.md", "the 14 models' own `seconds` sum to 62 min, two at a time on 2 "
+           "cores at 32 to 36 ms per `loss_and_grads`", _kernel_models("consistency", 14)),
     Quoted("results/README.md", "it takes about 20 times the main job, which trains the same "
            "two models at once: 129 min on 2 cores at 62.9 ms (20 x the main job's 385.9 s, "
            "`results/main/run.json`)", _spread_from_nothing),

@@ -639,7 +639,8 @@ def _cached_json(path, key):
 
 def _analysis(folder, ckpt, data, tasks=None):
     """A trained model's analysis.json (docs/evaluation.md), cached under `_analysis_key`:
-    made again when it differs, a missing part made alone."""
+    made again when it differs or misses a part of `control.analysis`; missing episodes
+    alone are made alone."""
     params, cfg = ckpt.state.params, ckpt.cfg
     path, key = Path(folder) / "analysis.json", _analysis_key(_fingerprint(params), tasks)
     result = _cached_json(path, key) or {"of": key}

@@ -10,32 +10,17 @@
 # Run from anywhere: ./results/kernels/consistency.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-train() {                                       # kernel, seed, folder, options
-    local kernel=$1 seed=$2 folder=results/kernels/consistency/$1/$3-seed$2
-    shift 3
-    mkdir -p "$folder"
-    OPENBLAS_CORETYPE=$kernel python mse2c.py train --seed "$seed" --steps 9000 --out "$folder" \
-        --resume --data-n 4000 --data-dir data --quiet "$@" >> "$folder/train.log" 2>&1
-}
+source results/kernels/train.sh
 for kernel in Haswell Sandybridge; do
-    train "$kernel" 2 ms-e2c-7-mean-consistency-40 --K 7 --decoder-input mean \
-        --lambda-consistency 5.714285714285714 &
-    train "$kernel" 2 ms-e2c-7-mean --K 7 --decoder-input mean &
+    train "$kernel" 2 9000 "consistency/$kernel/ms-e2c-7-mean-consistency-40-seed2" --K 7 \
+        --decoder-input mean --lambda-consistency 5.714285714285714 &
+    train "$kernel" 2 9000 "consistency/$kernel/ms-e2c-7-mean-seed2" --K 7 --decoder-input mean &
     wait
 done
-both() {                                        # seed, folder, options: both kernels at once
-    local seed=$1 name=$2
-    shift 2
-    for kernel in Haswell Sandybridge; do
-        train "$kernel" "$seed" "$name" "$@" &
-    done
-    wait
-}
 for seed in 0 1 2; do
-    both "$seed" ms-e2c-3-mean-consistency-40 --K 3 --decoder-input mean \
-        --lambda-consistency 13.333333333333334
+    both "$seed" 9000 consistency "ms-e2c-3-mean-consistency-40-seed$seed" --K 3 \
+        --decoder-input mean --lambda-consistency 13.333333333333334
 done
 for seed in 1 2; do
-    both "$seed" ms-e2c-3-mean --K 3 --decoder-input mean
+    both "$seed" 9000 consistency "ms-e2c-3-mean-seed$seed" --K 3 --decoder-input mean
 done

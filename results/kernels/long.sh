@@ -8,14 +8,8 @@
 # Run from anywhere: ./results/kernels/long.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-train() {                                       # folder, options
-    local folder=results/kernels/Sandybridge/$1
-    shift
-    mkdir -p "$folder"
-    OPENBLAS_CORETYPE=Sandybridge python mse2c.py train --seed 2 --steps 45000 --out "$folder" \
-        --resume --data-n 4000 --data-dir data --quiet "$@" >> "$folder/train.log" 2>&1
-}
-train e2c-mean-long-seed2 --K 1 --stability none --decoder-input mean &
-train ms-e2c-5-mean-long-seed2 --K 5 --decoder-input mean &
+source results/kernels/train.sh
+train Sandybridge 2 45000 Sandybridge/e2c-mean-long-seed2 --K 1 --stability none \
+    --decoder-input mean &
+train Sandybridge 2 45000 Sandybridge/ms-e2c-5-mean-long-seed2 --K 5 --decoder-input mean &
 wait

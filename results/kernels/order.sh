@@ -7,18 +7,11 @@
 # Run from anywhere: ./results/kernels/order.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-train() {                                       # kernel, seed, folder, options
-    local kernel=$1 seed=$2 folder=results/kernels/order/$1/$3-seed$2
-    shift 3
-    mkdir -p "$folder"
-    OPENBLAS_CORETYPE=$kernel python mse2c.py train --seed "$seed" --steps 9000 --out "$folder" \
-        --resume --data-n 4000 --data-dir data --quiet "$@" >> "$folder/train.log" 2>&1
-}
+source results/kernels/train.sh
 for seed in 0 1 2; do
     for kernel in Haswell Sandybridge; do
-        train "$kernel" "$seed" ms-e2c-3 --K 3 &
-        train "$kernel" "$seed" e2c --K 1 --stability none &
+        train "$kernel" "$seed" 9000 "order/$kernel/ms-e2c-3-seed$seed" --K 3 &
+        train "$kernel" "$seed" 9000 "order/$kernel/e2c-seed$seed" --K 1 --stability none &
         wait
     done
 done

@@ -427,6 +427,32 @@ def test_the_consistency_parts_maps_are_made_again_under_both_kernels():
             f"(R² {torn['affine_r2']:.3f})") in said
 
 
+def test_the_maps_the_kernel_moved_are_table_1s_models_under_skylakex():
+    """docs/results.md: the two maps of the consistency part that tear under Haswell alone,
+    trained again under SkylakeX (`./results/kernels/skylakex.sh`), are Table 1's models bit
+    for bit (the same parameters' fingerprint), of the same training, made under SkylakeX
+    with one thread; right, as Table 1's records are, and torn under Haswell."""
+    folders = sorted((ROOT / "results" / "kernels" / "skylakex").glob("*-seed*"))
+    assert [f.name for f in folders] == ["ms-e2c-3-mean-consistency-40-seed0",
+                                         "ms-e2c-7-mean-seed2"]
+    for folder in folders:
+        table1 = ROOT / "results" / "table1" / folder.name
+        mine, theirs = (json.loads((f / "metrics.json").read_text()) for f in (folder, table1))
+        assert json.loads((folder / "figures.json").read_text())["model"] == \
+            json.loads((table1 / "figures.json").read_text())["model"] == theirs["model"]
+        assert runs.Training.of_record(mine["training"]) == runs.Training.of_record(
+            theirs["training"])
+        assert mine["machine"]["blas"] == {**mine["machine"]["blas"], "kernel": "SkylakeX",
+                                           "threads": 1}
+        haswell = ROOT / "results" / "kernels" / "consistency" / "Haswell" / folder.name
+        assert runs._right(mine) and runs._right(theirs)
+        assert not runs._right(json.loads((haswell / "metrics.json").read_text()))
+    assert ("come out with Table 1's parameters bit for bit (the model fingerprint of each "
+            "`figures.json`): those two records were made under SkylakeX, and each of the two "
+            "maps is right under two of the three kernels and torn under Haswell") in " ".join(
+                kernels_section().split())
+
+
 def test_the_long_rows_closest_order_is_made_again_under_sandybridge():
     """docs/results.md's table of the long means-decoded rows' closest seed under Sandybridge
     (`./results/kernels/long.sh`): a row for each of its models, the cells its Table 1 record's
@@ -563,7 +589,8 @@ def test_the_readme_says_which_records_name_their_machine():
                  r["machine"]["blas"]["kernel"]) for r in records if "machine" in r}
     assert {m[:3] for m in machines} == {("AMD EPYC", "2.4.6", "0.3.31")}
     assert "AMD EPYC" in readme and "numpy 2.4.6" in readme and "OpenBLAS 0.3.31" in readme
-    assert {m[3] for m in machines} == {"Haswell", "Sandybridge"}
+    assert {m[3] for m in machines} == {"Haswell", "Sandybridge", "SkylakeX"}
+    assert "the Haswell, Sandybridge or SkylakeX kernel" in readme
     named_folders = ["main", "spread", "heldout", "lab", "kernels"]
     assert f"Every model record of {', '.join(f'`results/{d}`' for d in named_folders[:-1])} and " \
            f"`results/{named_folders[-1]}` names its machine" in readme

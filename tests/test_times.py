@@ -443,7 +443,7 @@ QUOTED += NOTEBOOK_QUOTED
 
 # The suite's own time: a run with MSE2C_RECORD_TESTS=1 rewrites results/tests/run.json as it
 # ends, so that run cannot hold the README to it; every other run does (SUITE_QUOTED's test).
-SUITE_QUOTED = [Quoted("README.md", "the whole suite 1 min 25 s on 2 cores at 25.0 ms "
+SUITE_QUOTED = [Quoted("README.md", "the whole suite 1 min 25 s on 2 cores at 25.4 ms "
                        "(`results/tests/run.json`", _of_run("results/tests",
                            "the whole suite {time} on {cores} cores at {speed:.1f} ms "
                            "(`results/tests/run.json`"))]
